@@ -1,0 +1,19 @@
+"""Actuator limits: pure, stateless, applied to every command whatever the solver says."""
+
+from __future__ import annotations
+
+import math
+
+
+def limit_steer(u_rad: float, u_prev_rad: float, u_max_rad: float, du_max_rad: float) -> float:
+    """Clamp a steer request to ``|u| <= u_max`` and ``|u - u_prev| <= du_max``.
+
+    A non-finite request holds the previous command, so no NaN or Inf ever
+    leaves; a non-finite previous command is treated as 0 (centre).
+    """
+    if not math.isfinite(u_prev_rad):
+        u_prev_rad = 0.0
+    if not math.isfinite(u_rad):
+        u_rad = u_prev_rad
+    u = min(max(u_rad, u_prev_rad - du_max_rad), u_prev_rad + du_max_rad)
+    return min(max(u, -u_max_rad), u_max_rad)

@@ -1,0 +1,265 @@
+"""Condensed dual-horizon MPC (paper eqs. 4, 7-12, and the terminal constraint of sec. 3.4).
+
+    min  sum_points (y - r)' Q (y - r) + sum_i du_i' R du_i
+    s.t. y_min <= y <= y_max,  u_min <= u <= u_max,  du_min <= du <= du_max
+         [y at the last point = r there]            (optional terminal constraint)
+
+condensed with eq. 5 to ``min 1/2 dU' H dU + f' dU``,
+``H = 2 (Theta' Q~ Theta + R~)``, ``f = -2 Theta' Q~ (r~ - Psi x - Gamma u(k-1) - Xi psi_dot_d)``.
+
+Everything that depends only on the configuration (``H``, the constraint matrix,
+the maps from the measured vector to ``f`` and the bounds) is built once in
+:func:`condense`; a tick is one matrix-vector product plus the PIQP solve.
+
+Scaling: the increments are about 1e-4 rad while ``H`` is about 1e4, so PIQP
+sees ``z = dU / du_max`` (a unit box), the cost divided by the mean of its
+scaled diagonal, and every constraint row normalised to unit length.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hil.model import N_OUTPUTS, N_STATES
+from hil.prediction import Horizon, LiftedPrediction
+from hil.qp import DenseQp, QpResult, QpStatus, SolverSettings
+
+
+def _vec3(name: str, value) -> tuple[float, float, float]:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (N_OUTPUTS,):
+        raise ValueError(f"mpc.{name} must have {N_OUTPUTS} entries (e_yL, e_psi, psi_dot), got {value!r}")
+    return tuple(float(v) for v in arr)
+
+
+@dataclass(frozen=True)
+class MpcConfig:
+    """Weights, limits and horizon of the MPC (one configuration, immutable)."""
+
+    horizon: Horizon
+    q_diag: tuple[float, float, float] = (50.0, 13.0, 1.0)  #: weights on e_yL, e_psi, psi_dot
+    r: float = 200.0  #: weight on each input increment, 1/rad^2
+    y_min: tuple[float, float, float] = (-4.0, -0.3, -0.3)  #: m, rad, rad/s
+    y_max: tuple[float, float, float] = (4.0, 0.3, 0.3)
+    u_max_rad: float = 0.007  #: |steer| limit
+    du_max_rad: float = 0.0007  #: |steer increment| limit per planned move
+    terminal: bool = False  #: y at the last predicted point equals the reference (sec. 3.4)
+    dt_s: float = 0.01  #: ``Tc``
+    solver: SolverSettings = SolverSettings()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "q_diag", _vec3("q_diag", self.q_diag))
+        object.__setattr__(self, "y_min", _vec3("y_min", self.y_min))
+        object.__setattr__(self, "y_max", _vec3("y_max", self.y_max))
+        if any(not np.isfinite(q) or q < 0 for q in self.q_diag):
+            raise ValueError(f"mpc.q_diag must be finite and >= 0, got {self.q_diag}")
+        if not np.isfinite(self.r) or self.r <= 0:
+            raise ValueError(f"mpc.r must be positive (it keeps H positive definite), got {self.r!r}")
+        if any(lo >= hi or np.isnan(lo) or np.isnan(hi) for lo, hi in zip(self.y_min, self.y_max)):
+            raise ValueError(f"mpc.y_min must be below mpc.y_max, got {self.y_min} and {self.y_max}")
+        for name in ("u_max_rad", "du_max_rad", "dt_s"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v <= 0:
+                raise ValueError(f"mpc.{name} must be positive and finite, got {v!r}")
+
+    @property
+    def horizon_s(self) -> float:
+        return self.horizon.span_steps * self.dt_s
+
+    @property
+    def n_constraints(self) -> int:
+        """Rows of the paper's ``G dU <= b`` (eq. 11): output, input and rate
+        limits, each one-sided, plus the terminal equalities."""
+        npts = self.horizon.n_points
+        return 2 * (N_OUTPUTS * npts + npts + npts) + (N_OUTPUTS if self.terminal else 0)
+
+
+@dataclass(frozen=True)
+class CondensedQp:
+    """The condensed QP in the variables ``z = dU / du_max``.
+
+    The per-tick vector ``p = [x (4), u(k-1), psi_dot_d, r~ (3 NP)]`` enters
+    linearly: ``[c; g; b] = W p + w0`` with ``h_l = lo + g``, ``h_u = hi + g``.
+    """
+
+    lifted: LiftedPrediction
+    config: MpcConfig
+    H: np.ndarray  #: unscaled Hessian of eq. 12, for reference and tests
+    P: np.ndarray  #: scaled Hessian handed to PIQP
+    G: np.ndarray  #: scaled inequality rows: outputs (3 NP), then inputs (NP)
+    A: np.ndarray | None  #: scaled terminal equality rows (3) or None
+    W: np.ndarray  #: (NP + rows(G) + rows(A), len(p))
+    lo: np.ndarray
+    hi: np.ndarray
+    z_bound: float  #: the box |z| <= z_bound
+    du_scale: float
+    cost_scale: float
+
+    @property
+    def n_vars(self) -> int:
+        return self.lifted.horizon.n_points
+
+    @property
+    def n_params(self) -> int:
+        return N_STATES + 2 + N_OUTPUTS * self.n_vars
+
+    def unscaled_cost(self, du: np.ndarray, p: np.ndarray) -> float:
+        """``1/2 dU' H dU + f' dU`` (without the constant), for tests and diagnostics."""
+        f = self.W[: self.n_vars] @ p / (self.cost_scale * self.du_scale)
+        return float(0.5 * du @ self.H @ du + f @ du)
+
+
+def condense(lifted: LiftedPrediction, config: MpcConfig) -> CondensedQp:
+    """Build the scaled condensed QP for one model (one speed) and one configuration."""
+    horizon = lifted.horizon
+    if config.horizon != horizon:
+        raise ValueError("the lifted prediction and the MPC configuration have different horizons")
+    npts = horizon.n_points
+    ny = N_OUTPUTS * npts
+    q_lift = np.tile(np.asarray(config.q_diag), npts)
+    Theta = lifted.Theta
+
+    H = 2.0 * (Theta.T @ (q_lift[:, None] * Theta) + config.r * np.eye(npts))
+
+    # Maps from p = [x, u_prev, psi_d, r~] to the free response and to c = r~ - free response.
+    free = np.hstack([lifted.Psi, lifted.Gamma[:, None], lifted.Xi[:, None], np.zeros((ny, ny))])
+    track = np.hstack([-lifted.Psi, -lifted.Gamma[:, None], -lifted.Xi[:, None], np.eye(ny)])
+    n_p = free.shape[1]
+
+    d = config.du_max_rad
+    H_z = d * d * H
+    cost_scale = 1.0 / float(np.mean(np.diag(H_z)))
+    P = cost_scale * H_z
+    W_f = cost_scale * d * (-2.0 * Theta.T @ (q_lift[:, None] * track))
+
+    # Output rows: y_min - free <= Theta dU <= y_max - free.
+    Gy = Theta * d
+    # Input rows: u_min - u_prev <= cumsum(dU) <= u_max - u_prev.
+    Gu = np.tril(np.ones((npts, npts))) * d
+    u_prev_col = np.zeros((npts, n_p))
+    u_prev_col[:, N_STATES] = 1.0
+    G = np.vstack([Gy, Gu])
+    W_g = np.vstack([-free, -u_prev_col])
+    lo = np.concatenate([np.tile(config.y_min, npts), np.full(npts, -config.u_max_rad)])
+    hi = np.concatenate([np.tile(config.y_max, npts), np.full(npts, config.u_max_rad)])
+    row = np.linalg.norm(G, axis=1)
+    row[row == 0.0] = 1.0
+    G, W_g, lo, hi = G / row[:, None], W_g / row[:, None], lo / row, hi / row
+
+    blocks = [W_f, W_g]
+    A = None
+    if config.terminal:
+        last = slice(ny - N_OUTPUTS, ny)
+        A = Theta[last] * d
+        W_a = track[last]
+        arow = np.linalg.norm(A, axis=1)
+        arow[arow == 0.0] = 1.0
+        A, W_a = A / arow[:, None], W_a / arow[:, None]
+        blocks.append(W_a)
+
+    return CondensedQp(
+        lifted=lifted,
+        config=config,
+        H=H,
+        P=P,
+        G=G,
+        A=A,
+        W=np.vstack(blocks),
+        lo=lo,
+        hi=hi,
+        z_bound=1.0,
+        du_scale=d,
+        cost_scale=cost_scale,
+    )
+
+
+@dataclass(frozen=True)
+class MpcSolution:
+    status: QpStatus  #: of the QP as configured (with the terminal constraint, if any)
+    du: np.ndarray  #: planned increments, rad (NP); zeros unless ``ok``
+    u0: float  #: the input to apply now, ``u(k-1) + du[0]``; ``u(k-1)`` unless ``ok``
+    iterations: int  #: of every QP solved this tick
+    solve_time_s: float  #: PIQP's own update + solve time, every QP of this tick
+    relaxed: bool = False  #: the terminal QP failed and this plan comes from the QP without it
+
+    @property
+    def ok(self) -> bool:
+        """A plan is available (from the configured QP or its relaxation)."""
+        return self.status is QpStatus.SOLVED or self.relaxed
+
+
+class Mpc:
+    """One solver instance for one condensed QP; :meth:`solve` is the per-tick call.
+
+    The per-tick work is one product ``W p`` into preallocated buffers; ``p`` is
+    assembled in a preallocated vector too.
+
+    With the terminal constraint the problem can be infeasible: under the
+    paper's rate limit a short horizon cannot always reach the reference
+    exactly. Such a tick is re-solved without the terminal rows (a second
+    solver, set up once) and marked ``relaxed``.
+    """
+
+    def __init__(self, qp: CondensedQp) -> None:
+        self.qp = qp
+        n = qp.n_vars
+        self._n = n
+        self._ng = qp.G.shape[0]
+        box = np.full(n, qp.z_bound)
+        self._solver = DenseQp(qp.P, qp.G, -box, box, qp.A, qp.config.solver)
+        self._relaxed = None if qp.A is None else DenseQp(qp.P, qp.G, -box, box, None, qp.config.solver)
+        self._p = np.zeros(qp.n_params)
+        self._w = np.empty(qp.W.shape[0])
+        self._h_l = np.empty(self._ng)
+        self._h_u = np.empty(self._ng)
+
+    @property
+    def horizon(self) -> Horizon:
+        return self.qp.lifted.horizon
+
+    def solve(self, x: np.ndarray, u_prev: float, reference: np.ndarray, psi_dot_d: float = 0.0) -> MpcSolution:
+        """Solve one tick.
+
+        ``reference`` holds the desired outputs at the predicted points, shape
+        ``(NP, 3)`` or flat ``(3 NP,)``.
+        """
+        p = self._p
+        p[:N_STATES] = x
+        p[N_STATES] = u_prev
+        p[N_STATES + 1] = psi_dot_d
+        p[N_STATES + 2 :] = np.ravel(reference)
+        w = np.matmul(self.qp.W, p, out=self._w)
+        n, ng = self._n, self._ng
+        g = w[n : n + ng]
+        c = w[:n]
+        np.add(self.qp.lo, g, out=self._h_l)
+        np.add(self.qp.hi, g, out=self._h_u)
+        b = w[n + ng :] if self.qp.A is not None else None
+        res: QpResult = self._solver.solve(c, self._h_l, self._h_u, b)
+        status, iterations, run_time, relaxed = res.status, res.iterations, res.run_time_s, False
+        if not res.ok and self._relaxed is not None and res.status is not QpStatus.INVALID_INPUT:
+            res = self._relaxed.solve(c, self._h_l, self._h_u)
+            iterations += res.iterations
+            run_time += res.run_time_s
+            relaxed = res.ok
+        if not res.ok:
+            return MpcSolution(status, np.zeros(n), float(u_prev), iterations, run_time)
+        du = res.z * self.qp.du_scale
+        return MpcSolution(status, du, float(u_prev + du[0]), iterations, run_time, relaxed)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The input sequence of the last good solution, for use when a later tick
+    cannot solve: the plan is shifted, i.e. read at the fine-step offset since
+    it was made (beyond its end the last input is held)."""
+
+    horizon: Horizon
+    u_prev: float  #: ``u(k-1)`` when the plan was made
+    du: np.ndarray  #: the planned increments
+
+    def input_at(self, offset: int) -> float:
+        idx = self.horizon.input_index_at(offset)
+        return float(self.u_prev + self.du[: idx + 1].sum())

@@ -1,0 +1,135 @@
+"""PIQP wrapper: set up once with the fixed matrices, update the vectors per tick.
+
+The problem is
+
+    min 1/2 z' P z + c' z   s.t.   A z = b,   h_l <= G z <= h_u,   x_l <= z <= x_u
+
+Every call returns a :class:`QpResult`; a solver failure is a status, never an
+exception, so the control loop can act on it (shift the previous plan).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import piqp
+
+
+class QpStatus(enum.Enum):
+    SOLVED = "solved"
+    MAX_ITER = "max_iter"
+    PRIMAL_INFEASIBLE = "primal_infeasible"
+    DUAL_INFEASIBLE = "dual_infeasible"
+    NUMERICS = "numerics"
+    UNSOLVED = "unsolved"
+    INVALID_SETTINGS = "invalid_settings"
+    INVALID_INPUT = "invalid_input"  #: a NaN/Inf reached the vectors; the solver was not called
+
+
+_FROM_PIQP = {
+    piqp.PIQP_SOLVED: QpStatus.SOLVED,
+    piqp.PIQP_MAX_ITER_REACHED: QpStatus.MAX_ITER,
+    piqp.PIQP_PRIMAL_INFEASIBLE: QpStatus.PRIMAL_INFEASIBLE,
+    piqp.PIQP_DUAL_INFEASIBLE: QpStatus.DUAL_INFEASIBLE,
+    piqp.PIQP_NUMERICS: QpStatus.NUMERICS,
+    piqp.PIQP_UNSOLVED: QpStatus.UNSOLVED,
+    piqp.PIQP_INVALID_SETTINGS: QpStatus.INVALID_SETTINGS,
+}
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """The PIQP settings we change, chosen by measurement (see README, "Solver settings").
+
+    The QP is scaled (unit-box variables, unit-norm constraint rows, cost of
+    order one) before it reaches PIQP, so absolute tolerances mean the same on
+    every configuration.
+    """
+
+    eps_abs: float = 1e-7
+    eps_rel: float = 1e-8
+    max_iter: int = 50
+    preconditioner_iter: int = 0  #: our own scaling makes Ruiz equilibration unnecessary
+    compute_timings: bool = True
+
+    def __post_init__(self) -> None:
+        if not (self.eps_abs > 0 and self.eps_rel >= 0):
+            raise ValueError("solver eps_abs must be > 0 and eps_rel >= 0")
+        if not isinstance(self.max_iter, int) or self.max_iter < 1:
+            raise ValueError(f"solver max_iter must be a positive integer, got {self.max_iter!r}")
+        if not isinstance(self.preconditioner_iter, int) or self.preconditioner_iter < 0:
+            raise ValueError(f"solver preconditioner_iter must be >= 0, got {self.preconditioner_iter!r}")
+
+
+@dataclass(frozen=True)
+class QpResult:
+    status: QpStatus
+    z: np.ndarray  #: the solution; meaningful only when ``ok``
+    iterations: int
+    run_time_s: float  #: PIQP's own update + solve time (0 when timings are off)
+
+    @property
+    def ok(self) -> bool:
+        return self.status is QpStatus.SOLVED
+
+
+class DenseQp:
+    """A PIQP ``DenseSolver`` holding one problem structure.
+
+    ``P``, ``G``, ``A`` and the variable bounds are fixed at construction; only
+    ``c``, ``h_l``, ``h_u`` and ``b`` change per :meth:`solve`.
+    """
+
+    def __init__(
+        self,
+        P: np.ndarray,
+        G: np.ndarray,
+        x_l: np.ndarray,
+        x_u: np.ndarray,
+        A: np.ndarray | None = None,
+        settings: SolverSettings = SolverSettings(),
+    ) -> None:
+        n = P.shape[0]
+        self.n_vars = n
+        self.n_ineq = G.shape[0]
+        self.n_eq = 0 if A is None else A.shape[0]
+        self._solver = piqp.DenseSolver()
+        s = self._solver.settings
+        s.eps_abs = settings.eps_abs
+        s.eps_rel = settings.eps_rel
+        s.max_iter = settings.max_iter
+        s.preconditioner_iter = settings.preconditioner_iter
+        s.compute_timings = settings.compute_timings
+        zeros_n = np.zeros(n)
+        zeros_g = np.zeros(self.n_ineq)
+        self._solver.setup(
+            np.asfortranarray(P),
+            zeros_n,
+            None if A is None else np.asfortranarray(A),
+            None if A is None else np.zeros(self.n_eq),
+            np.asfortranarray(G),
+            zeros_g,
+            zeros_g,
+            np.asarray(x_l, dtype=float),
+            np.asarray(x_u, dtype=float),
+        )
+
+    def solve(self, c: np.ndarray, h_l: np.ndarray, h_u: np.ndarray, b: np.ndarray | None = None) -> QpResult:
+        # A sum is the cheapest full NaN/Inf check: a NaN anywhere, or an Inf in
+        # c or b, makes it non-finite. Bounds may be infinite (-Inf below, +Inf
+        # above), and h_u - h_l stays NaN-free unless one of them holds a NaN.
+        finite = math.isfinite(c.sum()) and (b is None or math.isfinite(b.sum()))
+        if not finite or math.isnan(h_u.sum() - h_l.sum()):
+            return QpResult(QpStatus.INVALID_INPUT, np.zeros(self.n_vars), 0, 0.0)
+        solver = self._solver
+        if b is None:
+            solver.update(c=c, h_l=h_l, h_u=h_u)
+        else:
+            solver.update(c=c, h_l=h_l, h_u=h_u, b=b)
+        status = _FROM_PIQP.get(solver.solve(), QpStatus.UNSOLVED)
+        result = solver.result
+        info = result.info
+        return QpResult(status, result.x.copy(), int(info.iter), float(info.run_time))

@@ -1,0 +1,96 @@
+"""Lateral reference: minimum-jerk (quintic) lateral-offset manoeuvres and the
+output references the MPC tracks.
+
+For a desired lateral error ``e_y^d(t)`` on a straight road the outputs follow
+from the model's kinematics (PAPER.md sec. 1, small angles):
+
+    e_psi^d   = (d e_y^d / dt) / Vx
+    e_yL^d    = e_y^d + L e_psi^d
+    psi_dot^d = -(d^2 e_y^d / dt^2) / Vx
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hil.model import N_OUTPUTS
+
+
+@dataclass(frozen=True)
+class Manoeuvre:
+    """Move the lateral error target from ``start_m`` to ``end_m`` between
+    ``t_start_s`` and ``t_start_s + duration_s`` along a quintic."""
+
+    t_start_s: float
+    duration_s: float
+    start_m: float
+    end_m: float
+
+    def __post_init__(self) -> None:
+        if not np.isfinite(self.duration_s) or self.duration_s <= 0:
+            raise ValueError(f"manoeuvre duration must be positive, got {self.duration_s!r}")
+        if not all(np.isfinite(v) for v in (self.t_start_s, self.start_m, self.end_m)):
+            raise ValueError("manoeuvre start time and offsets must be finite")
+
+    @property
+    def t_end_s(self) -> float:
+        return self.t_start_s + self.duration_s
+
+
+@dataclass(frozen=True)
+class LateralProfile:
+    """A sequence of non-overlapping manoeuvres; between them the target is held."""
+
+    manoeuvres: tuple[Manoeuvre, ...] = ()
+    initial_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        level = self.initial_m
+        prev_end = -np.inf
+        for m in self.manoeuvres:
+            if m.t_start_s < prev_end:
+                raise ValueError(f"manoeuvre at {m.t_start_s} s overlaps the one before it")
+            if not np.isclose(m.start_m, level):
+                raise ValueError(f"manoeuvre at {m.t_start_s} s starts at {m.start_m} m, but the target is {level} m")
+            level, prev_end = m.end_m, m.t_end_s
+
+    def lateral(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(e_y^d, d e_y^d/dt, d^2 e_y^d/dt^2)`` at the times ``t_s``."""
+        t = np.asarray(t_s, dtype=float)
+        y = np.full(t.shape, self.initial_m)
+        dy = np.zeros(t.shape)
+        ddy = np.zeros(t.shape)
+        for m in self.manoeuvres:
+            tau = np.clip((t - m.t_start_s) / m.duration_s, 0.0, 1.0)
+            span = m.end_m - m.start_m
+            T = m.duration_s
+            # Offsets add: before a manoeuvre its term is 0, after it is `span`.
+            y += span * tau**3 * (10.0 - 15.0 * tau + 6.0 * tau**2)
+            dy += span * 30.0 * tau**2 * (1.0 - tau) ** 2 / T
+            ddy += span * 60.0 * tau * (1.0 - tau) * (1.0 - 2.0 * tau) / T**2
+        return y, dy, ddy
+
+    def outputs(self, t_s: np.ndarray, vx_mps: float, lookahead_m: float) -> np.ndarray:
+        """Output references ``[e_yL^d, e_psi^d, psi_dot^d]``, shape ``(len(t), 3)``."""
+        y, dy, ddy = self.lateral(t_s)
+        out = np.empty((np.size(y), N_OUTPUTS))
+        e_psi = dy / vx_mps
+        out[:, 0] = y + lookahead_m * e_psi
+        out[:, 1] = e_psi
+        out[:, 2] = -ddy / vx_mps
+        return out
+
+
+LANE_WIDTH_M = 3.5
+
+#: The paper's scenario (sec. 4, Fig. 4): one lane over 10-15 s, then two lanes
+#: back over 20-25 s; 30 s in all.
+PAPER_LANE_CHANGE = LateralProfile(
+    (
+        Manoeuvre(10.0, 5.0, 0.0, LANE_WIDTH_M),
+        Manoeuvre(20.0, 5.0, LANE_WIDTH_M, -LANE_WIDTH_M),
+    )
+)
+PAPER_DURATION_S = 30.0

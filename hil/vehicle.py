@@ -1,0 +1,52 @@
+"""Vehicle parameters of the single-track (bicycle) model."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """Rigid-body and tyre parameters of a single-track vehicle.
+
+    Cornering stiffnesses are *per tyre*: the axle stiffness is ``2 * cf``
+    (front) and ``2 * cr`` (rear), as in Rajamani (2006), sec. 2.3.
+    """
+
+    mass_kg: float
+    yaw_inertia_kgm2: float
+    lf_m: float  #: distance from the centre of gravity to the front axle
+    lr_m: float  #: distance from the centre of gravity to the rear axle
+    cf_n_per_rad: float  #: front cornering stiffness, per tyre
+    cr_n_per_rad: float  #: rear cornering stiffness, per tyre
+
+    def __post_init__(self) -> None:
+        for name in ("mass_kg", "yaw_inertia_kgm2", "lf_m", "lr_m", "cf_n_per_rad", "cr_n_per_rad"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or isinstance(value, bool):
+                raise ValueError(f"vehicle.{name} must be a number, got {value!r}")
+            if not math.isfinite(value) or value <= 0.0:
+                raise ValueError(f"vehicle.{name} must be positive and finite, got {value!r}")
+
+    @property
+    def wheelbase_m(self) -> float:
+        return self.lf_m + self.lr_m
+
+    @property
+    def understeer_gradient_rad_per_mps2(self) -> float:
+        """Steady-state understeer gradient ``K_us`` (Rajamani 2006, eq. 3.15)."""
+        m, lf, lr = self.mass_kg, self.lf_m, self.lr_m
+        return m / self.wheelbase_m * (lr / (2 * self.cf_n_per_rad) - lf / (2 * self.cr_n_per_rad))
+
+
+#: The standard sedan of Rajamani (2006), the example values PAPER.md prescribes
+#: because the paper gives none.
+SEDAN = VehicleParams(
+    mass_kg=1573.0,
+    yaw_inertia_kgm2=2873.0,
+    lf_m=1.1,
+    lr_m=1.58,
+    cf_n_per_rad=80000.0,
+    cr_n_per_rad=80000.0,
+)
