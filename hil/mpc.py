@@ -18,6 +18,7 @@ scaled diagonal, and every constraint row normalised to unit length.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -230,6 +231,8 @@ class Mpc:
         p[N_STATES] = u_prev
         p[N_STATES + 1] = psi_dot_d
         p[N_STATES + 2 :] = np.ravel(reference)
+        if not math.isfinite(p.sum()):  # one sum checks every entry for NaN/Inf
+            return MpcSolution(QpStatus.INVALID_INPUT, np.zeros(self._n), float(u_prev), 0, 0.0)
         w = np.matmul(self.qp.W, p, out=self._w)
         n, ng = self._n, self._ng
         g = w[n : n + ng]
