@@ -146,6 +146,7 @@ def case_summary(config: MpcConfig, traj: Trajectory) -> dict:
         "max_eyL_error_m": float(np.abs(err[:, 0]).max()),
         "rms_epsi_error_rad": float(np.sqrt(np.mean(err[:, 1] ** 2))),
         "max_abs_steer_rad": float(np.abs(traj.u).max()),
+        "rms_steer_increment_rad": float(np.sqrt(np.mean(traj.du**2))),
         "steer_saturated_s": saturated_intervals(traj.t, traj.u, config.u_max_rad),
         "solve_us": _percentiles_us(traj.solve_s[solved]) if solved.any() else None,
         "iterations": {"p50": float(np.median(traj.iterations)), "max": int(traj.iterations.max())},

@@ -49,10 +49,10 @@ class SolverSettings:
     every configuration.
     """
 
-    eps_abs: float = 1e-7
-    eps_rel: float = 1e-8
-    max_iter: int = 50
-    preconditioner_iter: int = 0  #: our own scaling makes Ruiz equilibration unnecessary
+    eps_abs: float = 1e-8
+    eps_rel: float = 1e-9
+    max_iter: int = 50  #: the paper's run needs at most 21-23; a stuck solve stays near 0.3 ms
+    preconditioner_iter: int = 0  #: our own scaling makes PIQP's Ruiz equilibration redundant
     compute_timings: bool = True
 
     def __post_init__(self) -> None:
@@ -100,6 +100,10 @@ class DenseQp:
         s = self._solver.settings
         s.eps_abs = settings.eps_abs
         s.eps_rel = settings.eps_rel
+        # The duality-gap test has tolerances of its own; left at PIQP's
+        # defaults (1e-8, 1e-9) it, not eps_abs, would decide when to stop.
+        s.eps_duality_gap_abs = settings.eps_abs
+        s.eps_duality_gap_rel = settings.eps_rel
         s.max_iter = settings.max_iter
         s.preconditioner_iter = settings.preconditioner_iter
         s.compute_timings = settings.compute_timings

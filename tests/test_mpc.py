@@ -208,8 +208,19 @@ def test_scaled_qp_is_well_conditioned(fine_model):
     # The point of the scaling: PIQP sees numbers of order one.
     qp = condense(lift(fine_model, Horizon(8, 4, 3)), PAPER_CASES["A"])
     assert np.mean(np.diag(qp.P)) == pytest.approx(1.0)
-    np.testing.assert_allclose(np.linalg.norm(qp.G, axis=1), 1.0)
+    np.testing.assert_allclose(qp.hi, 1.0)  # every row in units of its own limit
+    np.testing.assert_allclose(qp.lo, -1.0)
     assert np.abs(qp.H).max() > 1e3  # ...whereas the physical H is not
+
+
+def test_a_row_without_a_finite_limit_is_normalised_instead(fine_model):
+    cfg = replace(PAPER_CASES["A"], y_min=(-4.0, -math.inf, -0.3), y_max=(4.0, math.inf, 0.3))
+    qp = condense(lift(fine_model, cfg.horizon), cfg)
+    unbounded = np.arange(1, 36, 3)  # the e_psi rows
+    np.testing.assert_allclose(np.linalg.norm(qp.G[unbounded], axis=1), 1.0)
+    assert np.all(np.isinf(qp.hi[unbounded]))
+    sol = Mpc(qp).solve(np.array([0.5, 0.0, 0.0, 0.0]), 0.0, np.zeros((12, 3)))
+    assert sol.ok
 
 
 def test_shifted_plan_reads_the_input_in_force():

@@ -1,0 +1,1 @@
+"""Command-line interface of the controller: one subcommand per module."""

@@ -1,0 +1,72 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from hil.cli.main import main
+
+EXPECTED_CASE_KEYS = {
+    "np1", "np2", "nn", "n_vars", "n_constraints", "horizon_s", "rms_eyL_error_m", "max_eyL_error_m",
+    "rms_epsi_error_rad", "max_abs_steer_rad", "steer_saturated_s", "solve_us", "qp_failures",
+}  # fmt: skip
+
+
+def test_help_of_every_subcommand(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--help"])
+    assert exc.value.code == 0
+    assert "paper" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as exc:
+        main(["paper", "--help"])
+    assert exc.value.code == 0
+
+
+def test_console_script_runs_as_a_module():
+    out = subprocess.run([sys.executable, "-m", "hil", "--help"], capture_output=True, text=True, check=True)
+    assert "usage: hil" in out.stdout
+
+
+def test_paper_writes_the_json_of_the_issue(tmp_path, capsys):
+    path = tmp_path / "paper.json"
+    assert main(["paper", "--case", "A", "--case", "B", "--json", str(path)]) == 0
+    doc = json.loads(path.read_text())
+    assert set(doc["cases"]) == {"A", "B"}
+    a = doc["cases"]["A"]
+    assert EXPECTED_CASE_KEYS <= set(a)
+    assert (a["np1"], a["np2"], a["nn"], a["n_vars"], a["horizon_s"]) == (8, 4, 3, 12, 0.2)
+    assert (doc["cases"]["B"]["np1"], doc["cases"]["B"]["np2"], doc["cases"]["B"]["nn"]) == (12, 0, 1)
+    assert a["n_constraints"] == 120
+    assert set(a["solve_us"]) == {"p50", "p99", "max"}
+    assert 0 < a["solve_us"]["p50"] <= a["solve_us"]["p99"] <= a["solve_us"]["max"]
+    table = capsys.readouterr().out
+    assert "dual horizon" in table and "single horizon" in table
+
+
+def test_paper_writes_figures(tmp_path):
+    pytest.importorskip("matplotlib")
+    out = tmp_path / "figs"
+    assert main(["paper", "--case", "A", "--out", str(out)]) == 0
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["fig4_reference.png", "fig5_states.png", "fig6_steer.png"]
+    assert all((out / n).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for n in names)
+
+
+def test_json_into_a_missing_directory_is_a_user_error(tmp_path, capsys):
+    assert main(["paper", "--case", "A", "--json", str(tmp_path / "no" / "x.json")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: cannot write") and "Traceback" not in err
+
+
+def test_output_directory_that_is_a_file_is_a_user_error(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert main(["paper", "--case", "A", "--out", str(blocker / "figs")]) == 2
+    assert capsys.readouterr().err.startswith("error: cannot create output directory")
+
+
+def test_unknown_case_is_rejected_by_the_parser(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["paper", "--case", "Z"])
+    assert exc.value.code == 2
+    assert "invalid choice: 'Z'" in capsys.readouterr().err
