@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -114,19 +115,15 @@ class CondensedQp:
 
 def _row_scale(G: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Scale each constraint row to its own limit, so that it reads "fraction of
-    the limit" (bounds of +-1 around a zero free response).
+    the limit" (bounds within +-1 around a zero free response).
 
     Measured on the paper's run (`hil tune-solver`), this halves PIQP's
-    iterations against rows normalised to unit length; a row with no finite
-    limit falls back to unit length.
+    iterations against rows normalised to unit length. A row with only one
+    finite limit is scaled to that one.
     """
-    limit = np.maximum(np.abs(lo), np.abs(hi))
-    finite = np.isfinite(limit)
-    scale = np.empty(len(limit))
-    scale[finite] = 1.0 / limit[finite]
-    norm = np.linalg.norm(G[~finite], axis=1)
-    scale[~finite] = 1.0 / np.where(norm > 0.0, norm, 1.0)
-    return scale
+    limit = np.fmax(np.where(np.isfinite(lo), np.abs(lo), np.nan), np.where(np.isfinite(hi), np.abs(hi), np.nan))
+    limit = np.where(np.isnan(limit), np.linalg.norm(G, axis=1), limit)  # no finite limit: unit length
+    return 1.0 / np.where(limit > 0.0, limit, 1.0)
 
 
 def condense(lifted: LiftedPrediction, config: MpcConfig) -> CondensedQp:
@@ -162,6 +159,10 @@ def condense(lifted: LiftedPrediction, config: MpcConfig) -> CondensedQp:
     W_g = np.vstack([-free, -u_prev_col])
     lo = np.concatenate([np.tile(config.y_min, npts), np.full(npts, -config.u_max_rad)])
     hi = np.concatenate([np.tile(config.y_max, npts), np.full(npts, config.u_max_rad)])
+    # An output with no finite limit on either side is no constraint at all;
+    # PIQP would zero such rows and print a warning on every update.
+    keep = np.isfinite(lo) | np.isfinite(hi)
+    G, W_g, lo, hi = G[keep], W_g[keep], lo[keep], hi[keep]
     row = _row_scale(G, lo, hi)
     G, W_g, lo, hi = G * row[:, None], W_g * row[:, None], lo * row, hi * row
 
@@ -169,10 +170,15 @@ def condense(lifted: LiftedPrediction, config: MpcConfig) -> CondensedQp:
     A = None
     if config.terminal:
         last = slice(ny - N_OUTPUTS, ny)
-        arow = row[last]  # the same units as the output rows of the last point
+        # In the units of the output limits, like the inequality rows.
+        arow = _row_scale(Gy[last], np.asarray(config.y_min), np.asarray(config.y_max))
         A = Gy[last] * arow[:, None]
         blocks.append(track[last] * arow[:, None])
 
+    W = np.vstack(blocks)
+    # Mpc.solve relies on this: finite p and finite W give finite QP vectors.
+    if not (np.isfinite(W).all() and np.isfinite(P).all() and np.isfinite(G).all()):
+        raise ValueError("the model gives non-finite QP matrices; check the vehicle parameters")
     return CondensedQp(
         lifted=lifted,
         config=config,
@@ -180,7 +186,7 @@ def condense(lifted: LiftedPrediction, config: MpcConfig) -> CondensedQp:
         P=P,
         G=G,
         A=A,
-        W=np.vstack(blocks),
+        W=W,
         lo=lo,
         hi=hi,
         z_bound=1.0,
@@ -189,8 +195,9 @@ def condense(lifted: LiftedPrediction, config: MpcConfig) -> CondensedQp:
     )
 
 
-@dataclass(frozen=True)
-class MpcSolution:
+class MpcSolution(NamedTuple):
+    """The outcome of one tick. (A named tuple: it is made on every tick.)"""
+
     status: QpStatus  #: of the QP as configured (with the terminal constraint, if any)
     du: np.ndarray  #: planned increments, rad (NP); zeros unless ``ok``
     u0: float  #: the input to apply now, ``u(k-1) + du[0]``; ``u(k-1)`` unless ``ok``
@@ -226,8 +233,10 @@ class Mpc:
         self._relaxed = None if qp.A is None else DenseQp(qp.P, qp.G, -box, box, None, qp.config.solver)
         self._p = np.zeros(qp.n_params)
         self._w = np.empty(qp.W.shape[0])
-        self._h_l = np.empty(self._ng)
-        self._h_u = np.empty(self._ng)
+        # h_l and h_u are rows of one buffer, filled by a single broadcast add.
+        self._lohi = np.vstack([qp.lo, qp.hi])
+        self._h = np.empty((2, self._ng))
+        self._h_l, self._h_u = self._h[0], self._h[1]
 
     @property
     def horizon(self) -> Horizon:
@@ -244,25 +253,26 @@ class Mpc:
         p[N_STATES] = u_prev
         p[N_STATES + 1] = psi_dot_d
         p[N_STATES + 2 :] = np.ravel(reference)
-        if not math.isfinite(p.sum()):  # one sum checks every entry for NaN/Inf
+        # One sum checks every entry for NaN/Inf; W is finite, so then are the
+        # QP vectors and the solver need not check them again.
+        if not math.isfinite(p.sum()):
             return MpcSolution(QpStatus.INVALID_INPUT, np.zeros(self._n), float(u_prev), 0, 0.0)
         w = np.matmul(self.qp.W, p, out=self._w)
         n, ng = self._n, self._ng
         g = w[n : n + ng]
         c = w[:n]
-        np.add(self.qp.lo, g, out=self._h_l)
-        np.add(self.qp.hi, g, out=self._h_u)
+        np.add(self._lohi, g, out=self._h)
         b = w[n + ng :] if self.qp.A is not None else None
-        res: QpResult = self._solver.solve(c, self._h_l, self._h_u, b)
+        res: QpResult = self._solver.solve(c, self._h_l, self._h_u, b, inputs_checked=True)
         status, iterations, run_time, relaxed = res.status, res.iterations, res.run_time_s, False
         if not res.ok and self._relaxed is not None and res.status is not QpStatus.INVALID_INPUT:
-            res = self._relaxed.solve(c, self._h_l, self._h_u)
+            res = self._relaxed.solve(c, self._h_l, self._h_u, inputs_checked=True)
             iterations += res.iterations
             run_time += res.run_time_s
             relaxed = res.ok
         if not res.ok:
             return MpcSolution(status, np.zeros(n), float(u_prev), iterations, run_time)
-        du = res.z * self.qp.du_scale
+        du = np.multiply(res.z, self.qp.du_scale, out=res.z)  # z is our copy: scale it in place
         return MpcSolution(status, du, float(u_prev + du[0]), iterations, run_time, relaxed)
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import piqp
@@ -64,10 +65,11 @@ class SolverSettings:
             raise ValueError(f"solver preconditioner_iter must be >= 0, got {self.preconditioner_iter!r}")
 
 
-@dataclass(frozen=True)
-class QpResult:
+class QpResult(NamedTuple):
+    """One solve. (A named tuple, not a dataclass: it is made on every tick.)"""
+
     status: QpStatus
-    z: np.ndarray  #: the solution; meaningful only when ``ok``
+    z: np.ndarray  #: the solution, a copy; meaningful only when ``ok``
     iterations: int
     run_time_s: float  #: PIQP's own update + solve time (0 when timings are off)
 
@@ -121,13 +123,26 @@ class DenseQp:
             np.asarray(x_u, dtype=float),
         )
 
-    def solve(self, c: np.ndarray, h_l: np.ndarray, h_u: np.ndarray, b: np.ndarray | None = None) -> QpResult:
-        # A sum is the cheapest full NaN/Inf check: a NaN anywhere, or an Inf in
-        # c or b, makes it non-finite. Bounds may be infinite (-Inf below, +Inf
-        # above), and h_u - h_l stays NaN-free unless one of them holds a NaN.
-        finite = math.isfinite(c.sum()) and (b is None or math.isfinite(b.sum()))
-        if not finite or math.isnan(h_u.sum() - h_l.sum()):
-            return QpResult(QpStatus.INVALID_INPUT, np.zeros(self.n_vars), 0, 0.0)
+    def solve(
+        self,
+        c: np.ndarray,
+        h_l: np.ndarray,
+        h_u: np.ndarray,
+        b: np.ndarray | None = None,
+        *,
+        inputs_checked: bool = False,
+    ) -> QpResult:
+        """Solve with new vectors. NaN/Inf in them gives ``INVALID_INPUT``: PIQP
+        itself would silently drop a row with a NaN bound and report "solved".
+        A caller that has already checked everything the vectors derive from
+        passes ``inputs_checked=True`` to save the check."""
+        if not inputs_checked:
+            # A sum is the cheapest full NaN/Inf check: a NaN anywhere, or an Inf
+            # in c or b, makes it non-finite. Bounds may be infinite (-Inf below,
+            # +Inf above), and h_u - h_l stays NaN-free unless one holds a NaN.
+            finite = math.isfinite(c.sum()) and (b is None or math.isfinite(b.sum()))
+            if not finite or math.isnan(h_u.sum() - h_l.sum()):
+                return QpResult(QpStatus.INVALID_INPUT, np.zeros(self.n_vars), 0, 0.0)
         solver = self._solver
         if b is None:
             solver.update(c=c, h_l=h_l, h_u=h_u)

@@ -213,14 +213,26 @@ def test_scaled_qp_is_well_conditioned(fine_model):
     assert np.abs(qp.H).max() > 1e3  # ...whereas the physical H is not
 
 
-def test_a_row_without_a_finite_limit_is_normalised_instead(fine_model):
+def test_an_output_without_limits_has_no_rows(fine_model, capfd):
     cfg = replace(PAPER_CASES["A"], y_min=(-4.0, -math.inf, -0.3), y_max=(4.0, math.inf, 0.3))
     qp = condense(lift(fine_model, cfg.horizon), cfg)
-    unbounded = np.arange(1, 36, 3)  # the e_psi rows
-    np.testing.assert_allclose(np.linalg.norm(qp.G[unbounded], axis=1), 1.0)
-    assert np.all(np.isinf(qp.hi[unbounded]))
+    assert qp.G.shape[0] == 2 * 12 + 12  # e_yL and psi_dot rows, then input rows
     sol = Mpc(qp).solve(np.array([0.5, 0.0, 0.0, 0.0]), 0.0, np.zeros((12, 3)))
     assert sol.ok
+    assert capfd.readouterr().out == ""  # PIQP had nothing to warn about
+
+
+def test_a_one_sided_output_limit_is_scaled_to_its_finite_side(fine_model):
+    cfg = replace(PAPER_CASES["A"], y_min=(-math.inf, -0.3, -0.3), y_max=(2.0, 0.3, 0.3))
+    qp = condense(lift(fine_model, cfg.horizon), cfg)
+    np.testing.assert_allclose(qp.hi[0:36:3], 1.0)
+    assert np.all(np.isneginf(qp.lo[0:36:3]))
+    x = np.array([1.9, 0.0, 0.0, 0.0])
+    ref = np.zeros((12, 3))
+    ref[:, 0] = 3.0  # asks for more than the limit allows
+    sol = Mpc(qp).solve(x, 0.0, ref)
+    y = qp.lifted.predict(x, sol.du, 0.0)
+    assert sol.ok and y[:, 0].max() <= 2.0 + 1e-6
 
 
 def test_shifted_plan_reads_the_input_in_force():

@@ -1,0 +1,28 @@
+# The two commands of the README: `make demo` and `make test`. Each sets up
+# the virtual environment first (once; again when pyproject.toml changes).
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+OUT ?= out
+
+.PHONY: setup demo paper test clean
+
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[plot,test]'
+	touch $@
+
+demo: paper
+
+paper: setup
+	mkdir -p $(OUT)
+	$(BIN)/hil paper --out $(OUT) --json $(OUT)/paper.json
+
+test: setup
+	$(BIN)/python -m pytest -q
+
+clean:
+	rm -rf $(VENV) $(OUT) *.egg-info
