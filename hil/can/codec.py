@@ -1,0 +1,141 @@
+"""Encode typed records into protected frames and decode frames into records.
+
+Decoding never raises on bus input: every frame comes back as a
+:class:`Decoded` with a :class:`DecodeStatus`, and a record only when the
+status is ``OK`` (right ID, length and CRC, every signal inside its DBC range).
+Whether the counter is in sequence is for the receiver to judge
+(:mod:`hil.can.validity`), because it needs the history.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from typing import NamedTuple
+
+from cantools.database.errors import DecodeError, EncodeError
+
+from hil.can import e2e, frames
+from hil.can.matrix import CanMatrix, MessageEntry, Overflow
+
+
+class DecodeStatus(enum.Enum):
+    OK = "ok"
+    NOT_DATA = "not_data"  #: an error frame or a remote frame
+    UNKNOWN_ID = "unknown_id"  #: not in the matrix (extended IDs never are)
+    WRONG_LENGTH = "wrong_length"
+    WRONG_CRC = "wrong_crc"
+    OUT_OF_RANGE = "out_of_range"  #: a signal outside its DBC [min|max] or an unknown enum value
+    MALFORMED = "malformed"  #: cantools could not decode it
+
+
+class Decoded(NamedTuple):
+    status: DecodeStatus
+    name: str | None = None  #: message name, once the ID is known
+    record: frames.Record | None = None  #: only when ``status`` is OK
+    counter: int | None = None  #: alive counter, once the CRC is right
+
+    @property
+    def ok(self) -> bool:
+        return self.status is DecodeStatus.OK
+
+
+class EncodeRangeError(ValueError):
+    """A record holds a value its signal cannot carry; nothing was sent."""
+
+
+_NOT_DATA = Decoded(DecodeStatus.NOT_DATA)
+_UNKNOWN = Decoded(DecodeStatus.UNKNOWN_ID)
+
+
+class Codec:
+    """Stateless decoder and counter-keeping encoder over one :class:`CanMatrix`."""
+
+    def __init__(self, matrix: CanMatrix) -> None:
+        self.matrix = matrix
+        self._counters = {name: 0 for name in matrix.by_name}
+
+    # -- receive -----------------------------------------------------------
+
+    def decode(
+        self,
+        frame_id: int,
+        data: bytes | bytearray,
+        *,
+        is_extended: bool = False,
+        is_error: bool = False,
+        is_remote: bool = False,
+    ) -> Decoded:
+        if is_error or is_remote:
+            return _NOT_DATA
+        entry = None if is_extended else self.matrix.by_frame_id.get(frame_id)
+        if entry is None:
+            return _UNKNOWN
+        if len(data) != entry.message.length:
+            return Decoded(DecodeStatus.WRONG_LENGTH, entry.name)
+        if not e2e.crc_ok(data, entry.data_id):
+            return Decoded(DecodeStatus.WRONG_CRC, entry.name)
+        counter = e2e.counter_of(data)
+        try:
+            values = entry.message.decode(bytes(data), decode_choices=False, scaling=True)
+        except (DecodeError, ValueError):
+            return Decoded(DecodeStatus.MALFORMED, entry.name, None, counter)
+        record = _build(entry, values)
+        if record is None:
+            return Decoded(DecodeStatus.OUT_OF_RANGE, entry.name, None, counter)
+        return Decoded(DecodeStatus.OK, entry.name, record, counter)
+
+    # -- send --------------------------------------------------------------
+
+    def encode(self, record: frames.Record, counter: int | None = None, *, strict: bool = True) -> tuple[int, bytes]:
+        """``(frame_id, data)`` for ``record``, with counter and CRC filled in.
+
+        Without ``counter`` the message's own alive counter is used and then
+        advanced. ``strict=False`` lets values outside the DBC range through
+        (as far as the raw bits allow): for fault injection only.
+        """
+        entry = self.matrix.by_record[type(record)]
+        values = {entry.crc_signal: 0, entry.counter_signal: 0}
+        for field, signal, lo, hi, value in zip(entry.spec.fields, entry.signals, entry.minimum, entry.maximum, record):
+            values[signal] = _wire_value(field.overflow, signal, value, lo, hi, strict)
+        try:
+            buf = bytearray(entry.message.encode(values, scaling=True, strict=strict))
+        except EncodeError as err:
+            raise EncodeRangeError(f"{entry.name}: {err}") from err
+        if counter is None:
+            counter = self._counters[entry.name]
+            self._counters[entry.name] = (counter + 1) % e2e.COUNTER_MODULO
+        e2e.protect(buf, entry.data_id, counter)
+        return entry.frame_id, bytes(buf)
+
+
+def _wire_value(overflow: Overflow, signal: str, value, lo: float, hi: float, strict: bool) -> float:
+    v = float(value)  # bools and IntEnums become numbers
+    if math.isnan(v) or (strict and math.isinf(v)):
+        raise EncodeRangeError(f"{signal}: cannot send {value!r}")
+    if overflow is Overflow.SATURATE:
+        return min(max(v, lo), hi)
+    if overflow is Overflow.WRAP:
+        span = hi - lo + 1
+        return lo + (v - lo) % span
+    return v
+
+
+def _build(entry: MessageEntry, values: dict) -> frames.Record | None:
+    """The record for decoded signal values, or None if any is out of range."""
+    args = []
+    for field, signal, lo, hi in zip(entry.spec.fields, entry.signals, entry.minimum, entry.maximum):
+        v = values[signal]
+        if not lo <= v <= hi:  # also False for NaN
+            return None
+        kind = field.kind
+        if kind is float:
+            args.append(float(v))
+        elif kind is bool:
+            args.append(bool(v))
+        else:
+            try:
+                args.append(kind(int(v)))
+            except ValueError:  # an IntEnum without this value
+                return None
+    return entry.spec.record(*args)

@@ -1,0 +1,196 @@
+"""Receive-side validity: one monitor per message, and the verdict that gates steering.
+
+A message is valid when its last accepted frame is fresh (younger than
+``timeout_cycles`` cycle times), and no fault has been seen since the last
+``recover_frames`` consecutive good frames. Faults: wrong length or CRC, a
+counter out of sequence, a signal outside its range or not finite, an
+implausible value. A repeated counter is not a fault by itself but brings no
+new data, so a stuck sender times out (with the reason ``COUNTER_STUCK``).
+
+Time comes in as ``t_ns``; nothing here reads a clock.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+from hil.can import e2e, frames
+from hil.can.codec import Decoded, DecodeStatus
+from hil.can.matrix import CanMatrix
+from hil.errors import UserError
+
+#: Messages the controller must have, valid, before it may steer.
+REQUIRED = ("CAM_LANE", "IMU", "VEH_SPEED", "EPS_STATUS")
+
+
+class Reason(enum.IntEnum):
+    """Why a message is not valid. Values are stable: they go into CTRL_STATUS."""
+
+    OK = 0
+    NEVER_RECEIVED = 1
+    TIMEOUT = 2
+    COUNTER_STUCK = 3
+    WRONG_SEQUENCE = 4
+    WRONG_CRC = 5
+    WRONG_LENGTH = 6
+    OUT_OF_RANGE = 7
+    NOT_FINITE = 8
+    IMPLAUSIBLE = 9
+    LANE_LOST = 10
+    MALFORMED = 11
+
+
+_FROM_DECODE = {
+    DecodeStatus.WRONG_CRC: Reason.WRONG_CRC,
+    DecodeStatus.WRONG_LENGTH: Reason.WRONG_LENGTH,
+    DecodeStatus.OUT_OF_RANGE: Reason.OUT_OF_RANGE,
+    DecodeStatus.MALFORMED: Reason.MALFORMED,
+}
+
+
+@dataclass(frozen=True)
+class ValidityConfig:
+    """Thresholds of the receive checks."""
+
+    #: A message times out this many cycle times after its last good frame.
+    #: 2.5 detects a 10 ms message within two missed periods plus jitter.
+    timeout_cycles: float = 2.5
+    #: Largest accepted counter step (3: up to two lost frames in a row).
+    max_delta_counter: int = 3
+    #: Consecutive good frames needed to clear a fault.
+    recover_frames: int = 3
+    #: |a_y - Vx * yaw_rate| allowed before the IMU is implausible, m/s^2. The
+    #: steady-state relation a_y = Vx r ignores dv_y/dt, which stays below
+    #: about 1 m/s^2 in the lane changes this controller does.
+    yaw_accel_tolerance_mps2: float = 2.0
+    #: Below this speed a_y and Vx r are too small to compare, m/s.
+    plausibility_min_speed_mps: float = 5.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.timeout_cycles) and self.timeout_cycles >= 1.0):
+            raise UserError(f"validity.timeout_cycles must be >= 1, got {self.timeout_cycles!r}")
+        if not (isinstance(self.max_delta_counter, int) and 1 <= self.max_delta_counter < e2e.COUNTER_MODULO):
+            raise UserError(f"validity.max_delta_counter must be an integer in 1..15, got {self.max_delta_counter!r}")
+        if not (isinstance(self.recover_frames, int) and self.recover_frames >= 1):
+            raise UserError(f"validity.recover_frames must be a positive integer, got {self.recover_frames!r}")
+        if not (math.isfinite(self.yaw_accel_tolerance_mps2) and self.yaw_accel_tolerance_mps2 > 0):
+            raise UserError("validity.yaw_accel_tolerance_mps2 must be positive")
+        if not (math.isfinite(self.plausibility_min_speed_mps) and self.plausibility_min_speed_mps >= 0):
+            raise UserError("validity.plausibility_min_speed_mps must be >= 0")
+
+
+def _finite(record: frames.Record) -> bool:
+    return all(math.isfinite(v) for v in record)
+
+
+class MessageMonitor:
+    """Validity of one message from the frames that arrive for it."""
+
+    def __init__(self, name: str, cycle_ns: int, config: ValidityConfig) -> None:
+        self.name = name
+        self.cycle_ns = cycle_ns
+        self.timeout_ns = int(config.timeout_cycles * cycle_ns)
+        self._max_delta = config.max_delta_counter
+        self._recover = config.recover_frames
+        self.latest: frames.Record | None = None  #: the last accepted record
+        self.last_ok_ns: int | None = None
+        self._counter: int | None = None
+        self._fault = Reason.OK
+        self._good_run = 0
+        self._repeats = 0
+
+    def on_frame(self, decoded: Decoded, t_ns: int) -> Reason:
+        """Take one frame of this message; returns the frame's own verdict."""
+        reason = _FROM_DECODE.get(decoded.status)
+        if reason is not None:
+            return self._reject(reason)
+        seq = e2e.sequence(self._counter, decoded.counter, self._max_delta)
+        if seq is e2e.Sequence.REPEATED:
+            self._repeats += 1
+            return Reason.COUNTER_STUCK  # no new data; the timeout will tell
+        self._counter = decoded.counter
+        self._repeats = 0
+        if seq is e2e.Sequence.WRONG_SEQUENCE:
+            return self._reject(Reason.WRONG_SEQUENCE)  # re-synchronised on this counter
+        record = decoded.record
+        if not _finite(record):
+            return self._reject(Reason.NOT_FINITE)
+        if self.name == "CAM_LANE" and record.quality is frames.LaneQuality.NONE:
+            return self._reject(Reason.LANE_LOST)
+        self.latest = record
+        self.last_ok_ns = t_ns
+        self._good_run += 1
+        if self._fault is not Reason.OK and self._good_run >= self._recover:
+            self._fault = Reason.OK
+        return Reason.OK
+
+    def mark_implausible(self) -> None:
+        """A cross-message check failed on the latest record."""
+        self._reject(Reason.IMPLAUSIBLE)
+
+    def _reject(self, reason: Reason) -> Reason:
+        self._fault = reason
+        self._good_run = 0
+        return reason
+
+    def status(self, t_ns: int) -> Reason:
+        if self.last_ok_ns is None:
+            return self._fault if self._fault is not Reason.OK else Reason.NEVER_RECEIVED
+        if self._fault is not Reason.OK:
+            return self._fault
+        if t_ns - self.last_ok_ns > self.timeout_ns:
+            return Reason.COUNTER_STUCK if self._repeats else Reason.TIMEOUT
+        return Reason.OK
+
+
+class Verdict(NamedTuple):
+    valid: bool  #: every required message valid: the controller may steer
+    reasons: tuple[tuple[str, Reason], ...]  #: the invalid messages, in REQUIRED order then the rest
+
+    @property
+    def first(self) -> tuple[str, Reason] | None:
+        return self.reasons[0] if self.reasons else None
+
+
+class InputMonitor:
+    """All receive monitors of the controller, and the aggregate verdict."""
+
+    def __init__(self, matrix: CanMatrix, config: ValidityConfig = ValidityConfig(), names=None) -> None:
+        names = tuple(names) if names is not None else (*REQUIRED, "LAT_REQUEST")
+        self.config = config
+        self.monitors = {n: MessageMonitor(n, matrix[n].cycle_ns, config) for n in names}
+        self._required = tuple(n for n in REQUIRED if n in self.monitors)
+
+    def on_frame(self, decoded: Decoded, t_ns: int) -> Reason | None:
+        """Route one decoded frame; ``None`` if it is not an input of ours."""
+        monitor = self.monitors.get(decoded.name) if decoded.name is not None else None
+        if monitor is None:
+            return None
+        reason = monitor.on_frame(decoded, t_ns)
+        if reason is Reason.OK and decoded.name in ("IMU", "VEH_SPEED"):
+            self._check_yaw_against_accel()
+        return reason
+
+    def latest(self, name: str):
+        return self.monitors[name].latest
+
+    def _check_yaw_against_accel(self) -> None:
+        imu = self.monitors["IMU"].latest if "IMU" in self.monitors else None
+        speed = self.monitors["VEH_SPEED"].latest if "VEH_SPEED" in self.monitors else None
+        if imu is None or speed is None or speed.speed_mps < self.config.plausibility_min_speed_mps:
+            return
+        if abs(imu.lat_accel_mps2 - speed.speed_mps * imu.yaw_rate_rps) > self.config.yaw_accel_tolerance_mps2:
+            self.monitors["IMU"].mark_implausible()
+
+    def verdict(self, t_ns: int) -> Verdict:
+        bad = []
+        for name, monitor in self.monitors.items():
+            reason = monitor.status(t_ns)
+            if reason is not Reason.OK:
+                bad.append((name, reason))
+        required_bad = [b for b in bad if b[0] in self._required]
+        ordered = tuple(required_bad + [b for b in bad if b[0] not in self._required])
+        return Verdict(not required_bad, ordered)
