@@ -1,0 +1,220 @@
+import pytest
+
+from hil.can import frames
+from hil.can.codec import Codec, Decoded, DecodeStatus
+from hil.can.matrix import CanMatrix
+from hil.can.validity import InputMonitor, MessageMonitor, Reason, ValidityConfig
+from hil.errors import UserError
+
+MS = 1_000_000
+CYCLE = 10 * MS
+
+
+@pytest.fixture(scope="module")
+def matrix():
+    return CanMatrix()
+
+
+def good(counter, record=frames.Imu(0.01, 0.3)):
+    return Decoded(DecodeStatus.OK, "IMU", record, counter)
+
+
+def monitor(**overrides):
+    return MessageMonitor("IMU", CYCLE, ValidityConfig(**overrides))
+
+
+def test_never_received():
+    assert monitor().status(0) is Reason.NEVER_RECEIVED
+
+
+def test_fresh_until_the_timeout_then_timed_out():
+    m = monitor(timeout_cycles=2.5)
+    assert m.on_frame(good(0), 0) is Reason.OK
+    assert m.status(25 * MS) is Reason.OK  # exactly at the timeout: still fresh
+    assert m.status(25 * MS + 1) is Reason.TIMEOUT
+
+
+def test_timeout_detected_within_two_missed_periods():
+    # Frames every 10 ms, then none after t = 100 ms: the third missing frame is
+    # not awaited (the one at 110 and 120 ms are missed, 125 ms is the verdict).
+    m = monitor()
+    for k in range(11):
+        m.on_frame(good(k % 16), k * CYCLE)
+    assert m.status(120 * MS) is Reason.OK
+    assert m.status(126 * MS) is Reason.TIMEOUT
+
+
+@pytest.mark.parametrize(
+    ("status", "reason"),
+    [
+        (DecodeStatus.WRONG_CRC, Reason.WRONG_CRC),
+        (DecodeStatus.WRONG_LENGTH, Reason.WRONG_LENGTH),
+        (DecodeStatus.OUT_OF_RANGE, Reason.OUT_OF_RANGE),
+        (DecodeStatus.MALFORMED, Reason.MALFORMED),
+    ],
+)
+def test_a_bad_frame_invalidates_until_enough_good_frames(status, reason):
+    m = monitor(recover_frames=3)
+    m.on_frame(good(0), 0)
+    assert m.on_frame(Decoded(status, "IMU"), 10 * MS) is reason
+    assert m.status(10 * MS) is reason
+    m.on_frame(good(2), 20 * MS)  # one frame lost in between: tolerated
+    m.on_frame(good(3), 30 * MS)
+    assert m.status(30 * MS) is reason
+    m.on_frame(good(4), 40 * MS)
+    assert m.status(40 * MS) is Reason.OK
+
+
+def test_lost_frames_within_the_tolerance_are_accepted():
+    m = monitor(max_delta_counter=3)
+    m.on_frame(good(0), 0)
+    assert m.on_frame(good(3), 30 * MS) is Reason.OK  # two lost
+    assert m.status(30 * MS) is Reason.OK
+
+
+def test_a_counter_jump_is_a_wrong_sequence_and_resynchronises():
+    m = monitor(max_delta_counter=3, recover_frames=2)
+    m.on_frame(good(0), 0)
+    assert m.on_frame(good(5), 10 * MS) is Reason.WRONG_SEQUENCE
+    assert m.on_frame(good(6), 20 * MS) is Reason.OK
+    assert m.status(20 * MS) is Reason.WRONG_SEQUENCE
+    m.on_frame(good(7), 30 * MS)
+    assert m.status(30 * MS) is Reason.OK
+
+
+def test_a_repeated_frame_brings_no_new_data():
+    m = monitor()
+    m.on_frame(good(4, frames.Imu(0.01, 0.3)), 0)
+    assert m.on_frame(good(4, frames.Imu(0.09, 2.7)), 10 * MS) is Reason.COUNTER_STUCK
+    assert m.latest == frames.Imu(0.01, 0.3)
+    assert m.status(10 * MS) is Reason.OK  # one repeat is not a fault...
+
+
+def test_a_stuck_counter_times_out_with_its_own_reason():
+    m = monitor()
+    m.on_frame(good(4), 0)
+    for k in range(1, 5):
+        m.on_frame(good(4), k * CYCLE)  # ...but a sender stuck on one counter is
+    assert m.status(40 * MS) is Reason.COUNTER_STUCK
+
+
+def test_lane_lost():
+    m = MessageMonitor("CAM_LANE", CYCLE, ValidityConfig())
+    lane = frames.CameraLane(0.1, 0.0, 0.0, frames.LaneQuality.NONE)
+    assert m.on_frame(Decoded(DecodeStatus.OK, "CAM_LANE", lane, 0), 0) is Reason.LANE_LOST
+    assert m.status(0) is Reason.LANE_LOST
+
+
+def test_not_finite_values_are_rejected():
+    m = monitor()
+    assert m.on_frame(good(0, frames.Imu(float("nan"), 0.0)), 0) is Reason.NOT_FINITE
+    assert m.latest is None
+
+
+def feed_all(inputs, codec, t_ns, imu=frames.Imu(0.02, 0.6), speed=frames.VehicleSpeed(30.0)):
+    for record in (
+        frames.CameraLane(0.0, 0.0, 0.0, frames.LaneQuality.HIGH),
+        imu,
+        speed,
+        frames.EpsStatus(frames.EpsState.READY, 0.0, 0.0),
+    ):
+        inputs.on_frame(codec.decode(*codec.encode(record)), t_ns)
+
+
+def test_verdict_needs_every_required_message(matrix):
+    codec = Codec(matrix)
+    inputs = InputMonitor(matrix)
+    verdict = inputs.verdict(0)
+    assert not verdict.valid
+    assert verdict.first == ("CAM_LANE", Reason.NEVER_RECEIVED)
+    feed_all(inputs, codec, 0)
+    verdict = inputs.verdict(0)
+    assert verdict.valid
+    # LAT_REQUEST is optional: without it the target is the lane centre.
+    assert verdict.reasons == (("LAT_REQUEST", Reason.NEVER_RECEIVED),)
+
+
+def test_verdict_names_the_timed_out_message(matrix):
+    codec = Codec(matrix)
+    inputs = InputMonitor(matrix)
+    feed_all(inputs, codec, 0)
+    # VEH_SPEED is a 20 ms message: at 30 ms the 10 ms ones have timed out, it has not.
+    verdict = inputs.verdict(30 * MS)
+    assert not verdict.valid
+    assert [name for name, _ in verdict.reasons[:3]] == ["CAM_LANE", "IMU", "EPS_STATUS"]
+    assert all(reason is Reason.TIMEOUT for _, reason in verdict.reasons[:3])
+
+
+def test_yaw_rate_implausible_against_speed_and_lateral_acceleration(matrix):
+    codec = Codec(matrix)
+    inputs = InputMonitor(matrix, ValidityConfig(yaw_accel_tolerance_mps2=2.0))
+    # 30 m/s * 0.1 rad/s = 3 m/s^2 expected, 0.2 measured.
+    feed_all(inputs, codec, 0, imu=frames.Imu(0.1, 0.2))
+    assert inputs.verdict(0).first == ("IMU", Reason.IMPLAUSIBLE)
+    # Plausible again: valid after recover_frames good frames.
+    for k in range(1, 4):
+        feed_all(inputs, codec, k * CYCLE, imu=frames.Imu(0.1, 2.9))
+    assert inputs.verdict(3 * CYCLE).valid
+
+
+def test_no_plausibility_check_at_walking_pace(matrix):
+    codec = Codec(matrix)
+    inputs = InputMonitor(matrix)
+    feed_all(inputs, codec, 0, imu=frames.Imu(0.5, 0.0), speed=frames.VehicleSpeed(2.0))
+    assert inputs.verdict(0).valid
+
+
+def test_frames_of_other_messages_are_ignored(matrix):
+    codec = Codec(matrix)
+    inputs = InputMonitor(matrix)
+    assert inputs.on_frame(codec.decode(*codec.encode(frames.SteerCommand(0.0, False))), 0) is None
+    assert inputs.on_frame(Decoded(DecodeStatus.UNKNOWN_ID), 0) is None
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        (dict(timeout_cycles=0.5), "timeout_cycles"),
+        (dict(max_delta_counter=0), "max_delta_counter"),
+        (dict(max_delta_counter=16), "max_delta_counter"),
+        (dict(recover_frames=0), "recover_frames"),
+        (dict(yaw_accel_tolerance_mps2=-1.0), "yaw_accel_tolerance"),
+        (dict(plausibility_min_speed_mps=float("nan")), "plausibility_min_speed"),
+    ],
+)
+def test_bad_validity_configuration_is_rejected(kwargs, match):
+    with pytest.raises(UserError, match=match):
+        ValidityConfig(**kwargs)
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+from wire import P01_CRC, protect  # noqa: E402
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.lists(
+        st.tuples(st.binary(min_size=0, max_size=9), st.booleans(), st.integers(0, 15)),
+        min_size=1,
+        max_size=40,
+    )
+)
+def test_random_frame_streams_are_accepted_only_with_right_crc_and_counter(matrix, stream):
+    entry = matrix["IMU"]
+    codec = Codec(matrix)
+    m = MessageMonitor("IMU", entry.cycle_ns, ValidityConfig(max_delta_counter=3))
+    accepted_counter = None
+    for k, (payload, with_crc, counter) in enumerate(stream):
+        data = bytearray(payload)
+        if with_crc and len(data) == 8:
+            data[1] = (data[1] & 0xF0) | counter
+            data = bytearray(protect(data, entry.data_id))
+        verdict = m.on_frame(codec.decode(entry.frame_id, bytes(data)), k * CYCLE)
+        if verdict is Reason.OK:
+            assert len(data) == 8
+            assert data[0] == P01_CRC.calc(bytes([entry.data_id & 0xFF, entry.data_id >> 8]) + bytes(data[1:]))
+            c = data[1] & 0x0F
+            assert accepted_counter is None or 1 <= (c - accepted_counter) % 16 <= 3
+        if verdict in (Reason.OK, Reason.WRONG_SEQUENCE, Reason.NOT_FINITE, Reason.IMPLAUSIBLE):
+            accepted_counter = data[1] & 0x0F  # the monitor re-synchronises on these
