@@ -94,3 +94,26 @@ def _save(fig, path: Path) -> Path:
 
     plt.close(fig)
     return path
+
+
+def plot_run(series_csv: Path, out_dir: Path) -> list[Path]:
+    """``demo_lateral.png`` from a plant time series: e_yL against its reference,
+    and the steer request against the road-wheel angle."""
+    plt = _pyplot()
+    data = np.genfromtxt(series_csv, delimiter=",", names=True)
+    fig, ax = plt.subplots(3, 1, sharex=True, figsize=(8, 8))
+    ax[0].plot(data["t_s"], data["e_yL_ref_m"], "k--", lw=1, label="reference")
+    ax[0].plot(data["t_s"], data["e_yL_m"], label="plant")
+    ax[0].set_ylabel("$e_{yL}$ [m]")
+    ax[0].legend(loc="best", fontsize=8)
+    ax[1].plot(data["t_s"], (data["e_yL_ref_m"] - data["e_yL_m"]) * 1e3)
+    ax[1].set_ylabel("error [mm]")
+    ax[2].plot(data["t_s"], np.degrees(data["steer_request_rad"]), label="request (EPS_CMD)")
+    ax[2].plot(data["t_s"], np.degrees(data["steer_rad"]), lw=0.8, label="road wheel")
+    ax[2].set_ylabel(r"$\delta$ [deg]")
+    ax[2].set_xlabel("time [s]")
+    ax[2].legend(loc="best", fontsize=8)
+    for a in ax:
+        a.grid(alpha=0.3)
+    fig.suptitle("Plant and controller over CAN")
+    return [_save(fig, Path(out_dir) / "demo_lateral.png")]

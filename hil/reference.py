@@ -94,3 +94,35 @@ PAPER_LANE_CHANGE = LateralProfile(
     )
 )
 PAPER_DURATION_S = 30.0
+
+
+class TargetFollower:
+    """The planner's target offset turned into a previewable ``e_y^d``.
+
+    ``LAT_REQUEST`` carries the target offset from the lane centre (positive to
+    the left) and a duration. With errors desired minus actual, being ``d``
+    to the left of the lane centre is ``e_y = -d``. A new target starts a
+    quintic from the current reference value; the same target again changes
+    nothing (the request is repeated every 100 ms).
+    """
+
+    MIN_DURATION_S = 0.5  # a shorter move would ask for more than the steer limits give
+
+    def __init__(self) -> None:
+        self.target_m: float | None = None
+        self._profile = LateralProfile()
+
+    def request(self, target_offset_m: float, duration_s: float, t_s: float) -> bool:
+        """Take a request received at ``t_s``; True if it starts a new manoeuvre."""
+        if self.target_m is not None and abs(target_offset_m - self.target_m) < 1e-9:
+            return False
+        start, _, _ = self._profile.lateral(np.array([t_s]))
+        self._profile = LateralProfile(
+            (Manoeuvre(t_s, max(duration_s, self.MIN_DURATION_S), float(start[0]), -target_offset_m),),
+            initial_m=float(start[0]),
+        )
+        self.target_m = target_offset_m
+        return True
+
+    def outputs(self, t_s: np.ndarray, vx_mps: float, lookahead_m: float) -> np.ndarray:
+        return self._profile.outputs(t_s, vx_mps, lookahead_m)

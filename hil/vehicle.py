@@ -50,3 +50,19 @@ SEDAN = VehicleParams(
     cf_n_per_rad=80000.0,
     cr_n_per_rad=80000.0,
 )
+
+#: The BMW 320i of the CommonRoad vehicle models (parameter set 2), linearised:
+#: cornering stiffnesses are the slopes at zero slip of its Pacejka lateral
+#: forces at the static axle loads (front 129 696 N/rad, rear 105 400 N/rad
+#: per axle), halved per tyre. The controller's model when the plant emulator
+#: runs the nonlinear single-track model of that car.
+BMW_320I = VehicleParams(
+    mass_kg=1093.3,
+    yaw_inertia_kgm2=1791.6,
+    lf_m=1.1562,
+    lr_m=1.4227,
+    cf_n_per_rad=64848.0,
+    cr_n_per_rad=52700.0,
+)
+
+PRESETS = {"sedan": SEDAN, "bmw_320i": BMW_320I}

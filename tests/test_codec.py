@@ -178,7 +178,7 @@ def test_values_round_to_the_nearest_step(codec):
     assert record.angle_rad == pytest.approx(0.001235, abs=1e-12)
 
 
-KNOWN_IDS = [0x100, 0x120, 0x130, 0x140, 0x150, 0x180, 0x200]
+KNOWN_IDS = [0x100, 0x120, 0x130, 0x140, 0x150, 0x180, 0x200, 0x7F0]
 
 
 @settings(max_examples=3000, deadline=None)

@@ -73,4 +73,10 @@ class ControllerStatus(NamedTuple):
     deadline_misses: int  #: total count; sent modulo 128
 
 
-Record = CameraLane | Imu | VehicleSpeed | EpsStatus | SteerCommand | LatRequest | ControllerStatus
+class SimStep(NamedTuple):
+    """Lock-step marker of the plant emulator (simulation only)."""
+
+    step: int
+
+
+Record = CameraLane | Imu | VehicleSpeed | EpsStatus | SteerCommand | LatRequest | ControllerStatus | SimStep

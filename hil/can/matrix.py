@@ -93,6 +93,7 @@ SPECS: tuple[MessageSpec, ...] = (
             Field("deadline_misses", "DeadlineMisses", 1, int, Overflow.WRAP),
         ),
     ),
+    MessageSpec("SIM_STEP", frames.SimStep, (Field("step", "Step", 1, int, Overflow.WRAP),)),
 )
 
 

@@ -5,10 +5,12 @@ from __future__ import annotations
 import argparse
 import sys
 
-from hil.cli import paper, tune
+import logging
+
+from hil.cli import demo, paper, run, tune
 from hil.errors import UserError
 
-SUBCOMMANDS = (paper, tune)
+SUBCOMMANDS = (run, demo, paper, tune)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -25,6 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s hil %(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args) or 0)
     except UserError as err:

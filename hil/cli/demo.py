@@ -1,0 +1,134 @@
+"""``hil demo``: plant and controller over CAN on the paper's lane change.
+
+On a host with vcan0 the two run as separate processes on it (``plant run`` and
+``hil run``, in lock-step). Elsewhere they run in this process, in two threads,
+on python-can's in-process ``virtual`` bus; the demo says which.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import subprocess
+import sys
+import tempfile
+import threading
+from dataclasses import replace
+from pathlib import Path
+
+from hil.bus import host_has_vcan, open_bus
+from hil.can.matrix import CanMatrix
+from hil.config import ControllerConfig
+from hil.controller import Controller, warm_up
+from hil.errors import UserError
+from hil.service import Service
+from hil.vehicle import PRESETS
+from plant.emulator import Emulator
+from plant.node import PlantNode
+from plant.scenario import BUILTIN, load_scenario
+
+log = logging.getLogger(__name__)
+
+
+def add_subparser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "demo",
+        help="plant and controller over CAN on the paper's lane change",
+        description=__doc__.splitlines()[0],
+    )
+    p.add_argument("--scenario", default="lane_change", help=f"built-in name ({', '.join(BUILTIN)}) or a .toml file")
+    p.add_argument("--out", type=Path, metavar="DIR", help="write the time series, CAN log and figures into DIR")
+    p.add_argument("--json", type=Path, metavar="PATH", help="write the plant's summary as JSON")
+    p.add_argument("--channel", default="vcan0", help="SocketCAN channel to use when the host has it (default vcan0)")
+    p.add_argument("--in-process", action="store_true", help="use the in-process virtual bus even if vcan0 exists")
+    p.set_defaults(func=run)
+
+
+def controller_config_for(scenario) -> ControllerConfig:
+    """The controller's configuration matching the scenario's vehicle."""
+    return replace(ControllerConfig(), vehicle=PRESETS[scenario.vehicle], lookahead_m=scenario.lookahead_m)
+
+
+def run(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario)
+    out = args.out
+    if out is not None:
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise UserError(f"cannot create output directory {out}: {err.strerror}") from err
+    if args.json is not None and not args.json.parent.is_dir():
+        raise UserError(f"cannot write {args.json}: directory {args.json.parent} does not exist")
+    if not args.in_process and host_has_vcan(args.channel):
+        print(f"{args.channel} found: plant and controller run as two processes on SocketCAN")
+        summary, series = run_two_processes(args.scenario, args.channel, out)
+    else:
+        print("no vcan0 on this host: plant and controller run in this process on python-can's virtual bus")
+        summary, series = run_in_process(scenario, out)
+    from plant.cli import format_summary
+
+    print(format_summary(summary))
+    if args.json is not None:
+        args.json.write_text(json.dumps(summary, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    if out is not None:
+        from hil.plots import plot_run
+
+        for path in plot_run(series, out):
+            print(f"wrote {path}")
+    return 0
+
+
+def run_in_process(scenario, out: Path | None, channel: str = "hil-demo") -> tuple[dict, Path]:
+    """Plant in this thread, controller in another, each on its own virtual bus."""
+    config = controller_config_for(scenario)
+    controller = Controller(config)
+    warm_up(controller)
+    ctrl_bus = open_bus({"interface": "virtual", "channel": channel})
+    plant_bus = open_bus({"interface": "virtual", "channel": channel})
+    stop = threading.Event()
+    service = Service(controller, ctrl_bus, lockstep=True)
+    thread = threading.Thread(target=service.run, args=(stop,), name="controller", daemon=True)
+    thread.start()
+    import can
+
+    logger = can.Logger(str(out / "demo.log")) if out is not None else None
+    emulator = Emulator(scenario, CanMatrix(config.dbc))
+    try:
+        summary = PlantNode(emulator, plant_bus, lockstep=True, logger=logger).run()
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+        if logger is not None:
+            logger.stop()
+        ctrl_bus.shutdown()
+        plant_bus.shutdown()
+    series = (out or Path(tempfile.mkdtemp())) / "demo_series.csv"
+    emulator.write_series(series)
+    return summary, series
+
+
+def run_two_processes(scenario: str, channel: str, out: Path | None) -> tuple[dict, Path]:
+    """``hil run`` and ``plant run`` as child processes on SocketCAN, in lock-step."""
+    work = out or Path(tempfile.mkdtemp())
+    summary_path, series = work / "demo_summary.json", work / "demo_series.csv"
+    bus = ["--interface", "socketcan", "--channel", channel]
+    controller = subprocess.Popen([sys.executable, "-m", "hil", "run", *bus, "--lockstep"])
+    try:
+        plant = subprocess.run(
+            [
+                sys.executable, "-m", "plant", "run", "--scenario", scenario, *bus, "--lockstep",
+                "--json", str(summary_path), "--series", str(series), "--log", str(work / "demo.log"),
+            ],
+            check=False,
+        )  # fmt: skip
+    finally:
+        controller.terminate()
+        try:
+            controller.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            controller.kill()
+    if plant.returncode != 0:
+        raise UserError(f"the plant exited with status {plant.returncode}")
+    return json.loads(summary_path.read_text()), series

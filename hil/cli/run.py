@@ -1,0 +1,64 @@
+"""``hil run``: the controller service on a CAN bus."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+from dataclasses import replace
+from pathlib import Path
+
+from hil.bus import open_bus
+from hil.config import ControllerConfig, load_config
+from hil.controller import Controller, warm_up
+from hil.service import Service
+
+log = logging.getLogger(__name__)
+
+
+def add_subparser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "run",
+        help="run the controller service on a CAN bus",
+        description="Read CAM_LANE, IMU, VEH_SPEED, EPS_STATUS and LAT_REQUEST; write EPS_CMD and CTRL_STATUS.",
+    )
+    p.add_argument("--config", type=Path, help="controller configuration (TOML); default: built-in defaults")
+    p.add_argument("--interface", help="python-can interface, overrides [bus] interface")
+    p.add_argument("--channel", help="python-can channel, overrides [bus] channel")
+    p.add_argument("--lockstep", action="store_true", help="take time and ticks from the plant's SIM_STEP frames")
+    p.add_argument("--max-cycles", type=int, help="stop after this many control cycles")
+    p.set_defaults(func=run)
+
+
+def with_bus(config: ControllerConfig, interface: str | None, channel: str | None) -> ControllerConfig:
+    if interface is None and channel is None:
+        return config
+    bus = dict(config.bus or {})
+    if interface is not None:
+        bus["interface"] = interface
+    if channel is not None:
+        bus["channel"] = channel
+    return replace(config, bus=bus)
+
+
+def run(args: argparse.Namespace) -> int:
+    config = load_config(args.config) if args.config is not None else ControllerConfig()
+    config = with_bus(config, args.interface, args.channel)
+    logging.getLogger().setLevel(config.log_level.upper())
+    controller = Controller(config)
+    warm_up(controller)
+    bus = open_bus(config.bus)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    log.info("controller running on %s (%s)", bus.channel_info, "lock-step" if args.lockstep else "real time")
+    try:
+        stats = Service(controller, bus, lockstep=args.lockstep).run(stop, max_cycles=args.max_cycles)
+    finally:
+        bus.shutdown()
+    log.info(
+        "stopped after %d cycles (%d timer ticks, %d deadline misses, %d send errors, %d QP fallbacks)",
+        stats.cycles, stats.timer_ticks, stats.deadline_misses, stats.send_errors, controller.fallbacks,
+    )  # fmt: skip
+    return 0

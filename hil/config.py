@@ -1,0 +1,226 @@
+"""The controller's configuration: one TOML file, one frozen, typed object.
+
+Every table and key is checked: an unknown key, a wrong type or a bad value is a
+:class:`ConfigError` that names the key (``mpc.np1``). A missing key takes its
+default. The ``[bus]`` table follows python-can's own conventions: its keys are
+the keyword arguments of ``can.Bus`` (``interface``, ``channel``, ``bitrate``,
+...); without it python-can's own configuration applies (``CAN_INTERFACE`` and
+``CAN_CHANNEL`` in the environment, or ``~/can.ini``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from hil.can.matrix import DEFAULT_DBC
+from hil.can.validity import ValidityConfig
+from hil.errors import UserError
+from hil.tables import ConfigError, build as _build, check_keys as _check_keys, typed as _typed
+from hil.mpc import MpcConfig
+from hil.prediction import Horizon
+from hil.presets import PAPER_CASES, PAPER_LOOKAHEAD_M
+from hil.qp import SolverSettings
+from hil.vehicle import SEDAN, VehicleParams
+
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Kalman filter on the discrete lateral model, with latency compensation."""
+
+    #: Age of a camera measurement when it arrives, in periods of Tc.
+    camera_latency_steps: int = 0
+    #: Periods between sending a steer request and the EPS applying it.
+    actuator_latency_steps: int = 0
+    #: Process noise standard deviations per state and period
+    #: (e_yL m, de_y/dt m/s, e_psi rad, psi_dot rad/s).
+    process_std: tuple[float, float, float, float] = (1e-3, 2e-2, 2e-4, 2e-3)
+    #: Measurement noise standard deviations (e_yL m, e_psi rad, psi_dot rad/s).
+    measurement_std: tuple[float, float, float] = (5e-3, 1e-3, 1e-3)
+
+    def __post_init__(self) -> None:
+        for name in ("camera_latency_steps", "actuator_latency_steps"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or not 0 <= v <= 20:
+                raise ConfigError(f"estimator.{name} must be an integer in 0..20, got {v!r}")
+        for name, n in (("process_std", 4), ("measurement_std", 3)):
+            v = getattr(self, name)
+            if len(v) != n or any(not (math.isfinite(s) and s > 0) for s in v):
+                raise ConfigError(f"estimator.{name} must be {n} positive numbers, got {v!r}")
+
+
+@dataclass(frozen=True)
+class TimingConfig:
+    """Cycle timing of the service."""
+
+    period_ms: float = 10.0  #: the camera period Tc
+    #: With no camera frame this long after the last tick, the timer ticks
+    #: instead, so that a command (or the safe behaviour) still goes out.
+    camera_late_ms: float = 12.0
+    #: Speeds at which the MPC is built at start-up; the loop picks the nearest.
+    speed_min_mps: float = 5.0
+    speed_max_mps: float = 40.0
+    speed_step_mps: float = 1.0
+    #: Cycles of valid inputs (READY) before steering may start.
+    ready_cycles: int = 10
+    #: Cycles to hold the last request when inputs are lost, before ramping out.
+    hold_cycles: int = 5
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.period_ms) and 1.0 <= self.period_ms <= 100.0):
+            raise ConfigError(f"timing.period_ms must be in 1..100, got {self.period_ms!r}")
+        if not (math.isfinite(self.camera_late_ms) and self.camera_late_ms > self.period_ms):
+            raise ConfigError("timing.camera_late_ms must be longer than timing.period_ms")
+        if not (1.0 <= self.speed_min_mps < self.speed_max_mps and self.speed_step_mps > 0):
+            raise ConfigError("timing.speed_min_mps < timing.speed_max_mps and timing.speed_step_mps > 0 are needed")
+        if (self.speed_max_mps - self.speed_min_mps) / self.speed_step_mps > 200:
+            raise ConfigError("timing: the speed grid would have more than 200 points")
+        for name in ("ready_cycles", "hold_cycles"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ConfigError(f"timing.{name} must be a non-negative integer, got {v!r}")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    bus: dict[str, Any] | None = None  #: keyword arguments of ``can.Bus``; None: python-can's own config
+    dbc: Path = DEFAULT_DBC
+    vehicle: VehicleParams = SEDAN
+    lookahead_m: float = PAPER_LOOKAHEAD_M
+    mpc: MpcConfig = PAPER_CASES["A"]
+    validity: ValidityConfig = ValidityConfig()
+    estimator: EstimatorConfig = EstimatorConfig()
+    timing: TimingConfig = TimingConfig()
+    log_level: str = "info"
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.lookahead_m) and 0 <= self.lookahead_m <= 50):
+            raise ConfigError(f"lookahead_m must be in 0..50 m, got {self.lookahead_m!r}")
+        if abs(self.mpc.dt_s * 1e3 - self.timing.period_ms) > 1e-9:
+            raise ConfigError("mpc.dt_s must equal timing.period_ms")
+        if self.log_level not in ("debug", "info", "warning", "error"):
+            raise ConfigError(f"log_level must be debug, info, warning or error, got {self.log_level!r}")
+
+
+_VEHICLE_KINDS = {f.name: float for f in dataclasses.fields(VehicleParams)}
+_VALIDITY_KINDS = {
+    "timeout_cycles": float,
+    "max_delta_counter": int,
+    "recover_frames": int,
+    "yaw_accel_tolerance_mps2": float,
+    "plausibility_min_speed_mps": float,
+}
+_ESTIMATOR_KINDS = {
+    "camera_latency_steps": int,
+    "actuator_latency_steps": int,
+    "process_std": "floats",
+    "measurement_std": "floats",
+}
+_TIMING_KINDS = {f.name: (int if f.type in ("int", int) else float) for f in dataclasses.fields(TimingConfig)}
+_SOLVER_KINDS = {"eps_abs": float, "eps_rel": float, "max_iter": int, "preconditioner_iter": int}
+_MPC_KINDS = {
+    "preset": str,
+    "np1": int,
+    "np2": int,
+    "nn": int,
+    "q_diag": "floats",
+    "r": float,
+    "y_min": "floats",
+    "y_max": "floats",
+    "u_max_rad": float,
+    "du_max_rad": float,
+    "terminal": bool,
+    "solver": dict,
+}
+_TOP_KEYS = {"bus", "dbc", "vehicle", "lookahead_m", "mpc", "validity", "estimator", "timing", "log_level"}
+_BUS_VALUE_TYPES = (str, int, float, bool)
+
+
+def _mpc(table: dict, period_ms: float) -> MpcConfig:
+    if not isinstance(table, dict):
+        raise ConfigError("mpc must be a table")
+    _check_keys(table, _MPC_KINDS, "mpc")
+    preset = table.get("preset", "A")
+    if preset not in PAPER_CASES:
+        raise ConfigError(f"mpc.preset must be one of {', '.join(PAPER_CASES)}, got {preset!r}")
+    base = PAPER_CASES[preset]
+    horizon = base.horizon
+    if any(k in table for k in ("np1", "np2", "nn")):
+        try:
+            horizon = Horizon(
+                _typed(table.get("np1", horizon.np1), int, "mpc.np1"),
+                _typed(table.get("np2", horizon.np2), int, "mpc.np2"),
+                _typed(table.get("nn", horizon.nn), int, "mpc.nn"),
+            )
+        except ValueError as err:
+            raise ConfigError(f"[mpc] {err}") from err
+    solver = base.solver
+    if "solver" in table:
+        solver = _build(SolverSettings, table["solver"], "mpc.solver", _SOLVER_KINDS, base=solver)
+    values = {
+        k: _typed(v, _MPC_KINDS[k], f"mpc.{k}")
+        for k, v in table.items()
+        if k not in ("preset", "np1", "np2", "nn", "solver")
+    }
+    try:
+        return dataclasses.replace(base, horizon=horizon, solver=solver, dt_s=period_ms / 1e3, **values)
+    except ValueError as err:
+        raise ConfigError(f"[mpc] {err}") from err
+
+
+def config_from_dict(doc: dict, base_dir: Path = Path(".")) -> ControllerConfig:
+    _check_keys(doc, _TOP_KEYS, "")
+    timing = _build(TimingConfig, doc.get("timing", {}), "timing", _TIMING_KINDS)
+    bus = doc.get("bus")
+    if bus is not None:
+        if not isinstance(bus, dict):
+            raise ConfigError("bus must be a table of can.Bus arguments")
+        for k, v in bus.items():
+            if not isinstance(v, _BUS_VALUE_TYPES):
+                raise ConfigError(f"bus.{k} must be a string, number or boolean, got {v!r}")
+    dbc = doc.get("dbc")
+    dbc_path = DEFAULT_DBC if dbc is None else Path(_typed(dbc, str, "dbc"))
+    if not dbc_path.is_absolute():
+        dbc_path = base_dir / dbc_path
+    try:
+        return ControllerConfig(
+            bus=dict(bus) if bus is not None else None,
+            dbc=dbc_path,
+            vehicle=_build(VehicleParams, doc.get("vehicle", {}), "vehicle", _VEHICLE_KINDS, base=SEDAN),
+            lookahead_m=_typed(doc.get("lookahead_m", PAPER_LOOKAHEAD_M), float, "lookahead_m"),
+            mpc=_mpc(doc.get("mpc", {}), timing.period_ms),
+            validity=_build(ValidityConfig, doc.get("validity", {}), "validity", _VALIDITY_KINDS),
+            estimator=_build(EstimatorConfig, doc.get("estimator", {}), "estimator", _ESTIMATOR_KINDS),
+            timing=timing,
+            log_level=_typed(doc.get("log_level", "info"), str, "log_level"),
+        )
+    except ConfigError:
+        raise
+    except ValueError as err:
+        raise ConfigError(str(err)) from err
+
+
+def load_config(path: str | Path) -> ControllerConfig:
+    path = Path(path)
+    try:
+        with path.open("rb") as fh:
+            doc = tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: not valid TOML: {err}") from None
+    try:
+        return config_from_dict(doc, base_dir=path.parent)
+    except ConfigError as err:
+        raise ConfigError(f"{path}: {err}") from None
+
+
+def default_config(**overrides) -> ControllerConfig:
+    return dataclasses.replace(ControllerConfig(), **overrides)
+
+

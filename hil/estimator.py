@@ -1,0 +1,92 @@
+"""State estimation: a steady-state Kalman filter on the discrete lateral model,
+with the known sensor and actuator latencies compensated by prediction.
+
+``de_y/dt`` is not measured; the filter reconstructs it from ``e_yL``,
+``e_psi`` (camera), ``psi_dot`` (IMU) and the steer applied. A camera
+measurement that is ``d_c`` periods old is fused at its own time, with the yaw
+rate of that time, and the estimate is then predicted forward over the inputs
+applied since. A command takes effect ``d_a`` periods after it is sent, so the
+MPC starts from the state predicted ``d_a`` periods ahead, over the commands
+already in flight.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+import scipy.linalg
+
+from hil.config import EstimatorConfig
+from hil.model import N_STATES, DiscreteModel
+
+
+def steady_state_gain(model: DiscreteModel, config: EstimatorConfig) -> np.ndarray:
+    """Kalman gain ``K`` (4 x 3) of the filter ``x+ = x- + K (y - C x-)``."""
+    Q = np.diag(np.square(config.process_std))
+    R = np.diag(np.square(config.measurement_std))
+    C = model.C
+    P = scipy.linalg.solve_discrete_are(model.Phi.T, C.T, Q, R)  # a priori covariance
+    return P @ C.T @ np.linalg.inv(C @ P @ C.T + R)
+
+
+class LateralEstimator:
+    """Per-tick filter. Call :meth:`update` once per period, with or without a
+    camera measurement, then :meth:`commanded` with the steer actually sent.
+
+    Indices, with ``k`` the current tick: command ``c_j`` is sent at tick ``j``;
+    the vehicle applies ``a_j = c_(j - d_a)`` over ``[j, j + 1)``.
+    """
+
+    def __init__(self, config: EstimatorConfig) -> None:
+        self._dc = config.camera_latency_steps
+        self._da = config.actuator_latency_steps
+        depth = self._dc + self._da + 2
+        self._commands: deque[float] = deque([0.0] * depth, maxlen=depth)  # [-1] is c_(k-1)
+        self._yaw: deque[float] = deque([0.0] * (self._dc + 1), maxlen=self._dc + 1)  # [0] is d_c ticks old
+        self.x = np.zeros(N_STATES)  #: estimate at the camera's time, k - d_c
+        self.initialised = False
+
+    def reset(self) -> None:
+        self.x = np.zeros(N_STATES)
+        self.initialised = False
+        self._commands.extend([0.0] * self._commands.maxlen)
+
+    @property
+    def last_command(self) -> float:
+        """``c_(k-1)``: the MPC's ``u(k-1)``."""
+        return self._commands[-1]
+
+    def _applied(self, offset: int) -> float:
+        """``a_(k + offset)`` for ``offset <= d_a - 1``; zero before the first command."""
+        back = self._da - offset
+        return self._commands[-back] if back <= len(self._commands) else 0.0
+
+    def update(
+        self,
+        model: DiscreteModel,
+        gain: np.ndarray,
+        camera: tuple[float, float] | None,
+        yaw_rate: float,
+        psi_dot_d: float,
+    ) -> np.ndarray:
+        """Advance one period; return the state the MPC starts from (``d_a``
+        periods ahead of now). ``camera`` is ``(e_yL, e_psi)``, or None when no
+        new camera frame came this period."""
+        self._yaw.append(yaw_rate)
+        x = model.step(self.x, self._applied(-1 - self._dc), psi_dot_d)
+        if camera is not None:
+            y = np.array([camera[0], camera[1], self._yaw[0]])
+            if self.initialised:
+                x = x + gain @ (y - model.C @ x)
+            else:  # start from the measurement; de_y/dt converges within a few periods
+                x = np.array([y[0], 0.0, y[1], y[2]])
+                self.initialised = True
+        self.x = x
+        for offset in range(-self._dc, self._da):
+            x = model.step(x, self._applied(offset), psi_dot_d)
+        return x
+
+    def commanded(self, u: float) -> None:
+        """Record ``c_k``, the steer sent this period (after the limits)."""
+        self._commands.append(u)

@@ -1,0 +1,53 @@
+"""Gain scheduling on speed: the model, its Kalman gain and a ready MPC solver
+for every point of a speed grid, all built at start-up. Switching speed in the
+loop is a lookup, so it never costs a rebuild inside the 10 ms cycle."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from hil.config import EstimatorConfig, TimingConfig
+from hil.estimator import steady_state_gain
+from hil.model import DiscreteModel, discretise, lateral_error_model
+from hil.mpc import Mpc, MpcConfig, condense
+from hil.prediction import lift
+from hil.vehicle import VehicleParams
+
+
+@dataclass(frozen=True)
+class OperatingPoint:
+    speed_mps: float
+    model: DiscreteModel
+    gain: np.ndarray  #: steady-state Kalman gain
+    mpc: Mpc
+
+
+class SpeedSchedule:
+    def __init__(
+        self,
+        vehicle: VehicleParams,
+        lookahead_m: float,
+        mpc: MpcConfig,
+        estimator: EstimatorConfig,
+        timing: TimingConfig,
+    ) -> None:
+        n = int(round((timing.speed_max_mps - timing.speed_min_mps) / timing.speed_step_mps)) + 1
+        self.speeds = timing.speed_min_mps + timing.speed_step_mps * np.arange(n)
+        self._min, self._step = timing.speed_min_mps, timing.speed_step_mps
+        self.points = tuple(self._build(vehicle, float(v), lookahead_m, mpc, estimator) for v in self.speeds)
+
+    @staticmethod
+    def _build(vehicle, speed, lookahead_m, mpc_config, est_config) -> OperatingPoint:
+        model = discretise(lateral_error_model(vehicle, speed, lookahead_m), mpc_config.dt_s)
+        mpc = Mpc(condense(lift(model, mpc_config.horizon), mpc_config))
+        return OperatingPoint(speed, model, steady_state_gain(model, est_config), mpc)
+
+    def at(self, speed_mps: float) -> OperatingPoint:
+        """The grid point nearest to ``speed_mps`` (clamped to the grid)."""
+        if not math.isfinite(speed_mps):
+            return self.points[0]
+        i = int(round((speed_mps - self._min) / self._step))
+        return self.points[min(max(i, 0), len(self.points) - 1)]

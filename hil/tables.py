@@ -1,0 +1,61 @@
+"""Typed TOML tables: every key checked, every value typed, errors that name the key.
+
+Shared by the controller's configuration and the plant's scenario files.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from hil.errors import UserError
+
+
+class ConfigError(UserError):
+    """A bad configuration file or value; the message names the key."""
+
+
+def check_keys(table: dict, allowed, path: str) -> None:
+    for key in table:
+        if key not in allowed:
+            where = f"{path}.{key}" if path else key
+            raise ConfigError(f"unknown key {where!r} (allowed: {', '.join(sorted(allowed))})")
+
+
+def typed(value, kind, where: str):
+    """Convert a TOML value to ``kind`` (float, int, bool, str or a tuple of floats)."""
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where} must be a number, got {value!r}")
+        return float(value)
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where} must be an integer, got {value!r}")
+        return value
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where} must be true or false, got {value!r}")
+        return value
+    if kind is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where} must be a string, got {value!r}")
+        return value
+    if kind == "floats":
+        if not isinstance(value, list) or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value):
+            raise ConfigError(f"{where} must be a list of numbers, got {value!r}")
+        return tuple(float(v) for v in value)
+    raise AssertionError(kind)
+
+
+def build(cls, table: dict, path: str, kinds: dict[str, Any], base=None):
+    """A frozen dataclass from a TOML table: keys checked, values typed, the
+    dataclass's own validation turned into a ConfigError naming the table."""
+    if not isinstance(table, dict):
+        raise ConfigError(f"{path} must be a table")
+    check_keys(table, kinds, path)
+    values = {k: typed(v, kinds[k], f"{path}.{k}") for k, v in table.items()}
+    try:
+        return dataclasses.replace(base, **values) if base is not None else cls(**values)
+    except ConfigError:
+        raise
+    except (ValueError, UserError) as err:
+        raise ConfigError(f"[{path}] {err}") from err

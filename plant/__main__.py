@@ -1,0 +1,5 @@
+import sys
+
+from plant.cli import main
+
+sys.exit(main())

@@ -1,0 +1,133 @@
+"""``plant``: the plant emulator's command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+
+import can
+
+from hil.bus import open_bus
+from hil.can.matrix import DEFAULT_DBC, CanMatrix
+from hil.errors import UserError
+from plant.emulator import Emulator
+from plant.node import PlantNode
+from plant.scenario import BUILTIN, load_scenario
+
+LOG_SUFFIXES = (".log", ".asc", ".blf")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="plant", description="Vehicle, steering and sensor emulator on CAN.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    run = sub.add_parser("run", help="drive a scenario over the bus", description="Drive a scenario over the bus.")
+    run.add_argument(
+        "--scenario", default="lane_change", help=f"built-in name ({', '.join(BUILTIN)}) or a .toml file"
+    )
+    run.add_argument("--interface", default=None, help="python-can interface (default: python-can's configuration)")
+    run.add_argument("--channel", default=None, help="python-can channel, e.g. vcan0")
+    mode = run.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", action="store_true", help="advance one step per EPS_CMD received (deterministic)")
+    mode.add_argument("--realtime", action="store_true", help="pace at the sensor rates (the default)")
+    run.add_argument("--duration", type=float, help="override the scenario's duration, s")
+    run.add_argument("--dbc", type=Path, default=DEFAULT_DBC, help="CAN matrix (default: dbc/hil.dbc)")
+    run.add_argument("--log", type=Path, help="write a CAN log (.log candump, .asc or .blf)")
+    run.add_argument("--series", type=Path, help="write the run's time series as CSV")
+    run.add_argument("--json", type=Path, help="write the summary as JSON")
+    run.add_argument("--command-timeout", type=float, default=5.0, help="lock-step wait for EPS_CMD, s (default 5)")
+    run.add_argument(
+        "--startup-timeout", type=float, default=120.0, help="lock-step wait for a controller to start, s (default 120)"
+    )
+    run.set_defaults(func=cmd_run)
+    return parser
+
+
+def _check_output(path: Path | None, suffixes=None) -> None:
+    if path is None:
+        return
+    if not path.parent.is_dir():
+        raise UserError(f"cannot write {path}: directory {path.parent} does not exist")
+    if suffixes and path.suffix not in suffixes:
+        raise UserError(f"{path}: a CAN log must end in {', '.join(suffixes)}")
+
+
+def bus_kwargs(interface: str | None, channel: str | None) -> dict | None:
+    if interface is None and channel is None:
+        return None
+    kwargs = {}
+    if interface is not None:
+        kwargs["interface"] = interface
+    if channel is not None:
+        kwargs["channel"] = channel
+    return kwargs
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario)
+    if args.duration is not None:
+        if not 0 < args.duration <= 7200:
+            raise UserError("--duration must be in (0, 7200] s")
+        from dataclasses import replace
+
+        scenario = replace(scenario, duration_s=args.duration)
+    for path, suffixes in ((args.log, LOG_SUFFIXES), (args.series, None), (args.json, None)):
+        _check_output(path, suffixes)
+    matrix = CanMatrix(args.dbc)
+    emulator = Emulator(scenario, matrix)
+    bus = open_bus(bus_kwargs(args.interface, args.channel))
+    logger = can.Logger(str(args.log)) if args.log is not None else None
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        summary = PlantNode(
+            emulator, bus, lockstep=args.lockstep,
+            command_timeout_s=args.command_timeout,
+            startup_timeout_s=args.startup_timeout,
+            logger=logger,
+        ).run(stop)
+    finally:
+        if logger is not None:
+            logger.stop()
+        bus.shutdown()
+    print(format_summary(summary))
+    if args.series is not None:
+        emulator.write_series(args.series)
+    if args.json is not None:
+        args.json.write_text(json.dumps(summary, indent=2) + "\n")
+    return 0
+
+
+def format_summary(s: dict) -> str:
+    cyc = s["controller"]["cycle_us"]
+    cyc_txt = f"p50 {cyc['p50']:.0f} us, p99 {cyc['p99']:.0f} us, max {cyc['max']:.0f} us" if cyc else "no CTRL_STATUS"
+    return "\n".join(
+        [
+            f"scenario {s['scenario']} ({s['model']} plant), {s['duration_s']:g} s",
+            f"  lateral error at look-ahead: rms {s['rms_eyL_error_m'] * 1e3:.1f} mm, "
+            f"max {s['max_eyL_error_m'] * 1e3:.1f} mm",
+            f"  largest steer request: {s['max_abs_steer_rad'] * 1e3:.3f} mrad",
+            f"  frames sent {s['frames']['sent']}, received {s['frames']['received']}, "
+            f"commands {s['frames']['commands']}, lost commands {s['frames']['lost_commands']}",
+            f"  controller cycle: {cyc_txt}; deadline misses {s['controller']['deadline_misses']}",
+        ]
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s plant %(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except UserError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,79 @@
+"""The electric power steering: its own watchdog on EPS_CMD, and the steering
+actuator (dead time, first-order lag, rate limit)."""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+from hil.can.codec import Decoded
+from hil.can.frames import EpsState, EpsStatus
+from hil.can.validity import MessageMonitor, Reason, ValidityConfig
+
+
+@dataclass(frozen=True)
+class ActuatorParams:
+    tau_s: float = 0.0  #: first-order lag of the road-wheel angle; 0: none
+    rate_limit_rps: float = math.inf  #: road-wheel angle rate limit
+    dead_time_steps: int = 0  #: periods between a request and its effect
+    startup_steps: int = 10  #: NOT_READY for this long after power-up
+    #: EPS_CMD timeout of the EPS's watchdog, in its cycle times.
+    command_timeout_cycles: float = 3.0
+
+    def __post_init__(self) -> None:
+        if not (self.tau_s >= 0 and self.rate_limit_rps > 0):
+            raise ValueError("eps tau_s must be >= 0 and rate_limit_rps > 0")
+        if not (isinstance(self.dead_time_steps, int) and 0 <= self.dead_time_steps <= 50):
+            raise ValueError("eps dead_time_steps must be an integer in 0..50")
+        if not (isinstance(self.startup_steps, int) and self.startup_steps >= 0):
+            raise ValueError("eps startup_steps must be a non-negative integer")
+
+
+class Eps:
+    """Follows a valid, active request; otherwise releases the wheel (the angle
+    returns to zero, as a hands-off steering wheel self-aligns)."""
+
+    def __init__(self, params: ActuatorParams, cycle_ns: int, dt_s: float) -> None:
+        self.params = params
+        self.dt = dt_s
+        self.watchdog = MessageMonitor(
+            "EPS_CMD", cycle_ns, ValidityConfig(timeout_cycles=params.command_timeout_cycles, recover_frames=1)
+        )
+        self.angle = 0.0
+        self.state = EpsState.NOT_READY
+        self.forced_state: EpsState | None = None  #: fault injection
+        self.driver_torque_nm = 0.0
+        self._pipe: deque[float] = deque([0.0] * (params.dead_time_steps + 1), maxlen=params.dead_time_steps + 1)
+        self._steps = 0
+        self.following = False
+
+    def on_command(self, decoded: Decoded, t_ns: int) -> Reason:
+        return self.watchdog.on_frame(decoded, t_ns)
+
+    def step(self, t_ns: int) -> None:
+        """Advance one period, using the request valid at ``t_ns``."""
+        self._steps += 1
+        if self.forced_state is not None:
+            self.state = self.forced_state
+        elif self._steps <= self.params.startup_steps:
+            self.state = EpsState.NOT_READY
+        cmd = self.watchdog.latest
+        ok = (
+            self.state in (EpsState.READY, EpsState.ACTIVE)
+            and self.watchdog.status(t_ns) is Reason.OK
+            and cmd is not None
+            and cmd.active
+        )
+        if self.forced_state is None and self._steps > self.params.startup_steps:
+            self.state = EpsState.ACTIVE if ok else EpsState.READY
+        self.following = ok
+        self._pipe.append(cmd.angle_rad if ok else 0.0)
+        target = self._pipe[0]
+        p = self.params
+        desired = target if p.tau_s == 0 else self.angle + (target - self.angle) * (1 - math.exp(-self.dt / p.tau_s))
+        max_step = p.rate_limit_rps * self.dt
+        self.angle += min(max(desired - self.angle, -max_step), max_step)
+
+    def status(self) -> EpsStatus:
+        return EpsStatus(self.state, self.angle, self.driver_torque_nm)

@@ -1,0 +1,129 @@
+"""The plant's I/O shell: sends the emulator's frames, feeds it what comes back,
+keeps time (real time or lock-step) and writes the CAN log."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+
+import can
+
+from plant.emulator import Emulator
+
+log = logging.getLogger(__name__)
+
+
+class PlantNode:
+    def __init__(
+        self,
+        emulator: Emulator,
+        bus: can.BusABC,
+        *,
+        lockstep: bool,
+        command_timeout_s: float = 5.0,
+        startup_timeout_s: float = 120.0,
+        logger: can.Listener | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.emulator = emulator
+        self.bus = bus
+        self.lockstep = lockstep
+        self.command_timeout_s = command_timeout_s
+        self.startup_timeout_s = startup_timeout_s
+        self.logger = logger
+        self.clock = clock
+        self._cmd_id = emulator.matrix["EPS_CMD"].frame_id
+
+    def _sim_time(self) -> float:
+        return self.emulator.k * self.emulator.dt
+
+    def _send(self, frames) -> None:
+        for frame_id, data in frames:
+            msg = can.Message(arbitration_id=frame_id, data=data, is_extended_id=False, is_rx=False)
+            try:
+                self.bus.send(msg, timeout=0.05)
+            except can.CanError as err:
+                log.warning("cannot send frame 0x%03X: %s", frame_id, err)
+                continue
+            if self.logger is not None:
+                msg.timestamp = self._sim_time() if self.lockstep else time.time()
+                self.logger.on_message_received(msg)
+
+    def _take(self, msg: can.Message) -> str | None:
+        if self.logger is not None:
+            if self.lockstep:
+                msg.timestamp = self._sim_time()
+            self.logger.on_message_received(msg)
+        return self.emulator.on_frame(
+            msg.arbitration_id,
+            bytes(msg.data),
+            is_extended=msg.is_extended_id,
+            is_error=msg.is_error_frame,
+            is_remote=msg.is_remote_frame,
+        )
+
+    def run(self, stop: threading.Event | None = None) -> dict:
+        stop = stop or threading.Event()
+        step = self._step_lockstep if self.lockstep else self._step_realtime
+        due = self.clock()
+        while not self.emulator.done and not stop.is_set():
+            due = step(due)
+        return self.emulator.summary()
+
+    def _step_lockstep(self, due: float) -> float:
+        """Send the step's frames, then wait for the EPS_CMD that answers them.
+
+        Step 0 is repeated until a controller answers (it may still be starting),
+        for at most ``startup_timeout_s``."""
+        em = self.emulator
+        before = em.commands_received
+        if em.k == 0:
+            self._wait_for_controller()
+        else:
+            self._send(em.frames(lockstep=True))
+        give_up = self.clock() + self.command_timeout_s
+        while em.commands_received == before:
+            remaining = give_up - self.clock()
+            if remaining <= 0:
+                em.lost_commands += 1
+                break
+            msg = self.bus.recv(remaining)
+            if msg is not None:
+                self._take(msg)
+        em.advance()
+        return due
+
+    def _wait_for_controller(self) -> None:
+        em = self.emulator
+        give_up = self.clock() + self.startup_timeout_s
+        while em.commands_received == 0 and self.clock() < give_up:
+            self._send(em.frames_again())
+            resend = self.clock() + 0.2
+            while em.commands_received == 0 and self.clock() < resend:
+                msg = self.bus.recv(max(0.0, resend - self.clock()))
+                if msg is not None:
+                    self._take(msg)
+        if em.commands_received == 0:
+            log.warning("no controller answered within %.0f s; running without one", self.startup_timeout_s)
+
+    def _step_realtime(self, due: float) -> float:
+        """Send the step's frames, take what arrives until the next period, advance."""
+        em = self.emulator
+        before = em.commands_received
+        self._send(em.frames(lockstep=False))
+        due += em.dt
+        while True:
+            remaining = due - self.clock()
+            if remaining <= 0:
+                break
+            msg = self.bus.recv(remaining)
+            if msg is not None:
+                self._take(msg)
+        if em.commands_received == before:
+            em.lost_commands += 1
+        em.advance()
+        if self.clock() - due > 10 * em.dt:  # far behind (suspended?): do not try to catch up
+            due = self.clock()
+        return due

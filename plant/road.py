@@ -1,0 +1,63 @@
+"""Road geometry: a reference line (the lane centre) built from segments of
+constant curvature, sampled by arc length, with the lateral and heading error
+of a pose relative to it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+SAMPLE_M = 0.25  # arc-length step of the sampled line
+
+
+@dataclass(frozen=True)
+class Segment:
+    length_m: float
+    curvature_1pm: float  #: positive to the left
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.length_m) and self.length_m > 0):
+            raise ValueError(f"road segment length must be positive, got {self.length_m!r}")
+        if not (np.isfinite(self.curvature_1pm) and abs(self.curvature_1pm) <= 0.05):
+            raise ValueError(f"road curvature must be within +-0.05 1/m, got {self.curvature_1pm!r}")
+
+
+class Road:
+    """A reference line starting at the origin heading along +X."""
+
+    def __init__(self, segments: tuple[Segment, ...]) -> None:
+        if not segments:
+            raise ValueError("a road needs at least one segment")
+        self.segments = segments
+        lengths = np.array([s.length_m for s in segments])
+        self.length_m = float(lengths.sum())
+        self.s = np.arange(0.0, self.length_m + SAMPLE_M, SAMPLE_M)
+        ends = np.cumsum(lengths)
+        idx = np.minimum(np.searchsorted(ends, self.s, side="right"), len(segments) - 1)
+        self.kappa = np.array([segments[i].curvature_1pm for i in idx])
+        # Heading and position by integrating the curvature (trapezoid, then midpoint heading).
+        self.theta = np.concatenate([[0.0], np.cumsum(0.5 * (self.kappa[1:] + self.kappa[:-1]) * SAMPLE_M)])
+        mid = 0.5 * (self.theta[1:] + self.theta[:-1])
+        self.x = np.concatenate([[0.0], np.cumsum(np.cos(mid) * SAMPLE_M)])
+        self.y = np.concatenate([[0.0], np.cumsum(np.sin(mid) * SAMPLE_M)])
+
+    def curvature_at(self, s_m: float) -> float:
+        i = int(np.clip(s_m / SAMPLE_M, 0, len(self.s) - 1))
+        return float(self.kappa[i])
+
+    def project(self, X: float, Y: float, s_guess: float) -> tuple[float, float, float]:
+        """``(s, lateral offset to the left, line heading)`` of the point nearest
+        to ``(X, Y)``, searched around ``s_guess`` (the last known position)."""
+        i0 = int(np.clip(s_guess / SAMPLE_M, 0, len(self.s) - 1))
+        lo, hi = max(0, i0 - 40), min(len(self.s), i0 + 200)
+        d2 = (self.x[lo:hi] - X) ** 2 + (self.y[lo:hi] - Y) ** 2
+        i = lo + int(np.argmin(d2))
+        th = self.theta[i]
+        dx, dy = X - self.x[i], Y - self.y[i]
+        along = dx * np.cos(th) + dy * np.sin(th)
+        offset = -dx * np.sin(th) + dy * np.cos(th)
+        return float(self.s[i] + along), float(offset), float(th + self.kappa[i] * along)
+
+
+STRAIGHT = (Segment(5000.0, 0.0),)

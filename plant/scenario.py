@@ -1,0 +1,191 @@
+"""Scenarios: what the plant drives. Built in by name, or from a TOML file.
+
+A scenario file (every key optional except where noted; unknown keys are errors):
+
+    name = "my run"
+    duration_s = 30.0
+    model = "linear"            # or "nonlinear" (CommonRoad STD, BMW 320i)
+    vehicle = "sedan"           # parameters of the linear model: sedan or bmw_320i
+    lookahead_m = 10.0
+    seed = 1
+    road = [{length_m = 200, curvature_1pm = 0.0}, {length_m = 300, curvature_1pm = 0.002}]
+    speed = [{t_s = 0, speed_mps = 30}, {t_s = 20, speed_mps = 20}]   # piecewise linear
+    requests = [{t_s = 10, target_m = -3.5, duration_s = 5}]          # LAT_REQUEST changes
+    [camera]   latency_steps, lat_offset_noise_m, heading_noise_rad
+    [imu]      yaw_rate_noise_rps, yaw_rate_bias_rps, lat_accel_noise_mps2
+    [eps]      tau_s, rate_limit_rps, dead_time_steps, startup_steps, command_timeout_cycles
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hil.errors import UserError
+from hil.tables import ConfigError, build, check_keys, typed
+from hil.vehicle import PRESETS
+from plant.eps import ActuatorParams
+from plant.road import STRAIGHT, Segment
+from plant.sensors import CameraParams, ImuParams
+
+
+@dataclass(frozen=True)
+class Request:
+    t_s: float
+    target_m: float  #: lateral offset from the lane centre, positive to the left
+    duration_s: float
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    duration_s: float = 30.0
+    model: str = "linear"
+    vehicle: str = "sedan"
+    lookahead_m: float = 10.0
+    seed: int = 1
+    road: tuple[Segment, ...] = STRAIGHT
+    speed: tuple[tuple[float, float], ...] = ((0.0, 30.0),)  #: (t_s, speed_mps), piecewise linear
+    requests: tuple[Request, ...] = ()
+    camera: CameraParams = CameraParams()
+    imu: ImuParams = ImuParams()
+    eps: ActuatorParams = ActuatorParams()
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.duration_s) and 0 < self.duration_s <= 7200):
+            raise ConfigError(f"duration_s must be in (0, 7200] s, got {self.duration_s!r}")
+        if self.model not in ("linear", "nonlinear"):
+            raise ConfigError(f"model must be 'linear' or 'nonlinear', got {self.model!r}")
+        if self.vehicle not in PRESETS:
+            raise ConfigError(f"vehicle must be one of {', '.join(PRESETS)}, got {self.vehicle!r}")
+        times = [t for t, _ in self.speed]
+        if not self.speed or times != sorted(times) or any(not (1.0 <= v <= 60.0) for _, v in self.speed):
+            raise ConfigError("speed must be points in time order with speeds in 1..60 m/s")
+        if any(r.duration_s <= 0 or abs(r.target_m) > 10 for r in self.requests):
+            raise ConfigError("requests need a positive duration_s and |target_m| <= 10")
+
+    def speed_at(self, t_s: float) -> float:
+        times = [t for t, _ in self.speed]
+        speeds = [v for _, v in self.speed]
+        return float(np.interp(t_s, times, speeds))
+
+
+LANE = 3.5
+
+BUILTIN: dict[str, Scenario] = {
+    # The paper's experiment (sec. 4) through CAN: one lane, then two lanes back.
+    # With target offsets positive to the left, e_y^d = -target follows the
+    # profile `hil paper` uses (0 -> +3.5 -> -3.5 m).
+    "lane_change": Scenario(
+        "lane_change",
+        requests=(Request(10.0, -LANE, 5.0), Request(20.0, LANE, 5.0)),
+    ),
+    # A road of left and right bends at 25 m/s on the nonlinear plant, with a
+    # realistic camera, IMU and steering actuator.
+    "curvy_road": Scenario(
+        "curvy_road",
+        duration_s=40.0,
+        model="nonlinear",
+        vehicle="bmw_320i",
+        road=(
+            Segment(100.0, 0.0),
+            Segment(200.0, 0.004),
+            Segment(100.0, 0.0),
+            Segment(200.0, -0.005),
+            Segment(500.0, 0.0),
+        ),
+        speed=((0.0, 25.0),),
+        camera=CameraParams(latency_steps=1, lat_offset_noise_m=0.005, heading_noise_rad=0.0005),
+        imu=ImuParams(yaw_rate_noise_rps=0.001, yaw_rate_bias_rps=0.0005, lat_accel_noise_mps2=0.05),
+        eps=ActuatorParams(tau_s=0.05, rate_limit_rps=0.5, dead_time_steps=1),
+    ),
+    # Speed from 30 down to 15 and back to 25 m/s on a gentle bend, with one
+    # lane change: exercises the speed schedule of the controller.
+    "speed_profile": Scenario(
+        "speed_profile",
+        duration_s=40.0,
+        model="nonlinear",
+        vehicle="bmw_320i",
+        road=(Segment(300.0, 0.0), Segment(400.0, 0.002), Segment(600.0, 0.0)),
+        speed=((0.0, 30.0), (10.0, 30.0), (20.0, 15.0), (30.0, 25.0)),
+        requests=(Request(25.0, LANE, 6.0),),
+        eps=ActuatorParams(tau_s=0.05, rate_limit_rps=0.5, dead_time_steps=1),
+    ),
+}
+
+_TOP = {f.name for f in dataclasses.fields(Scenario)}
+_CAMERA = {"latency_steps": int, "lat_offset_noise_m": float, "heading_noise_rad": float}
+_IMU = {"yaw_rate_noise_rps": float, "yaw_rate_bias_rps": float, "lat_accel_noise_mps2": float}
+_EPS = {
+    "tau_s": float,
+    "rate_limit_rps": float,
+    "dead_time_steps": int,
+    "startup_steps": int,
+    "command_timeout_cycles": float,
+}
+
+
+def _rows(value, keys: dict, where: str) -> list[dict]:
+    if not isinstance(value, list):
+        raise ConfigError(f"{where} must be a list of tables")
+    rows = []
+    for i, row in enumerate(value):
+        if not isinstance(row, dict):
+            raise ConfigError(f"{where}[{i}] must be a table")
+        check_keys(row, keys, f"{where}[{i}]")
+        missing = set(keys) - set(row)
+        if missing:
+            raise ConfigError(f"{where}[{i}] needs {', '.join(sorted(missing))}")
+        rows.append({k: typed(v, keys[k], f"{where}[{i}].{k}") for k, v in row.items()})
+    return rows
+
+
+def scenario_from_dict(doc: dict, default_name: str) -> Scenario:
+    check_keys(doc, _TOP, "")
+    kinds = {"name": str, "duration_s": float, "model": str, "vehicle": str, "lookahead_m": float, "seed": int}
+    values = {k: typed(doc[k], kinds[k], k) for k in kinds if k in doc}
+    values.setdefault("name", default_name)
+    try:
+        if "road" in doc:
+            values["road"] = tuple(Segment(**r) for r in _rows(doc["road"], {"length_m": float, "curvature_1pm": float}, "road"))
+        if "speed" in doc:
+            values["speed"] = tuple((r["t_s"], r["speed_mps"]) for r in _rows(doc["speed"], {"t_s": float, "speed_mps": float}, "speed"))
+        if "requests" in doc:
+            rows = _rows(doc["requests"], {"t_s": float, "target_m": float, "duration_s": float}, "requests")
+            values["requests"] = tuple(Request(**r) for r in rows)
+        if "camera" in doc:
+            values["camera"] = build(CameraParams, doc["camera"], "camera", _CAMERA)
+        if "imu" in doc:
+            values["imu"] = build(ImuParams, doc["imu"], "imu", _IMU)
+        if "eps" in doc:
+            values["eps"] = build(ActuatorParams, doc["eps"], "eps", _EPS)
+        return Scenario(**values)
+    except ConfigError:
+        raise
+    except ValueError as err:
+        raise ConfigError(str(err)) from err
+
+
+def load_scenario(name_or_path: str) -> Scenario:
+    """A built-in scenario by name, or a scenario file (``.toml``)."""
+    if name_or_path in BUILTIN:
+        return BUILTIN[name_or_path]
+    path = Path(name_or_path)
+    if path.suffix != ".toml":
+        raise UserError(f"unknown scenario {name_or_path!r}: built in are {', '.join(BUILTIN)}, or give a .toml file")
+    try:
+        with path.open("rb") as fh:
+            doc = tomllib.load(fh)
+    except FileNotFoundError:
+        raise UserError(f"{path}: no such file") from None
+    except tomllib.TOMLDecodeError as err:
+        raise UserError(f"{path}: not valid TOML: {err}") from None
+    try:
+        return scenario_from_dict(doc, path.stem)
+    except ConfigError as err:
+        raise ConfigError(f"{path}: {err}") from None
