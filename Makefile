@@ -12,10 +12,12 @@ setup: $(VENV)/.installed
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[plot,test]'
+	$(BIN)/python -m pip install --quiet -e '.[plot,plant,test]'
 	touch $@
 
-demo: paper
+demo: setup
+	mkdir -p $(OUT)
+	$(BIN)/hil demo --out $(OUT) --json $(OUT)/demo.json
 
 paper: setup
 	mkdir -p $(OUT)

@@ -58,6 +58,8 @@ class Eps:
             self.state = self.forced_state
         elif self._steps <= self.params.startup_steps:
             self.state = EpsState.NOT_READY
+        elif self.state is EpsState.NOT_READY:
+            self.state = EpsState.READY
         cmd = self.watchdog.latest
         ok = (
             self.state in (EpsState.READY, EpsState.ACTIVE)

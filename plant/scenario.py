@@ -86,7 +86,8 @@ BUILTIN: dict[str, Scenario] = {
         requests=(Request(10.0, -LANE, 5.0), Request(20.0, LANE, 5.0)),
     ),
     # A road of left and right bends at 25 m/s on the nonlinear plant, with a
-    # realistic camera, IMU and steering actuator.
+    # realistic camera, IMU and steering actuator. The bends are as tight as
+    # the paper's steer limit allows: 0.0015 1/m needs 0.004 rad of the 0.007.
     "curvy_road": Scenario(
         "curvy_road",
         duration_s=40.0,
@@ -94,9 +95,9 @@ BUILTIN: dict[str, Scenario] = {
         vehicle="bmw_320i",
         road=(
             Segment(100.0, 0.0),
-            Segment(200.0, 0.004),
+            Segment(200.0, 0.0015),
             Segment(100.0, 0.0),
-            Segment(200.0, -0.005),
+            Segment(200.0, -0.0015),
             Segment(500.0, 0.0),
         ),
         speed=((0.0, 25.0),),

@@ -12,6 +12,12 @@ from hil.can.frames import CameraLane, Imu, LaneQuality
 from plant.vehicles import Pose
 
 
+LANE_RANGE_M = 9.9  # inside the DBC ranges of CAM_LANE and IMU
+HEADING_RANGE_RAD = 0.59
+YAW_RANGE_RPS = 1.29
+ACCEL_RANGE_MPS2 = 19.9
+
+
 @dataclass(frozen=True)
 class CameraParams:
     latency_steps: int = 0
@@ -35,7 +41,12 @@ class Camera:
         p = self.params
         e_psi = pose.e_psi_rad + p.heading_noise_rad * self.rng.standard_normal()
         e_yl = pose.e_y_m + self.L * pose.e_psi_rad + p.lat_offset_noise_m * self.rng.standard_normal()
-        self._pipe.append(CameraLane(e_yl, e_psi, pose.curvature_1pm, LaneQuality.HIGH))
+        # Beyond the camera's range the lane is lost, as a real camera would report it.
+        seen = abs(e_yl) <= LANE_RANGE_M and abs(e_psi) <= HEADING_RANGE_RAD
+        quality = LaneQuality.HIGH if seen else LaneQuality.NONE
+        e_yl = min(max(e_yl, -LANE_RANGE_M), LANE_RANGE_M)
+        e_psi = min(max(e_psi, -HEADING_RANGE_RAD), HEADING_RANGE_RAD)
+        self._pipe.append(CameraLane(e_yl, e_psi, pose.curvature_1pm, quality))
         return self._pipe[0]
 
 
@@ -47,4 +58,4 @@ class ImuModel:
         p = self.params
         r = pose.yaw_rate_rps + p.yaw_rate_bias_rps + p.yaw_rate_noise_rps * self.rng.standard_normal()
         a = pose.lat_accel_mps2 + p.lat_accel_noise_mps2 * self.rng.standard_normal()
-        return Imu(r, a)
+        return Imu(min(max(r, -YAW_RANGE_RPS), YAW_RANGE_RPS), min(max(a, -ACCEL_RANGE_MPS2), ACCEL_RANGE_MPS2))

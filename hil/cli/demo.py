@@ -19,7 +19,7 @@ from pathlib import Path
 
 from hil.bus import host_has_vcan, open_bus
 from hil.can.matrix import CanMatrix
-from hil.config import ControllerConfig
+from hil.config import ControllerConfig, EstimatorConfig
 from hil.controller import Controller, warm_up
 from hil.errors import UserError
 from hil.service import Service
@@ -46,8 +46,27 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
 
 
 def controller_config_for(scenario) -> ControllerConfig:
-    """The controller's configuration matching the scenario's vehicle."""
-    return replace(ControllerConfig(), vehicle=PRESETS[scenario.vehicle], lookahead_m=scenario.lookahead_m)
+    """The controller's configuration for a scenario: its vehicle, look-ahead,
+    and the latencies it knows of (camera delay; EPS dead time plus its lag,
+    rounded to periods)."""
+    dt_s = ControllerConfig().timing.period_ms / 1e3
+    estimator = EstimatorConfig(
+        camera_latency_steps=scenario.camera.latency_steps,
+        actuator_latency_steps=scenario.eps.dead_time_steps + int(round(scenario.eps.tau_s / dt_s)),
+    )
+    return replace(
+        ControllerConfig(), vehicle=PRESETS[scenario.vehicle], lookahead_m=scenario.lookahead_m, estimator=estimator
+    )
+
+
+def config_toml(config: ControllerConfig) -> str:
+    """The parts of ``config`` that the demo sets, as a file for ``hil run --config``."""
+    v, e = config.vehicle, config.estimator
+    lines = [f"lookahead_m = {config.lookahead_m!r}", "", "[vehicle]"]
+    lines += [f"{name} = {getattr(v, name)!r}" for name in v.__dataclass_fields__]
+    lines += ["", "[estimator]", f"camera_latency_steps = {e.camera_latency_steps}"]
+    lines += [f"actuator_latency_steps = {e.actuator_latency_steps}", ""]
+    return "\n".join(lines)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -62,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"cannot write {args.json}: directory {args.json.parent} does not exist")
     if not args.in_process and host_has_vcan(args.channel):
         print(f"{args.channel} found: plant and controller run as two processes on SocketCAN")
-        summary, series = run_two_processes(args.scenario, args.channel, out)
+        summary, series = run_two_processes(args.scenario, controller_config_for(scenario), args.channel, out)
     else:
         print("no vcan0 on this host: plant and controller run in this process on python-can's virtual bus")
         summary, series = run_in_process(scenario, out)
@@ -109,12 +128,16 @@ def run_in_process(scenario, out: Path | None, channel: str = "hil-demo") -> tup
     return summary, series
 
 
-def run_two_processes(scenario: str, channel: str, out: Path | None) -> tuple[dict, Path]:
+def run_two_processes(
+    scenario: str, config: ControllerConfig, channel: str, out: Path | None
+) -> tuple[dict, Path]:
     """``hil run`` and ``plant run`` as child processes on SocketCAN, in lock-step."""
     work = out or Path(tempfile.mkdtemp())
     summary_path, series = work / "demo_summary.json", work / "demo_series.csv"
+    config_path = work / "demo_controller.toml"
+    config_path.write_text(config_toml(config))
     bus = ["--interface", "socketcan", "--channel", channel]
-    controller = subprocess.Popen([sys.executable, "-m", "hil", "run", *bus, "--lockstep"])
+    controller = subprocess.Popen([sys.executable, "-m", "hil", "run", "--config", str(config_path), *bus, "--lockstep"])
     try:
         plant = subprocess.run(
             [

@@ -1,0 +1,186 @@
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from hil.can import frames as F
+from hil.can.codec import Codec
+from hil.config import ControllerConfig, TimingConfig
+from hil.controller import REASON_DRIVER_OVERRIDE, REASON_EPS_NOT_READY, Controller
+
+MS = 1_000_000
+S = F.ControllerState
+
+
+class Rig:
+    """A controller fed with hand-made frames on a fabricated clock."""
+
+    def __init__(self, **timing):
+        config = replace(ControllerConfig(), timing=replace(TimingConfig(), **timing))
+        self.ctl = Controller(config)
+        self.codec = Codec(self.ctl.matrix)  # the senders' side, with their own counters
+        self.k = 0
+        self.lane = F.CameraLane(0.2, 0.0, 0.0, F.LaneQuality.HIGH)
+        self.eps = F.EpsStatus(F.EpsState.READY, 0.0, 0.0)
+        self.imu = F.Imu(0.0, 0.0)
+        self.send = {"CAM_LANE", "IMU", "VEH_SPEED", "EPS_STATUS"}
+
+    @property
+    def t(self):
+        return self.k * 10 * MS
+
+    def feed(self, record):
+        self.ctl.on_frame(*self.codec.encode(record), self.t)
+
+    def step(self):
+        if "IMU" in self.send:
+            self.feed(self.imu)
+        if "VEH_SPEED" in self.send and self.k % 2 == 0:
+            self.feed(F.VehicleSpeed(30.0))
+        if "EPS_STATUS" in self.send:
+            self.feed(self.eps)
+        if "CAM_LANE" in self.send:
+            self.feed(self.lane)
+        result = self.ctl.tick(self.t)
+        decoded = self.codec.decode(*result.frame)
+        assert decoded.ok  # what goes on the bus is always a well-formed, protected frame
+        self.k += 1
+        return result
+
+    def run(self, n):
+        return [self.step() for _ in range(n)]
+
+
+def test_init_until_inputs_valid_then_ready_then_active():
+    rig = Rig(ready_cycles=10)
+    rig.send = set()
+    first = rig.run(3)
+    assert all(r.state is S.INIT and not r.command.active for r in first)
+    rig.send = {"CAM_LANE", "IMU", "VEH_SPEED", "EPS_STATUS"}
+    results = rig.run(16)
+    states = [r.state for r in results]
+    assert states[0] is S.INIT  # VEH_SPEED (20 ms) has not come yet
+    results, states = results[1:], states[1:]
+    assert states[:10] == [S.READY] * 10  # warm-up cycles: solving, not requesting
+    assert all(not r.command.active for r in results[:10])
+    assert states[10:] == [S.ACTIVE] * 5
+    assert all(r.command.active for r in results[10:])
+    assert all(r.solved for r in results)
+
+
+def test_active_request_steers_toward_the_lane_within_the_limits():
+    rig = Rig()
+    results = rig.run(40)
+    active = [r.command.angle_rad for r in results if r.command.active]
+    assert active and active[-1] > 0  # e_yL = +0.2 m: the lane centre is to the left, so steer left
+    steps = np.diff([0.0] + active)
+    assert np.abs(steps).max() <= 0.0007 + 1e-12
+    assert np.abs(active).max() <= 0.007 + 1e-12
+
+
+def test_losing_the_camera_holds_then_ramps_out_then_releases():
+    rig = Rig(hold_cycles=5)
+    rig.run(40)
+    held = rig.ctl._command.angle_rad
+    assert abs(held) > 0.001
+    rig.send.discard("CAM_LANE")
+    results = rig.run(40)
+    # The camera times out 2.5 periods after its last frame, i.e. on the third cycle.
+    degraded = [i for i, r in enumerate(results) if r.state is S.DEGRADED]
+    first = degraded[0]
+    assert first <= 3
+    assert results[first].reason == 2  # CAM_LANE (index 0) timed out: 16 * 0 + TIMEOUT
+    hold = [r.command.angle_rad for r in results[first : first + 5]]
+    assert hold == pytest.approx([held] * 5) and all(r.command.active for r in results[first : first + 5])
+    ramp = [r.command for r in results[first + 5 :]]
+    angles = [c.angle_rad for c in ramp]
+    assert np.all(np.abs(np.diff([held] + angles)) <= 0.0007 + 1e-12)
+    released = [i for i, c in enumerate(ramp) if not c.active]
+    assert released, "the request flag must go off after the ramp"
+    assert angles[released[0]] == 0.0 and all(a == 0.0 for a in angles[released[0] - 1 : released[0] + 1])
+    assert results[-1].state is S.INIT
+
+
+def test_return_to_active_only_through_ready():
+    rig = Rig(ready_cycles=10)
+    rig.run(40)
+    rig.send.discard("CAM_LANE")
+    rig.run(30)
+    rig.send.add("CAM_LANE")
+    results = rig.run(20)
+    states = [r.state for r in results]
+    first_active = states.index(S.ACTIVE)
+    assert set(states[:first_active]) <= {S.INIT, S.READY} and states[first_active - 1] is S.READY
+    # The camera recovers only after recover_frames good frames, then 10 READY cycles.
+    assert states[first_active - 10 : first_active] == [S.READY] * 10
+
+
+def test_eps_not_ready_blocks_steering():
+    rig = Rig()
+    rig.eps = F.EpsStatus(F.EpsState.NOT_READY, 0.0, 0.0)
+    results = rig.run(30)
+    assert all(r.state is S.INIT and not r.command.active for r in results)
+    assert results[-1].reason == REASON_EPS_NOT_READY
+
+
+def test_driver_override_hands_back():
+    rig = Rig()
+    rig.run(30)
+    rig.eps = F.EpsStatus(F.EpsState.ACTIVE, 0.001, 5.0)
+    results = rig.run(30)
+    assert results[0].state is S.DEGRADED and results[0].reason == REASON_DRIVER_OVERRIDE
+    assert not results[-1].command.active
+
+
+def test_an_internal_error_is_fault_with_no_request(monkeypatch):
+    rig = Rig()
+    rig.run(30)
+
+    def boom(*_args, **_kw):
+        raise RuntimeError("numerics exploded")
+
+    monkeypatch.setattr(rig.ctl.estimator, "update", boom)
+    results = rig.run(5)
+    assert all(r.state is S.FAULT and not r.command.active and r.command.angle_rad == 0.0 for r in results)
+    assert results[0].reason == 63
+
+
+def test_a_nan_from_the_solver_never_leaves(monkeypatch):
+    rig = Rig()
+    rig.run(30)
+    point = rig.ctl.schedule.at(30.0)
+    real = point.mpc.solve
+
+    def nan_solve(*args, **kwargs):
+        sol = real(*args, **kwargs)
+        return sol._replace(u0=math.nan)
+
+    monkeypatch.setattr(point.mpc, "solve", nan_solve)
+    results = rig.run(10)
+    assert all(math.isfinite(r.command.angle_rad) for r in results)
+
+
+def test_status_frame_reports_the_cycle():
+    rig = Rig()
+    rig.run(20)
+    frame = rig.ctl.status(cycle_time_us=123, deadline_missed=True)
+    status = rig.codec.decode(*frame).record
+    assert status.state is S.ACTIVE and status.cycle_time_us == 123 and status.deadline_misses == 1
+    assert status.qp_iterations > 0
+
+
+def test_release_is_an_inactive_command():
+    rig = Rig()
+    rig.run(20)
+    cmd = rig.codec.decode(*rig.ctl.release()).record
+    assert cmd == F.SteerCommand(0.0, False)
+
+
+def test_garbage_on_the_bus_changes_nothing(rng):
+    rig = Rig()
+    rig.run(20)
+    before = rig.ctl._command
+    for _ in range(2000):
+        rig.ctl.on_frame(int(rng.integers(0, 0x800)), rng.bytes(int(rng.integers(0, 9))), rig.t)
+    assert rig.ctl.state is S.ACTIVE and rig.ctl._command == before

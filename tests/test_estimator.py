@@ -1,0 +1,71 @@
+import numpy as np
+import pytest
+
+from hil.config import EstimatorConfig
+from hil.estimator import LateralEstimator, steady_state_gain
+
+
+def run(fine_model, config, steps=400, camera_latency=0, actuator_latency=0, seed=0):
+    """Simulate the linear plant with latencies; return (true states, estimates)."""
+    rng = np.random.default_rng(seed)
+    est = LateralEstimator(config)
+    K = steady_state_gain(fine_model, config)
+    x = np.array([0.3, 0.1, 0.01, 0.0])
+    sent = [0.0] * (actuator_latency + 1)
+    ys = []
+    truth, estimates = [], []
+    for k in range(steps):
+        ys.append(fine_model.C @ x)
+        cam = ys[-1 - camera_latency] if k >= camera_latency else None  # the camera is late...
+        yaw = ys[-1][2]  # ...the IMU is not
+        x_hat = est.update(fine_model, K, None if cam is None else (cam[0], cam[1]), yaw, 0.0)
+        u = 0.002 * np.sin(0.02 * k) + 0.001 * rng.standard_normal()
+        est.commanded(u)
+        sent.append(u)
+        truth.append(x.copy())
+        estimates.append(x_hat)
+        x = fine_model.step(x, sent[-1 - actuator_latency])
+    return np.array(truth), np.array(estimates)
+
+
+def test_the_unmeasured_lateral_speed_is_reconstructed(fine_model):
+    truth, est = run(fine_model, EstimatorConfig())
+    # After the transient the estimate of de_y/dt (not measured) tracks the truth.
+    np.testing.assert_allclose(est[100:, 1], truth[100:, 1], atol=2e-3)
+    np.testing.assert_allclose(est[100:, [0, 2, 3]], truth[100:, [0, 2, 3]], atol=1e-4)
+
+
+def test_camera_latency_is_compensated(fine_model):
+    # The camera reports what was 3 periods ago; the estimate is still of now.
+    truth, est = run(fine_model, EstimatorConfig(camera_latency_steps=3), camera_latency=3)
+    np.testing.assert_allclose(est[100:], truth[100:], atol=2e-3)
+
+
+def test_actuator_latency_is_compensated(fine_model):
+    # With commands taking 2 periods to act, the MPC must start from the state
+    # 2 periods ahead: the estimate then equals the truth 2 steps later.
+    d = 2
+    truth, est = run(fine_model, EstimatorConfig(actuator_latency_steps=d), actuator_latency=d)
+    np.testing.assert_allclose(est[100:-d], truth[100 + d :], atol=2e-3)
+
+
+def test_uncompensated_latency_is_visibly_worse(fine_model):
+    truth, good = run(fine_model, EstimatorConfig(camera_latency_steps=3), camera_latency=3)
+    _, bad = run(fine_model, EstimatorConfig(camera_latency_steps=0), camera_latency=3)
+    err_good = np.abs(good[100:, 0] - truth[100:, 0]).max()
+    err_bad = np.abs(bad[100:, 0] - truth[100:, 0]).max()
+    assert err_bad > 5 * err_good
+
+
+def test_gain_is_stabilising(fine_model):
+    K = steady_state_gain(fine_model, EstimatorConfig())
+    # Error dynamics of the a-priori estimate: (I - K C) Phi.
+    A_err = (np.eye(4) - K @ fine_model.C) @ fine_model.Phi
+    assert np.abs(np.linalg.eigvals(A_err)).max() < 1.0
+
+
+def test_first_measurement_initialises_the_state(fine_model):
+    est = LateralEstimator(EstimatorConfig())
+    K = steady_state_gain(fine_model, EstimatorConfig())
+    x = est.update(fine_model, K, (0.5, 0.02), 0.01, 0.0)
+    assert x[0] == pytest.approx(0.5) and x[2] == pytest.approx(0.02) and x[3] == pytest.approx(0.01)

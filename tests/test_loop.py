@@ -1,0 +1,69 @@
+"""Plant and controller together over python-can's virtual bus, in lock-step."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from hil.cli.demo import controller_config_for, run_in_process
+from hil.closed_loop import case_summary, simulate
+from hil.presets import PAPER_CASES, PAPER_EXPERIMENT
+from plant.scenario import load_scenario
+
+
+@pytest.fixture(scope="module")
+def lane_change_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    return run_in_process(load_scenario("lane_change"), out, channel="test-loop-1")
+
+
+def test_linear_lockstep_matches_hil_paper_case_a(lane_change_run):
+    summary, _ = lane_change_run
+    paper = case_summary(PAPER_CASES["A"], simulate(PAPER_EXPERIMENT, PAPER_CASES["A"]))
+    # Through CAN the state is estimated from quantised frames and the
+    # manoeuvre is known from its request on, not before: close, not equal.
+    assert summary["rms_eyL_error_m"] == pytest.approx(paper["rms_eyL_error_m"], rel=0.05)
+    assert summary["max_eyL_error_m"] == pytest.approx(paper["max_eyL_error_m"], rel=0.05)
+    assert summary["max_abs_steer_rad"] == pytest.approx(paper["max_abs_steer_rad"], abs=1e-6)
+    assert summary["frames"]["lost_commands"] == 0
+    assert summary["frames"]["commands"] == 3000
+
+
+def test_every_cycle_reports_its_time(lane_change_run):
+    summary, _ = lane_change_run
+    ctl = summary["controller"]
+    assert ctl["status_frames"] >= 2999
+    assert 0 < ctl["cycle_us"]["p50"] <= ctl["cycle_us"]["max"]
+
+
+def test_the_time_series_follows_the_reference(lane_change_run):
+    _, series = lane_change_run
+    data = np.genfromtxt(series, delimiter=",", names=True)
+    assert len(data) == 3000
+    assert data["e_yL_m"][-1] == pytest.approx(-3.5, abs=0.01)
+    assert np.abs(data["e_yL_ref_m"] - data["e_yL_m"]).max() < 0.15
+
+
+def test_the_can_log_is_readable_by_python_can(lane_change_run, tmp_path):
+    import can
+
+    summary, series = lane_change_run
+    frames = list(can.LogReader(str(series.parent / "demo.log")))
+    assert len(frames) >= summary["frames"]["sent"]
+    assert {f.arbitration_id for f in frames} >= {0x100, 0x120, 0x130, 0x140, 0x150, 0x180, 0x200, 0x7F0}
+
+
+def test_lockstep_is_deterministic():
+    scenario = replace(load_scenario("lane_change"), duration_s=12.0)
+    a, sa = run_in_process(scenario, None, channel="test-loop-2")
+    b, sb = run_in_process(scenario, None, channel="test-loop-3")
+    assert a["rms_eyL_error_m"] == b["rms_eyL_error_m"]
+    assert sa.read_text() == sb.read_text()
+
+
+def test_nonlinear_plant_with_latencies_tracks_the_curvy_road():
+    scenario = replace(load_scenario("curvy_road"), duration_s=20.0)
+    summary, _ = run_in_process(scenario, None, channel="test-loop-4")
+    assert summary["rms_eyL_error_m"] < 0.05
+    assert summary["max_eyL_error_m"] < 0.2
+    assert controller_config_for(scenario).estimator.actuator_latency_steps == 6
