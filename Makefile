@@ -5,7 +5,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 OUT ?= out
 
-.PHONY: setup demo paper test clean
+.PHONY: setup demo paper test test-host clean
 
 setup: $(VENV)/.installed
 
@@ -23,8 +23,14 @@ paper: setup
 	mkdir -p $(OUT)
 	$(BIN)/hil paper --out $(OUT) --json $(OUT)/paper.json
 
+# Host tests, then the tests on real SocketCAN: directly where the kernel has
+# vcan0, else in a small VM (tests/vcan/run.sh; ../shared/VCAN.md).
 test: setup
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -m "not vcan"
+	VENV=$(abspath $(VENV)) tests/vcan/run.sh
+
+test-host: setup
+	$(BIN)/python -m pytest -q -m "not vcan"
 
 clean:
 	rm -rf $(VENV) $(OUT) *.egg-info

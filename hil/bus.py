@@ -16,7 +16,9 @@ def open_bus(kwargs: dict[str, Any] | None) -> can.BusABC:
     kwargs = dict(kwargs or {})
     interface = kwargs.get("interface")
     if interface is not None and interface not in can.VALID_INTERFACES:
-        raise UserError(f"unknown CAN interface {interface!r} (python-can knows: {', '.join(sorted(can.VALID_INTERFACES))})")
+        raise UserError(
+            f"unknown CAN interface {interface!r} (python-can knows: {', '.join(sorted(can.VALID_INTERFACES))})"
+        )
     try:
         return can.Bus(**kwargs)
     except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as err:

@@ -110,7 +110,9 @@ def simulate(
     )
 
 
-def saturated_intervals(t: np.ndarray, u: np.ndarray, u_max: float, tol: float = SATURATION_TOL_RAD) -> list[list[float]]:
+def saturated_intervals(
+    t: np.ndarray, u: np.ndarray, u_max: float, tol: float = SATURATION_TOL_RAD
+) -> list[list[float]]:
     """``[[t_start, t_end], ...]`` of the runs of samples with ``|u|`` within ``tol`` of ``u_max``."""
     sat = np.abs(u) >= u_max - tol
     edges = np.diff(sat.astype(int), prepend=0, append=0)

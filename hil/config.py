@@ -19,14 +19,15 @@ from typing import Any
 
 from hil.can.matrix import DEFAULT_DBC
 from hil.can.validity import ValidityConfig
-from hil.errors import UserError
-from hil.tables import ConfigError, build as _build, check_keys as _check_keys, typed as _typed
 from hil.mpc import MpcConfig
 from hil.prediction import Horizon
 from hil.presets import PAPER_CASES, PAPER_LOOKAHEAD_M
 from hil.qp import SolverSettings
+from hil.tables import ConfigError
+from hil.tables import build as _build
+from hil.tables import check_keys as _check_keys
+from hil.tables import typed as _typed
 from hil.vehicle import SEDAN, VehicleParams
-
 
 
 @dataclass(frozen=True)
@@ -222,5 +223,3 @@ def load_config(path: str | Path) -> ControllerConfig:
 
 def default_config(**overrides) -> ControllerConfig:
     return dataclasses.replace(ControllerConfig(), **overrides)
-
-

@@ -50,7 +50,7 @@ class DiscreteModel:
     def step(self, x: np.ndarray, u: float, psi_dot_d: float = 0.0) -> np.ndarray:
         return self.Phi @ x + self.Gamma2 * u + self.Gammaq * psi_dot_d
 
-    def repeated(self, n: int) -> "DiscreteModel":
+    def repeated(self, n: int) -> DiscreteModel:
         """The model over ``n`` steps with the input held (eq. 3):
         ``Phi~ = Phi^n``, ``Gamma~ = sum_{i<n} Phi^i Gamma``."""
         if n < 1:

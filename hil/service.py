@@ -24,6 +24,10 @@ from hil.controller import Controller
 
 log = logging.getLogger(__name__)
 
+#: Tries per frame: a full transmit queue (ENOBUFS) usually clears within one
+#: frame time; python-can waits up to the send timeout for writability.
+SEND_ATTEMPTS = 3
+
 
 @dataclass
 class ServiceStats:
@@ -112,11 +116,16 @@ class Service:
 
     def _send(self, frame: tuple[int, bytes]) -> None:
         frame_id, data = frame
-        try:
-            self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False), timeout=0.005)
-        except can.CanError as err:
-            self.stats.send_errors += 1
-            now = self.clock_ns()
-            if now - self._last_send_error_log > 1_000_000_000:  # at most once a second
-                self._last_send_error_log = now
-                log.warning("cannot send frame 0x%03X (%d so far): %s", frame_id, self.stats.send_errors, err)
+        msg = can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
+        error: can.CanError | None = None
+        for _ in range(SEND_ATTEMPTS):
+            try:
+                self.bus.send(msg, timeout=0.002)
+                return
+            except can.CanError as err:  # e.g. ENOBUFS: the interface queue is full for a moment
+                error = err
+        self.stats.send_errors += 1
+        now = self.clock_ns()
+        if now - self._last_send_error_log > 1_000_000_000:  # at most once a second
+            self._last_send_error_log = now
+            log.warning("cannot send frame 0x%03X (%d so far): %s", frame_id, self.stats.send_errors, error)

@@ -44,7 +44,11 @@ def record_ticks(experiment: Experiment, config: MpcConfig) -> list[Tick]:
     offsets = config.horizon.output_offsets * experiment.dt_s
     u_prev = np.concatenate([[0.0], traj.u[:-1]])
     return [
-        Tick(traj.x[k], float(u_prev[k]), experiment.profile.outputs(t + offsets, experiment.vx_mps, experiment.lookahead_m))
+        Tick(
+            traj.x[k],
+            float(u_prev[k]),
+            experiment.profile.outputs(t + offsets, experiment.vx_mps, experiment.lookahead_m),
+        )
         for k, t in enumerate(traj.t)
     ]
 

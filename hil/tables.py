@@ -6,6 +6,7 @@ Shared by the controller's configuration and the plant's scenario files.
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 from hil.errors import UserError
 

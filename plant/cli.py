@@ -26,9 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="plant", description="Vehicle, steering and sensor emulator on CAN.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     run = sub.add_parser("run", help="drive a scenario over the bus", description="Drive a scenario over the bus.")
-    run.add_argument(
-        "--scenario", default="lane_change", help=f"built-in name ({', '.join(BUILTIN)}) or a .toml file"
-    )
+    run.add_argument("--scenario", default="lane_change", help=f"built-in name ({', '.join(BUILTIN)}) or a .toml file")
     run.add_argument("--interface", default=None, help="python-can interface (default: python-can's configuration)")
     run.add_argument("--channel", default=None, help="python-can channel, e.g. vcan0")
     mode = run.add_mutually_exclusive_group()
@@ -86,7 +84,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: stop.set())
     try:
         summary = PlantNode(
-            emulator, bus, lockstep=args.lockstep,
+            emulator,
+            bus,
+            lockstep=args.lockstep,
             command_timeout_s=args.command_timeout,
             startup_timeout_s=args.startup_timeout,
             logger=logger,

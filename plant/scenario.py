@@ -153,9 +153,13 @@ def scenario_from_dict(doc: dict, default_name: str) -> Scenario:
     values.setdefault("name", default_name)
     try:
         if "road" in doc:
-            values["road"] = tuple(Segment(**r) for r in _rows(doc["road"], {"length_m": float, "curvature_1pm": float}, "road"))
+            values["road"] = tuple(
+                Segment(**r) for r in _rows(doc["road"], {"length_m": float, "curvature_1pm": float}, "road")
+            )
         if "speed" in doc:
-            values["speed"] = tuple((r["t_s"], r["speed_mps"]) for r in _rows(doc["speed"], {"t_s": float, "speed_mps": float}, "speed"))
+            values["speed"] = tuple(
+                (r["t_s"], r["speed_mps"]) for r in _rows(doc["speed"], {"t_s": float, "speed_mps": float}, "speed")
+            )
         if "requests" in doc:
             rows = _rows(doc["requests"], {"t_s": float, "target_m": float, "duration_s": float}, "requests")
             values["requests"] = tuple(Request(**r) for r in rows)

@@ -11,7 +11,6 @@ import numpy as np
 from hil.can.frames import CameraLane, Imu, LaneQuality
 from plant.vehicles import Pose
 
-
 LANE_RANGE_M = 9.9  # inside the DBC ranges of CAM_LANE and IMU
 HEADING_RANGE_RAD = 0.59
 YAW_RANGE_RPS = 1.29

@@ -99,8 +99,8 @@ def test_piqp_agrees_with_an_active_set_solver(fine_model, rng, name):
         assert sol.ok, sol.status
         np.testing.assert_allclose(sol.du, du_ref, atol=TOL_DU)
         assert sol.u0 == pytest.approx(u_prev + du_ref[0], abs=TOL_DU)
-        cost = lambda du: 0.5 * du @ H @ du + f @ du  # noqa: E731
-        assert cost(sol.du) == pytest.approx(cost(du_ref), rel=TOL_COST_REL, abs=1e-12)
+        cost, cost_ref = (0.5 * du @ H @ du + f @ du for du in (sol.du, du_ref))
+        assert cost == pytest.approx(cost_ref, rel=TOL_COST_REL, abs=1e-12)
         assert constraint_violation(lifted, cfg, x, u_prev, ref, sol.du) < 1e-6
         if np.any(multipliers[meq:] > 1e-12):
             n_active += 1

@@ -34,7 +34,7 @@ def test_unknown_scenario_is_a_clear_error():
 def test_scenario_file(tmp_path):
     path = tmp_path / "s.toml"
     path.write_text(
-        'duration_s = 5\nroad = [{length_m = 100, curvature_1pm = 0.001}]\n'
+        "duration_s = 5\nroad = [{length_m = 100, curvature_1pm = 0.001}]\n"
         "requests = [{t_s = 1, target_m = 1.0, duration_s = 3}]\n[eps]\ntau_s = 0.02\n"
     )
     s = load_scenario(str(path))

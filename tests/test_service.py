@@ -78,7 +78,9 @@ def test_a_late_camera_still_gets_a_command_in_time_and_the_end_is_inactive():
     bus.recv = recv
     stats = service.run(stop)
     cmd_id = controller.matrix["EPS_CMD"].frame_id
-    commands = [(t, codec.decode(m.arbitration_id, bytes(m.data)).record) for t, m in bus.sent if m.arbitration_id == cmd_id]
+    commands = [
+        (t, codec.decode(m.arbitration_id, bytes(m.data)).record) for t, m in bus.sent if m.arbitration_id == cmd_id
+    ]
     times = [t for t, _ in commands]
     # Camera ticks every 10 ms until 300 ms, then the 12 ms timer: never a gap longer than that.
     assert max(b - a for a, b in zip(times, times[1:])) <= 12 * MS

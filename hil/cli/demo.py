@@ -128,16 +128,16 @@ def run_in_process(scenario, out: Path | None, channel: str = "hil-demo") -> tup
     return summary, series
 
 
-def run_two_processes(
-    scenario: str, config: ControllerConfig, channel: str, out: Path | None
-) -> tuple[dict, Path]:
+def run_two_processes(scenario: str, config: ControllerConfig, channel: str, out: Path | None) -> tuple[dict, Path]:
     """``hil run`` and ``plant run`` as child processes on SocketCAN, in lock-step."""
     work = out or Path(tempfile.mkdtemp())
     summary_path, series = work / "demo_summary.json", work / "demo_series.csv"
     config_path = work / "demo_controller.toml"
     config_path.write_text(config_toml(config))
     bus = ["--interface", "socketcan", "--channel", channel]
-    controller = subprocess.Popen([sys.executable, "-m", "hil", "run", "--config", str(config_path), *bus, "--lockstep"])
+    controller = subprocess.Popen(
+        [sys.executable, "-m", "hil", "run", "--config", str(config_path), *bus, "--lockstep"]
+    )
     try:
         plant = subprocess.run(
             [

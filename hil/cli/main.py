@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import sys
-
 import logging
+import sys
 
 from hil.cli import demo, paper, run, tune
 from hil.errors import UserError

@@ -25,7 +25,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     results = sweep(PAPER_EXPERIMENT, PAPER_CASES[args.case], default_grid())
-    print(f"case {args.case}: {'setting':<66}{'p50 us':>8}{'p99 us':>8}{'iter p50':>9}{'max':>5}{'fails':>6}  max|du0 err| rad")
+    header = f"{'setting':<66}{'p50 us':>8}{'p99 us':>8}{'iter p50':>9}{'max':>5}{'fails':>6}  max|du0 err| rad"
+    print(f"case {args.case}: {header}")
     for r in results:
         print(
             f"{'':8}{r.label:<66}{r.solve_us_p50:>8.1f}{r.solve_us_p99:>8.1f}{r.iterations_p50:>9.0f}"

@@ -1,0 +1,30 @@
+# Controller and plant emulator on the host's vcan0 (or a real CAN interface:
+# change `channel` in docker/hil.toml and the plant's command).
+#
+# On the host, once:  sudo modprobe vcan && sudo ip link add dev vcan0 type vcan && sudo ip link set up vcan0
+# Then, from the repository root:  docker compose -f docker/compose.yaml up --build
+services:
+  controller:
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+      target: controller
+    network_mode: host          # SocketCAN interfaces live in the host's network namespace
+    cap_add:
+      - NET_RAW                 # raw CAN sockets
+      - SYS_NICE                # optional SCHED_FIFO priority of the control loop
+      - IPC_LOCK                # optional memory locking
+    stop_signal: SIGTERM        # the controller sends a final inactive command, then exits
+    stop_grace_period: 5s
+    restart: on-failure
+  plant:
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+      target: plant
+    network_mode: host
+    cap_add:
+      - NET_RAW
+    command: ["--interface", "socketcan", "--channel", "vcan0", "--realtime", "--scenario", "lane_change"]
+    depends_on:
+      - controller

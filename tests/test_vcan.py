@@ -1,0 +1,144 @@
+"""Plant and controller as two processes on real SocketCAN (vcan0).
+
+Run where the kernel has vcan (a Linux laptop, a gateway), or in the small VM
+of tests/vcan/run.sh, which is how CI runs them (../shared/VCAN.md). They are
+lock-step, so they do not depend on the speed of the machine (the VM is about
+20 times slower than the host).
+"""
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import can
+import pytest
+
+from hil.bus import host_has_vcan
+
+pytestmark = pytest.mark.vcan
+CHANNEL = "vcan0"
+
+
+@pytest.fixture(scope="module")
+def vcan0():
+    if not host_has_vcan(CHANNEL):
+        if os.environ.get("HIL_REQUIRE_VCAN") == "1":
+            pytest.fail(f"{CHANNEL} is required here (HIL_REQUIRE_VCAN=1) but missing")
+        pytest.skip(f"no {CHANNEL} on this host: run tests/vcan/run.sh")
+    return CHANNEL
+
+
+def start_controller(channel, *extra):
+    return subprocess.Popen(
+        [sys.executable, "-m", "hil", "run", "--interface", "socketcan", "--channel", channel, "--lockstep", *extra],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+
+
+def run_plant(channel, tmp_path, duration="4", *extra):
+    summary = tmp_path / "summary.json"
+    log = tmp_path / "run.log"
+    proc = subprocess.run(
+        [
+            sys.executable, "-m", "plant", "run", "--interface", "socketcan", "--channel", channel, "--lockstep",
+            "--duration", duration, "--json", str(summary), "--log", str(log), "--command-timeout", "30", *extra,
+        ],
+        capture_output=True, text=True, timeout=1800,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return json.loads(summary.read_text()), log
+
+
+def stop(controller):
+    controller.terminate()
+    out, _ = controller.communicate(timeout=120)
+    return controller.returncode, out
+
+
+def test_two_processes_close_the_loop_over_vcan(vcan0, tmp_path):
+    controller = start_controller(vcan0)
+    try:
+        summary, log = run_plant(vcan0, tmp_path, "4")
+    finally:
+        rc, out = stop(controller)
+    assert rc == 0, out
+    assert summary["frames"]["commands"] >= 400 and summary["frames"]["lost_commands"] == 0
+    assert summary["controller"]["status_frames"] >= 399
+    assert summary["rms_eyL_error_m"] < 0.01  # lane keeping on a straight road, before the lane change
+    frames = list(can.LogReader(str(log)))
+    assert {0x100, 0x120, 0x200} <= {f.arbitration_id for f in frames}
+    assert "stopped after" in out  # SIGTERM: a clean shutdown, with its final inactive command
+
+
+def test_the_final_command_on_sigterm_is_inactive(vcan0):
+    with can.Bus(interface="socketcan", channel=vcan0, can_filters=[{"can_id": 0x100, "can_mask": 0x7FF}]) as bus:
+        controller = start_controller(vcan0)
+        time.sleep(1.0)
+        deadline = time.monotonic() + 300
+        # Wait until the controller is up (it answers nothing without frames, so look at its output).
+        while controller.poll() is None and time.monotonic() < deadline:
+            line = controller.stdout.readline()
+            if "controller running" in line:
+                break
+        rc, out = stop(controller)
+        assert rc == 0, out
+        msg = bus.recv(timeout=10)
+    assert msg is not None, "no EPS_CMD after SIGTERM"
+    from hil.can.codec import Codec
+    from hil.can.matrix import CanMatrix
+
+    record = Codec(CanMatrix()).decode(msg.arbitration_id, bytes(msg.data)).record
+    assert record.active is False
+
+
+def test_kernel_filters_deliver_only_what_was_asked(vcan0):
+    with (
+        can.Bus(interface="socketcan", channel=vcan0, can_filters=[{"can_id": 0x120, "can_mask": 0x7FF}]) as rx,
+        can.Bus(interface="socketcan", channel=vcan0) as tx,
+    ):
+        for frame_id in (0x100, 0x120, 0x130, 0x120):
+            tx.send(can.Message(arbitration_id=frame_id, data=bytes(8), is_extended_id=False))
+        got = []
+        while (msg := rx.recv(timeout=1.0)) is not None:
+            got.append(msg.arbitration_id)
+    assert got == [0x120, 0x120]
+
+
+def test_garbage_on_the_bus_does_not_disturb_the_loop(vcan0, tmp_path):
+    controller = start_controller(vcan0)
+    flood = subprocess.Popen(
+        [sys.executable, "-c", FLOOD, vcan0], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        summary, _ = run_plant(vcan0, tmp_path, "3")
+    finally:
+        flood.terminate()
+        flood.wait(timeout=60)
+        rc, out = stop(controller)
+    assert rc == 0, out
+    assert summary["frames"]["lost_commands"] == 0
+    assert summary["rms_eyL_error_m"] < 0.01
+
+
+# Random IDs, lengths and payloads, and our own IDs with bad CRCs: bursts of 20
+# frames every 10 ms (2000 frames/s, a quarter of a 500 kbit/s bus). A flood
+# beyond the bus's capacity is issue 6's (and needs arbitration vcan lacks).
+FLOOD = """
+import random, sys, time, can
+bus = can.Bus(interface="socketcan", channel=sys.argv[1])
+rng = random.Random(7)
+ids = [0x100, 0x120, 0x130, 0x140, 0x150, 0x180, 0x7F0]
+while True:
+    for _ in range(20):
+        fid = rng.choice(ids) if rng.random() < 0.5 else rng.randrange(0x800)
+        data = bytes(rng.randrange(256) for _ in range(rng.randrange(9)))
+        try:
+            bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+        except can.CanError:
+            pass
+    time.sleep(0.01)
+"""
