@@ -23,6 +23,7 @@ from hil.mpc import MpcConfig
 from hil.prediction import Horizon
 from hil.presets import PAPER_CASES, PAPER_LOOKAHEAD_M
 from hil.qp import SolverSettings
+from hil.realtime import RealtimeConfig
 from hil.tables import ConfigError
 from hil.tables import build as _build
 from hil.tables import check_keys as _check_keys
@@ -97,6 +98,7 @@ class ControllerConfig:
     validity: ValidityConfig = ValidityConfig()
     estimator: EstimatorConfig = EstimatorConfig()
     timing: TimingConfig = TimingConfig()
+    realtime: RealtimeConfig = RealtimeConfig()
     log_level: str = "info"
 
     def __post_init__(self) -> None:
@@ -138,7 +140,8 @@ _MPC_KINDS = {
     "terminal": bool,
     "solver": dict,
 }
-_TOP_KEYS = {"bus", "dbc", "vehicle", "lookahead_m", "mpc", "validity", "estimator", "timing", "log_level"}
+_REALTIME_KINDS = {"priority": int, "cpus": "floats", "lock_memory": bool}
+_TOP_KEYS = {"bus", "dbc", "vehicle", "lookahead_m", "mpc", "validity", "estimator", "timing", "realtime", "log_level"}
 _BUS_VALUE_TYPES = (str, int, float, bool)
 
 
@@ -198,6 +201,7 @@ def config_from_dict(doc: dict, base_dir: Path = Path(".")) -> ControllerConfig:
             validity=_build(ValidityConfig, doc.get("validity", {}), "validity", _VALIDITY_KINDS),
             estimator=_build(EstimatorConfig, doc.get("estimator", {}), "estimator", _ESTIMATOR_KINDS),
             timing=timing,
+            realtime=_build(RealtimeConfig, doc.get("realtime", {}), "realtime", _REALTIME_KINDS),
             log_level=_typed(doc.get("log_level", "info"), str, "log_level"),
         )
     except ConfigError:

@@ -23,6 +23,7 @@ source, and a command is never NaN or Inf (:func:`hil.limits.limit_steer`).
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
@@ -60,8 +61,17 @@ class TickResult(NamedTuple):
 
 
 class Controller:
-    def __init__(self, config: ControllerConfig, matrix: CanMatrix | None = None) -> None:
+    def __init__(
+        self,
+        config: ControllerConfig,
+        matrix: CanMatrix | None = None,
+        mark: Callable[[str], None] | None = None,
+    ) -> None:
+        """``mark``, if given, is called with a stage name as each stage of a
+        cycle ends ("validity", "estimator", "reference", "mpc"; the shell marks
+        the rest): the benchmark's stopwatch. The core itself reads no clock."""
         self.config = config
+        self._mark = mark
         self.matrix = matrix if matrix is not None else CanMatrix(config.dbc)
         self.codec = Codec(self.matrix)
         self.inputs = InputMonitor(self.matrix, config.validity)
@@ -87,6 +97,7 @@ class Controller:
         self.fallbacks = 0
         self.deadline_misses = 0
         self.ticks = 0
+        self.last_mpc = None  #: the solver of the last MPC solve (for the benchmark)
 
     # -- receive -----------------------------------------------------------
 
@@ -143,6 +154,9 @@ class Controller:
         reason = self._input_reason(verdict, eps)
         inputs_ok = reason == 0
         self._advance_state(inputs_ok, reason)
+        mark = self._mark
+        if mark is not None:
+            mark("validity")
 
         solved = False
         u_req = self._command.angle_rad
@@ -152,11 +166,18 @@ class Controller:
             camera = (cam.lat_offset_m, cam.heading_err_rad) if self._camera_new else None
             x0 = self.estimator.update(op.model, op.gain, camera, imu.yaw_rate_rps, psi_dot_d)
             self._camera_new = False
+            if mark is not None:
+                mark("estimator")
             if self.state in (ControllerState.READY, ControllerState.ACTIVE):
                 t_s = t_ns * 1e-9
                 preview = self.target.outputs(t_s + self._offsets_s, op.speed_mps, self.config.lookahead_m)
                 u_prev = self.estimator.last_command
+                if mark is not None:
+                    mark("reference")
                 sol = op.mpc.solve(x0, u_prev, preview, psi_dot_d)
+                self.last_mpc = op.mpc
+                if mark is not None:
+                    mark("mpc")
                 self.solve_time_s, self.iterations = sol.solve_time_s, sol.iterations
                 if sol.ok:
                     solved = True

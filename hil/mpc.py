@@ -242,6 +242,13 @@ class Mpc:
     def horizon(self) -> Horizon:
         return self.qp.lifted.horizon
 
+    def last_vectors(self):
+        """``(piqp solver, c, h_l, h_u, b)`` of the last solve, copied: for timing
+        PIQP alone on the very same QP (``hil bench``)."""
+        n, ng = self._n, self._ng
+        b = self._w[n + ng :].copy() if self.qp.A is not None else None
+        return self._solver.raw, self._w[:n].copy(), self._h_l.copy(), self._h_u.copy(), b
+
     def solve(self, x: np.ndarray, u_prev: float, reference: np.ndarray, psi_dot_d: float = 0.0) -> MpcSolution:
         """Solve one tick.
 

@@ -123,6 +123,11 @@ class DenseQp:
             np.asarray(x_u, dtype=float),
         )
 
+    @property
+    def raw(self) -> piqp.DenseSolver:
+        """The PIQP solver itself, for measurements."""
+        return self._solver
+
     def solve(
         self,
         c: np.ndarray,

@@ -104,25 +104,57 @@ class TargetFollower:
     to the left of the lane centre is ``e_y = -d``. A new target starts a
     quintic from the current reference value; the same target again changes
     nothing (the request is repeated every 100 ms).
+
+    :meth:`outputs` is on the 10 ms path, so it evaluates the quintic as one
+    product of the powers of ``tau`` with a coefficient matrix made once per
+    manoeuvre and speed.
     """
 
     MIN_DURATION_S = 0.5  # a shorter move would ask for more than the steer limits give
 
     def __init__(self) -> None:
         self.target_m: float | None = None
-        self._profile = LateralProfile()
+        self._start_s = 0.0
+        self._duration_s = 1.0
+        self._from_m = 0.0
+        self._span_m = 0.0
+        self._coeffs_key: tuple[float, float] | None = None
+        self._coeffs = np.zeros((6, N_OUTPUTS))
+
+    def lateral_at(self, t_s: float) -> float:
+        tau = min(max((t_s - self._start_s) / self._duration_s, 0.0), 1.0)
+        return self._from_m + self._span_m * tau**3 * (10.0 - 15.0 * tau + 6.0 * tau**2)
 
     def request(self, target_offset_m: float, duration_s: float, t_s: float) -> bool:
         """Take a request received at ``t_s``; True if it starts a new manoeuvre."""
         if self.target_m is not None and abs(target_offset_m - self.target_m) < 1e-9:
             return False
-        start, _, _ = self._profile.lateral(np.array([t_s]))
-        self._profile = LateralProfile(
-            (Manoeuvre(t_s, max(duration_s, self.MIN_DURATION_S), float(start[0]), -target_offset_m),),
-            initial_m=float(start[0]),
-        )
+        start = self.lateral_at(t_s)
+        self._start_s, self._duration_s = t_s, max(duration_s, self.MIN_DURATION_S)
+        self._from_m, self._span_m = start, -target_offset_m - start
+        self._coeffs_key = None
         self.target_m = target_offset_m
         return True
 
+    def profile(self) -> LateralProfile:
+        """The same reference as a :class:`LateralProfile` (for plots and tests)."""
+        if self._span_m == 0.0:
+            return LateralProfile(initial_m=self._from_m)
+        end = self._from_m + self._span_m
+        return LateralProfile((Manoeuvre(self._start_s, self._duration_s, self._from_m, end),), initial_m=self._from_m)
+
+    def _coefficients(self, vx_mps: float, lookahead_m: float) -> np.ndarray:
+        key = (vx_mps, lookahead_m)
+        if key != self._coeffs_key:
+            S, T = self._span_m, self._duration_s
+            y = np.array([self._from_m, 0.0, 0.0, 10.0 * S, -15.0 * S, 6.0 * S])
+            dy = np.array([0.0, 0.0, 30.0, -60.0, 30.0, 0.0]) * (S / T)
+            ddy = np.array([0.0, 60.0, -180.0, 120.0, 0.0, 0.0]) * (S / T**2)
+            self._coeffs = np.column_stack([y + lookahead_m * dy / vx_mps, dy / vx_mps, -ddy / vx_mps])
+            self._coeffs_key = key
+        return self._coeffs
+
     def outputs(self, t_s: np.ndarray, vx_mps: float, lookahead_m: float) -> np.ndarray:
-        return self._profile.outputs(t_s, vx_mps, lookahead_m)
+        """``[e_yL^d, e_psi^d, psi_dot^d]`` at the times ``t_s``, shape ``(len(t), 3)``."""
+        tau = np.clip((t_s - self._start_s) / self._duration_s, 0.0, 1.0)
+        return np.vander(tau, 6, increasing=True) @ self._coefficients(vx_mps, lookahead_m)

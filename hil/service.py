@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import can
 
 from hil.controller import Controller
+from hil.realtime import QuietCollector
 
 log = logging.getLogger(__name__)
 
@@ -64,6 +65,13 @@ class Service:
     def run(self, stop: threading.Event, max_cycles: int | None = None) -> ServiceStats:
         """Serve until ``stop`` is set (or ``max_cycles``), then send a final
         inactive command. The bus is left open: its owner shuts it down."""
+        with QuietCollector() as collector:
+            self._collector = collector
+            self._loop(stop, max_cycles)
+        self._send(self.controller.release())
+        return self.stats
+
+    def _loop(self, stop: threading.Event, max_cycles: int | None) -> None:
         last_tick = self.clock_ns()
         sim_next_ns = 0  # lock-step time of the frames now arriving
         while not stop.is_set():
@@ -100,8 +108,6 @@ class Service:
                 last_tick = now
                 self.stats.timer_ticks += 1
                 self._cycle(now)
-        self._send(self.controller.release())
-        return self.stats
 
     def _cycle(self, t_ns: int) -> None:
         start = self.clock_ns()
@@ -113,6 +119,7 @@ class Service:
             self.stats.deadline_misses += 1
         self._send(self.controller.status(elapsed // 1000, missed))
         self.stats.cycles += 1
+        self._collector.slack()
 
     def _send(self, frame: tuple[int, bytes]) -> None:
         frame_id, data = frame

@@ -58,3 +58,27 @@ def test_a_manoeuvre_must_start_where_the_target_is():
 def test_manoeuvre_needs_a_positive_duration(duration):
     with pytest.raises(ValueError, match="duration must be positive"):
         Manoeuvre(0.0, duration, 0.0, 1.0)
+
+
+def test_target_follower_equals_the_quintic_profile():
+    from hil.reference import TargetFollower
+
+    f = TargetFollower()
+    f.request(0.0, 1.0, 0.0)
+    f.request(-3.5, 5.0, 10.0)
+    t = np.linspace(0.0, 30.0, 3001)
+    expected = LateralProfile((Manoeuvre(10.0, 5.0, 0.0, 3.5),)).outputs(t, 30.0, 10.0)
+    np.testing.assert_allclose(f.outputs(t, 30.0, 10.0), expected, atol=1e-12)
+    np.testing.assert_allclose(f.profile().outputs(t, 30.0, 10.0), expected, atol=1e-12)
+
+
+def test_a_new_target_mid_manoeuvre_starts_from_where_the_reference_is():
+    from hil.reference import TargetFollower
+
+    f = TargetFollower()
+    f.request(-3.5, 5.0, 0.0)
+    mid = f.lateral_at(2.5)
+    assert mid == pytest.approx(1.75)
+    assert f.request(0.0, 4.0, 2.5)
+    assert f.lateral_at(2.5) == pytest.approx(mid) and f.lateral_at(6.5) == pytest.approx(0.0)
+    assert not f.request(0.0, 4.0, 3.0)  # the same target again: nothing new

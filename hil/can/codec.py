@@ -98,9 +98,11 @@ class Codec:
         values = {entry.crc_signal: 0, entry.counter_signal: 0}
         for field, signal, lo, hi, value in zip(entry.spec.fields, entry.signals, entry.minimum, entry.maximum, record):
             values[signal] = _wire_value(field.overflow, signal, value, lo, hi, strict)
+        # The ranges are checked above; cantools' own strict check would cost
+        # two thirds of the encoding time.
         try:
-            buf = bytearray(entry.message.encode(values, scaling=True, strict=strict))
-        except EncodeError as err:
+            buf = bytearray(entry.message.encode(values, scaling=True, strict=False))
+        except (EncodeError, OverflowError, ValueError) as err:
             raise EncodeRangeError(f"{entry.name}: {err}") from err
         if counter is None:
             counter = self._counters[entry.name]
@@ -111,13 +113,15 @@ class Codec:
 
 def _wire_value(overflow: Overflow, signal: str, value, lo: float, hi: float, strict: bool) -> float:
     v = float(value)  # bools and IntEnums become numbers
-    if math.isnan(v) or (strict and math.isinf(v)):
+    if math.isnan(v) or math.isinf(v):
         raise EncodeRangeError(f"{signal}: cannot send {value!r}")
     if overflow is Overflow.SATURATE:
         return min(max(v, lo), hi)
     if overflow is Overflow.WRAP:
         span = hi - lo + 1
         return lo + (v - lo) % span
+    if strict and not lo <= v <= hi:
+        raise EncodeRangeError(f"{signal} = {v:g} is outside its range [{lo:g}, {hi:g}]")
     return v
 
 

@@ -6,10 +6,10 @@ import argparse
 import logging
 import sys
 
-from hil.cli import demo, paper, run, tune
+from hil.cli import bench, demo, paper, run, tune
 from hil.errors import UserError
 
-SUBCOMMANDS = (run, demo, paper, tune)
+SUBCOMMANDS = (run, demo, paper, bench, tune)
 
 
 def build_parser() -> argparse.ArgumentParser:

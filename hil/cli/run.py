@@ -9,6 +9,7 @@ import threading
 from dataclasses import replace
 from pathlib import Path
 
+from hil import realtime
 from hil.bus import open_bus
 from hil.config import ControllerConfig, load_config
 from hil.controller import Controller, warm_up
@@ -48,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
     logging.getLogger().setLevel(config.log_level.upper())
     controller = Controller(config)
     warm_up(controller)
+    realtime.apply(config.realtime)
     bus = open_bus(config.bus)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

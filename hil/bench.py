@@ -1,0 +1,178 @@
+"""The timing benchmark of the complete control cycle (``hil bench``).
+
+The frame stream comes from the plant models, in closed loop: each cycle the
+plant's frames of one period are decoded, checked and used for one tick, whose
+command goes back to the plant. Only the controller's part is timed, per stage:
+
+- decode: every frame of the period through codec and receive validity;
+- validity: the verdict and the state machine;
+- estimator, reference, mpc (vector update and PIQP solve);
+- output: limits, EPS_CMD and CTRL_STATUS encoding.
+
+PIQP alone is then timed on the same QPs (its update and solve calls, from
+Python), so our overhead shows as a difference and a ratio. The clock is
+passed in.
+"""
+
+from __future__ import annotations
+
+import resource
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from hil.can.matrix import CanMatrix
+from hil.config import ControllerConfig
+from hil.controller import Controller, warm_up
+from hil.realtime import QuietCollector
+from plant.emulator import Emulator
+from plant.scenario import BUILTIN, Request
+
+STAGES = ("decode", "validity", "estimator", "reference", "mpc", "output")
+PERCENTILES = (50, 90, 99, 99.9)
+WARM_UP_CYCLES = 200  # not counted: READY cycles and first touches
+
+
+def bench_scenario(cycles: int, model: str = "linear"):
+    """Lane changes back and forth every 10 s for as long as ``cycles`` needs."""
+    duration = (cycles + WARM_UP_CYCLES + 1) * 0.01
+    requests = tuple(Request(t, 3.5 if i % 2 == 0 else -3.5, 5.0) for i, t in enumerate(np.arange(5.0, duration, 10.0)))
+    base = BUILTIN["lane_change"] if model == "linear" else BUILTIN["curvy_road"]
+    return replace(base, name=f"bench_{model}", duration_s=duration, requests=requests)
+
+
+@dataclass
+class BenchResult:
+    cycles: int
+    cycle_ns: np.ndarray
+    stage_ns: dict[str, np.ndarray]
+    piqp_ns: np.ndarray  #: PIQP alone (Python calls of update + solve) on the same QPs
+    piqp_own_ns: np.ndarray  #: PIQP's own run_time, as it reports it
+    iterations: np.ndarray
+    cpu_ns_per_cycle: float
+    peak_rss_kib: int
+
+    def summary(self) -> dict:
+        def pct(a: np.ndarray) -> dict:
+            us = a / 1e3
+            out = {f"p{p:g}".replace(".", "_"): round(float(np.percentile(us, p)), 2) for p in PERCENTILES}
+            out["max"] = round(float(us.max()), 2)
+            return out
+
+        overhead = float(np.median(self.cycle_ns) - np.median(self.piqp_ns)) / 1e3
+        return {
+            "cycles": self.cycles,
+            "cycle_us": pct(self.cycle_ns),
+            "stages_us": {name: pct(v) for name, v in self.stage_ns.items() if len(v)},
+            "piqp_alone_us": pct(self.piqp_ns),
+            "piqp_own_run_time_us": pct(self.piqp_own_ns),
+            "overhead_p50_us": round(overhead, 2),
+            "cycle_over_piqp_p50": round(float(np.median(self.cycle_ns) / np.median(self.piqp_ns)), 3),
+            "iterations": {"p50": float(np.median(self.iterations)), "max": int(self.iterations.max())},
+            "cpu_us_per_cycle": round(self.cpu_ns_per_cycle / 1e3, 2),
+            "peak_rss_mib": round(self.peak_rss_kib / 1024, 1),
+            "cycles_over_10ms": int((self.cycle_ns > 10_000_000).sum()),
+            "targets": {
+                "cycle_p99_under_500us": bool(np.percentile(self.cycle_ns, 99) < 500_000),
+                "cycle_p99_9_under_1ms": bool(np.percentile(self.cycle_ns, 99.9) < 1_000_000),
+                "no_cycle_over_10ms": bool((self.cycle_ns <= 10_000_000).all()),
+                "overhead_p50_under_50us": bool(overhead < 50.0),
+            },
+        }
+
+
+def run_bench(
+    cycles: int,
+    config: ControllerConfig | None = None,
+    model: str = "linear",
+    clock_ns: Callable[[], int] = time.perf_counter_ns,
+    cpu_ns: Callable[[], int] = time.process_time_ns,
+    progress: Callable[[int, int], None] | None = None,
+) -> BenchResult:
+    scenario = bench_scenario(cycles, model)
+    config = config or replace(ControllerConfig(), lookahead_m=scenario.lookahead_m)
+    matrix = CanMatrix(config.dbc)
+    marks: list[tuple[str, int]] = []
+    controller = Controller(config, matrix, mark=lambda stage: marks.append((stage, clock_ns())))
+    warm_up(controller)
+    emulator = Emulator(scenario, matrix)
+
+    total = cycles + WARM_UP_CYCLES
+    cycle_ns = np.zeros(total, dtype=np.int64)
+    stage_ns = {s: np.full(total, -1, dtype=np.int64) for s in STAGES}
+    iterations = np.zeros(total, dtype=np.int64)
+    recorded = []  # (mpc, vectors) of every solved tick, for PIQP alone
+    collector = QuietCollector(every_cycles=100)
+    collector.__enter__()
+    cpu_start = cpu_ns()
+    try:
+        for k in range(total):
+            frames = emulator.frames(lockstep=False)
+            t_ns = emulator.t_ns
+            marks.clear()
+            start = clock_ns()
+            for frame_id, data in frames:
+                controller.on_frame(frame_id, data, t_ns)
+            marks.append(("decode", clock_ns()))
+            result = controller.tick(t_ns)
+            status = controller.status(cycle_time_us=int(cycle_ns[k - 1] // 1000) if k else 0, deadline_missed=False)
+            end = clock_ns()
+            marks.append(("output", end))
+            cycle_ns[k] = end - start
+            previous = start
+            for stage, t in marks:
+                stage_ns[stage][k] = t - previous
+                previous = t
+            iterations[k] = controller.iterations
+            if result.solved:
+                recorded.append(controller.last_mpc.last_vectors())
+            emulator.on_frame(*result.frame)
+            emulator.on_frame(*status)
+            emulator.advance()
+            collector.slack()  # untimed, as in the service: after the command is out
+            if progress is not None and k % 1000 == 999:
+                progress(k + 1, total)
+    finally:
+        collector.__exit__()
+    cpu = (cpu_ns() - cpu_start) / total
+    piqp_ns, piqp_own = time_piqp_alone(recorded[WARM_UP_CYCLES:], clock_ns)
+    keep = slice(WARM_UP_CYCLES, total)
+    return BenchResult(
+        cycles=cycles,
+        cycle_ns=cycle_ns[keep],
+        stage_ns={s: v[keep][v[keep] >= 0] for s, v in stage_ns.items()},
+        piqp_ns=piqp_ns,
+        piqp_own_ns=piqp_own,
+        iterations=iterations[keep],
+        cpu_ns_per_cycle=cpu,
+        peak_rss_kib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+    )
+
+
+def time_piqp_alone(recorded, clock_ns) -> tuple[np.ndarray, np.ndarray]:
+    """Re-solve recorded QPs with PIQP's own Python calls and nothing else."""
+    wall = np.zeros(len(recorded), dtype=np.int64)
+    own = np.zeros(len(recorded), dtype=np.int64)
+    for i, (solver, c, h_l, h_u, b) in enumerate(recorded):
+        t0 = clock_ns()
+        if b is None:
+            solver.update(c=c, h_l=h_l, h_u=h_u)
+        else:
+            solver.update(c=c, h_l=h_l, h_u=h_u, b=b)
+        solver.solve()
+        wall[i] = clock_ns() - t0
+        own[i] = int(solver.result.info.run_time * 1e9)
+    return wall, own
+
+
+def print_progress(done: int, total: int) -> None:
+    if sys.stderr.isatty():
+        width = 40
+        filled = width * done // total
+        sys.stderr.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total} cycles")
+        if done == total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()

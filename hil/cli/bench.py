@@ -1,0 +1,66 @@
+"""``hil bench``: the whole control cycle, timed stage by stage."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from hil.bench import PERCENTILES, STAGES, print_progress, run_bench
+from hil.errors import UserError
+
+
+def add_subparser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "bench",
+        help="time the complete control cycle (decode to encode) and each stage",
+        description=(
+            "Run the controller's complete cycle on a frame stream from the plant models (lane changes "
+            "back and forth, in closed loop) and report percentiles of the cycle and of each stage, "
+            "PIQP alone on the same QPs, CPU time per cycle and peak memory."
+        ),
+    )
+    p.add_argument("-n", "--cycles", type=int, default=100_000, help="cycles to time (default 100000)")
+    p.add_argument("--plant", choices=("linear", "nonlinear"), default="linear", help="plant model of the stream")
+    p.add_argument("--json", type=Path, metavar="PATH", help="write the figures as JSON")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.cycles < 100:
+        raise UserError("--cycles must be at least 100")
+    if args.json is not None and not args.json.parent.is_dir():
+        raise UserError(f"cannot write {args.json}: directory {args.json.parent} does not exist")
+    result = run_bench(args.cycles, model=args.plant, progress=print_progress)
+    summary = result.summary()
+    print(format_summary(summary))
+    if args.json is not None:
+        args.json.write_text(json.dumps(summary, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+def format_summary(s: dict) -> str:
+    keys = [f"p{p:g}".replace(".", "_") for p in PERCENTILES] + ["max"]
+    head = f"{'us':<22}" + "".join(f"{k.replace('_', '.'):>10}" for k in keys)
+    rows = [f"{s['cycles']} cycles", head]
+
+    def row(name, d):
+        rows.append(f"{name:<22}" + "".join(f"{d[k]:>10.1f}" for k in keys))
+
+    row("cycle", s["cycle_us"])
+    for stage in STAGES:
+        if stage in s["stages_us"]:
+            row(f"  {stage}", s["stages_us"][stage])
+    row("PIQP alone", s["piqp_alone_us"])
+    row("PIQP run_time", s["piqp_own_run_time_us"])
+    t = s["targets"]
+    rows += [
+        f"overhead beyond PIQP at the median: {s['overhead_p50_us']:.1f} us "
+        f"(cycle/PIQP {s['cycle_over_piqp_p50']:.2f})",
+        f"iterations p50 {s['iterations']['p50']:.0f}, max {s['iterations']['max']}; "
+        f"CPU {s['cpu_us_per_cycle']:.1f} us per cycle (plant included); peak RSS {s['peak_rss_mib']:.0f} MiB",
+        f"cycles over 10 ms: {s['cycles_over_10ms']}",
+        "targets: " + ", ".join(f"{name} {'met' if ok else 'MISSED'}" for name, ok in t.items()),
+    ]
+    return "\n".join(rows)
