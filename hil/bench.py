@@ -4,10 +4,15 @@ The frame stream comes from the plant models, in closed loop: each cycle the
 plant's frames of one period are decoded, checked and used for one tick, whose
 command goes back to the plant. Only the controller's part is timed, per stage:
 
-- decode: every frame of the period through codec and receive validity;
+- decode: the period's frames other than the camera's, through codec and
+  receive validity (on a bus they arrive, and are decoded, before the camera);
+- camera: the camera frame, which starts the tick;
 - validity: the verdict and the state machine;
 - estimator, reference, mpc (vector update and PIQP solve);
-- output: limits, EPS_CMD and CTRL_STATUS encoding.
+- command: limits and EPS_CMD encoding; status: CTRL_STATUS encoding.
+
+"cycle" is all of it; "camera to command" is the path a frame's latency goes
+through: from the camera frame's arrival to the EPS_CMD ready to send.
 
 PIQP alone is then timed on the same QPs (its update and solve calls, from
 Python), so our overhead shows as a difference and a ratio. The clock is
@@ -31,7 +36,7 @@ from hil.realtime import QuietCollector
 from plant.emulator import Emulator
 from plant.scenario import BUILTIN, Request
 
-STAGES = ("decode", "validity", "estimator", "reference", "mpc", "output")
+STAGES = ("decode", "camera", "validity", "estimator", "reference", "mpc", "command", "status")
 PERCENTILES = (50, 90, 99, 99.9)
 WARM_UP_CYCLES = 200  # not counted: READY cycles and first touches
 
@@ -48,6 +53,7 @@ def bench_scenario(cycles: int, model: str = "linear"):
 class BenchResult:
     cycles: int
     cycle_ns: np.ndarray
+    critical_ns: np.ndarray  #: camera frame in to EPS_CMD out
     stage_ns: dict[str, np.ndarray]
     piqp_ns: np.ndarray  #: PIQP alone (Python calls of update + solve) on the same QPs
     piqp_own_ns: np.ndarray  #: PIQP's own run_time, as it reports it
@@ -63,9 +69,12 @@ class BenchResult:
             return out
 
         overhead = float(np.median(self.cycle_ns) - np.median(self.piqp_ns)) / 1e3
+        critical_overhead = float(np.median(self.critical_ns) - np.median(self.piqp_ns)) / 1e3
         return {
             "cycles": self.cycles,
             "cycle_us": pct(self.cycle_ns),
+            "camera_to_command_us": pct(self.critical_ns),
+            "camera_to_command_overhead_p50_us": round(critical_overhead, 2),
             "stages_us": {name: pct(v) for name, v in self.stage_ns.items() if len(v)},
             "piqp_alone_us": pct(self.piqp_ns),
             "piqp_own_run_time_us": pct(self.piqp_own_ns),
@@ -102,6 +111,7 @@ def run_bench(
 
     total = cycles + WARM_UP_CYCLES
     cycle_ns = np.zeros(total, dtype=np.int64)
+    critical_ns = np.zeros(total, dtype=np.int64)
     stage_ns = {s: np.full(total, -1, dtype=np.int64) for s in STAGES}
     iterations = np.zeros(total, dtype=np.int64)
     recorded = []  # (mpc, vectors) of every solved tick, for PIQP alone
@@ -114,14 +124,20 @@ def run_bench(
             t_ns = emulator.t_ns
             marks.clear()
             start = clock_ns()
-            for frame_id, data in frames:
+            for frame_id, data in frames[:-1]:
                 controller.on_frame(frame_id, data, t_ns)
-            marks.append(("decode", clock_ns()))
+            camera_in = clock_ns()
+            marks.append(("decode", camera_in))
+            controller.on_frame(*frames[-1], t_ns)  # the camera's frame comes last
+            marks.append(("camera", clock_ns()))
             result = controller.tick(t_ns)
+            command_out = clock_ns()
+            marks.append(("command", command_out))
             status = controller.status(cycle_time_us=int(cycle_ns[k - 1] // 1000) if k else 0, deadline_missed=False)
             end = clock_ns()
-            marks.append(("output", end))
+            marks.append(("status", end))
             cycle_ns[k] = end - start
+            critical_ns[k] = command_out - camera_in
             previous = start
             for stage, t in marks:
                 stage_ns[stage][k] = t - previous
@@ -143,6 +159,7 @@ def run_bench(
     return BenchResult(
         cycles=cycles,
         cycle_ns=cycle_ns[keep],
+        critical_ns=critical_ns[keep],
         stage_ns={s: v[keep][v[keep] >= 0] for s, v in stage_ns.items()},
         piqp_ns=piqp_ns,
         piqp_own_ns=piqp_own,

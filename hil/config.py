@@ -64,6 +64,10 @@ class TimingConfig:
     #: With no camera frame this long after the last tick, the timer ticks
     #: instead, so that a command (or the safe behaviour) still goes out.
     camera_late_ms: float = 12.0
+    #: A cycle's EPS_CMD must be out this long after the cycle started; if the
+    #: cycle is not done by then, the service sends the fallback (the next step
+    #: of the last plan) and counts a deadline miss.
+    deadline_ms: float = 8.0
     #: Speeds at which the MPC is built at start-up; the loop picks the nearest.
     speed_min_mps: float = 5.0
     speed_max_mps: float = 40.0
@@ -78,6 +82,8 @@ class TimingConfig:
             raise ConfigError(f"timing.period_ms must be in 1..100, got {self.period_ms!r}")
         if not (math.isfinite(self.camera_late_ms) and self.camera_late_ms > self.period_ms):
             raise ConfigError("timing.camera_late_ms must be longer than timing.period_ms")
+        if not (math.isfinite(self.deadline_ms) and 0.5 <= self.deadline_ms <= self.period_ms):
+            raise ConfigError("timing.deadline_ms must be between 0.5 ms and timing.period_ms")
         if not (1.0 <= self.speed_min_mps < self.speed_max_mps and self.speed_step_mps > 0):
             raise ConfigError("timing.speed_min_mps < timing.speed_max_mps and timing.speed_step_mps > 0 are needed")
         if (self.speed_max_mps - self.speed_min_mps) / self.speed_step_mps > 200:

@@ -253,6 +253,31 @@ class Controller:
         frame = self.codec.encode(command)
         return TickResult(frame, command, self.state, self.reason, solved)
 
+    def fallback(self) -> Callable[[], tuple[SteerCommand, tuple[int, bytes]]]:
+        """The command to send if this cycle misses its deadline, as a function
+        of immutable values only: the service's deadline guard may call it from
+        its own thread while :meth:`tick` runs. It carries the counter the
+        cycle's own EPS_CMD would have, so exactly one of the two goes out.
+
+        Active: the next step of the last plan, within the limits; otherwise
+        the last command again."""
+        last, plan, age = self._command, self._plan, self._plan_age + 1
+        counter = self.codec.next_counter("EPS_CMD")
+        codec, u_max, du_max = self.codec, self._u_max, self._du_max
+        steering = self.state is ControllerState.ACTIVE and last.active and plan is not None
+
+        def make() -> tuple[SteerCommand, tuple[int, bytes]]:
+            angle = plan.input_at(age) if steering else last.angle_rad
+            command = SteerCommand(limit_steer(angle, last.angle_rad, u_max, du_max), last.active)
+            return command, codec.encode(command, counter)
+
+        return make
+
+    def fallback_sent(self, command: SteerCommand) -> None:
+        """The deadline guard sent ``command`` instead of this cycle's own."""
+        self._command = command
+        self.estimator.correct_last(command.angle_rad)
+
     def status(self, cycle_time_us: int, deadline_missed: bool) -> tuple[int, bytes]:
         """The CTRL_STATUS frame for the cycle that just ended."""
         if deadline_missed:

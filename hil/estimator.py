@@ -90,3 +90,7 @@ class LateralEstimator:
     def commanded(self, u: float) -> None:
         """Record ``c_k``, the steer sent this period (after the limits)."""
         self._commands.append(u)
+
+    def correct_last(self, u: float) -> None:
+        """What went out this period was ``u`` after all (a deadline fallback)."""
+        self._commands[-1] = u

@@ -283,11 +283,11 @@ class Mpc:
         return MpcSolution(status, du, float(u_prev + du[0]), iterations, run_time, relaxed)
 
 
-@dataclass(frozen=True)
-class Plan:
+class Plan(NamedTuple):
     """The input sequence of the last good solution, for use when a later tick
     cannot solve: the plan is shifted, i.e. read at the fine-step offset since
-    it was made (beyond its end the last input is held)."""
+    it was made (beyond its end the last input is held). Immutable, so another
+    thread may read it (the deadline guard of the service)."""
 
     horizon: Horizon
     u_prev: float  #: ``u(k-1)`` when the plan was made

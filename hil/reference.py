@@ -83,6 +83,8 @@ class LateralProfile:
         return out
 
 
+_POWERS = np.arange(6)
+
 LANE_WIDTH_M = 3.5
 
 #: The paper's scenario (sec. 4, Fig. 4): one lane over 10-15 s, then two lanes
@@ -156,5 +158,6 @@ class TargetFollower:
 
     def outputs(self, t_s: np.ndarray, vx_mps: float, lookahead_m: float) -> np.ndarray:
         """``[e_yL^d, e_psi^d, psi_dot^d]`` at the times ``t_s``, shape ``(len(t), 3)``."""
-        tau = np.clip((t_s - self._start_s) / self._duration_s, 0.0, 1.0)
-        return np.vander(tau, 6, increasing=True) @ self._coefficients(vx_mps, lookahead_m)
+        tau = (t_s - self._start_s) / self._duration_s
+        np.minimum(np.maximum(tau, 0.0, out=tau), 1.0, out=tau)  # ufuncs: np.clip costs twice as much
+        return (tau[:, None] ** _POWERS) @ self._coefficients(vx_mps, lookahead_m)

@@ -13,6 +13,7 @@ Two ways to keep time:
 from __future__ import annotations
 
 import logging
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -25,9 +26,71 @@ from hil.realtime import QuietCollector
 
 log = logging.getLogger(__name__)
 
+SWITCH_INTERVAL_S = 0.0005
+
 #: Tries per frame: a full transmit queue (ENOBUFS) usually clears within one
 #: frame time; python-can waits up to the send timeout for writability.
 SEND_ATTEMPTS = 3
+
+
+class DeadlineGuard:
+    """Sends a cycle's fallback command if the cycle is not done by its deadline.
+
+    A thread of its own waits for the deadline of the armed cycle; PIQP releases
+    the GIL while it solves, and the service shortens the interpreter's switch
+    interval, so the guard gets to run even while a solve is stuck. Exactly one
+    EPS_CMD goes out per cycle: whoever of the cycle and the guard comes first
+    (:meth:`finish` tells the cycle whether it still may send its own).
+    """
+
+    def __init__(self, send: Callable[[tuple[int, bytes]], None], clock_ns: Callable[[], int]) -> None:
+        self._send = send
+        self._clock_ns = clock_ns
+        self._cond = threading.Condition()
+        self._deadline_ns: int | None = None
+        self._make = None
+        self._fired = None  # the fallback command sent this cycle, if any
+        self._stopped = False
+        self._thread = threading.Thread(target=self._run, name="deadline-guard", daemon=True)
+        self._thread.start()
+
+    def arm(self, deadline_ns: int, make_fallback) -> None:
+        with self._cond:
+            self._deadline_ns, self._make, self._fired = deadline_ns, make_fallback, None
+            self._cond.notify()
+
+    def finish(self):
+        """End the cycle: None if the cycle may send its own command, else the
+        fallback command the guard sent."""
+        with self._cond:
+            self._deadline_ns = None
+            return self._fired
+
+    def poke(self) -> None:
+        """Re-check the deadline now (for a fake clock)."""
+        with self._cond:
+            self._cond.notify()
+
+    def stop(self) -> None:
+        with self._cond:
+            self._stopped = True
+            self._cond.notify()
+        self._thread.join(timeout=1.0)
+
+    def _run(self) -> None:
+        with self._cond:
+            while not self._stopped:
+                if self._deadline_ns is None:
+                    self._cond.wait()
+                    continue
+                remaining = self._deadline_ns - self._clock_ns()
+                if remaining > 0:
+                    self._cond.wait(remaining * 1e-9)
+                    continue
+                command, frame = self._make()
+                self._send(frame)
+                self._fired = command
+                self._deadline_ns = None
 
 
 @dataclass
@@ -55,8 +118,7 @@ class Service:
         timing = controller.config.timing
         self.period_ns = int(timing.period_ms * 1e6)
         self.late_ns = int(timing.camera_late_ms * 1e6)
-        #: A command later than one period after its cycle started is a miss.
-        self.deadline_ns = self.period_ns
+        self.deadline_ns = int(timing.deadline_ms * 1e6)
         self.stats = ServiceStats()
         self._sim_step_id = controller.matrix["SIM_STEP"].frame_id
         self._camera_id = controller.matrix["CAM_LANE"].frame_id
@@ -65,9 +127,16 @@ class Service:
     def run(self, stop: threading.Event, max_cycles: int | None = None) -> ServiceStats:
         """Serve until ``stop`` is set (or ``max_cycles``), then send a final
         inactive command. The bus is left open: its owner shuts it down."""
-        with QuietCollector() as collector:
-            self._collector = collector
-            self._loop(stop, max_cycles)
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(SWITCH_INTERVAL_S)  # lets the deadline guard in within 0.5 ms
+        self.guard = DeadlineGuard(self._send, self.clock_ns)
+        try:
+            with QuietCollector() as collector:
+                self._collector = collector
+                self._loop(stop, max_cycles)
+        finally:
+            self.guard.stop()
+            sys.setswitchinterval(switch)
         self._send(self.controller.release())
         return self.stats
 
@@ -111,10 +180,15 @@ class Service:
 
     def _cycle(self, t_ns: int) -> None:
         start = self.clock_ns()
+        self.guard.arm(start + self.deadline_ns, self.controller.fallback())
         result = self.controller.tick(t_ns)
-        self._send(result.frame)
+        fallback = self.guard.finish()
+        if fallback is None:
+            self._send(result.frame)
+        else:
+            self.controller.fallback_sent(fallback)
         elapsed = self.clock_ns() - start
-        missed = elapsed > self.deadline_ns
+        missed = fallback is not None or elapsed > self.deadline_ns
         if missed:
             self.stats.deadline_misses += 1
         self._send(self.controller.status(elapsed // 1000, missed))

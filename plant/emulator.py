@@ -59,7 +59,8 @@ class Emulator:
         self.commands_received = 0
         self.lost_commands = 0
         self.max_abs_steer_rad = 0.0
-        self.cycle_us: list[int] = []
+        self.cycle_us: list[int] = []  #: as the controller reports them in CTRL_STATUS
+        self.response_us: list[int] = []  #: lock-step: from SIM_STEP sent to EPS_CMD received, as seen here
         self._misses_wire: int | None = None
         self.deadline_misses = 0
         self.last_command: SteerCommand | None = None
@@ -172,6 +173,13 @@ class Emulator:
                 },
                 "deadline_misses": self.deadline_misses,
                 "status_frames": len(self.cycle_us),
+                "response_us_seen_by_plant": None
+                if not self.response_us
+                else {
+                    "p50": float(np.percentile(self.response_us, 50)),
+                    "p99": float(np.percentile(self.response_us, 99)),
+                    "max": float(max(self.response_us)),
+                },
             },
         }
 

@@ -83,7 +83,8 @@ class PlantNode:
             self._wait_for_controller()
         else:
             self._send(em.frames(lockstep=True))
-        give_up = self.clock() + self.command_timeout_s
+        sent = self.clock()
+        give_up = sent + self.command_timeout_s
         while em.commands_received == before:
             remaining = give_up - self.clock()
             if remaining <= 0:
@@ -92,6 +93,9 @@ class PlantNode:
             msg = self.bus.recv(remaining)
             if msg is not None:
                 self._take(msg)
+        else:
+            if em.k > 0:  # step 0 may have waited for the controller to start
+                em.response_us.append(int((self.clock() - sent) * 1e6))
         em.advance()
         return due
 

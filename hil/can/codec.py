@@ -87,6 +87,10 @@ class Codec:
 
     # -- send --------------------------------------------------------------
 
+    def next_counter(self, name: str) -> int:
+        """The counter the next frame of ``name`` will carry (not advanced)."""
+        return self._counters[name]
+
     def encode(self, record: frames.Record, counter: int | None = None, *, strict: bool = True) -> tuple[int, bytes]:
         """``(frame_id, data)`` for ``record``, with counter and CRC filled in.
 
@@ -128,18 +132,12 @@ def _wire_value(overflow: Overflow, signal: str, value, lo: float, hi: float, st
 def _build(entry: MessageEntry, values: dict) -> frames.Record | None:
     """The record for decoded signal values, or None if any is out of range."""
     args = []
-    for field, signal, lo, hi in zip(entry.spec.fields, entry.signals, entry.minimum, entry.maximum):
+    for signal, lo, hi, convert in zip(entry.signals, entry.minimum, entry.maximum, entry.converters):
         v = values[signal]
         if not lo <= v <= hi:  # also False for NaN
             return None
-        kind = field.kind
-        if kind is float:
-            args.append(float(v))
-        elif kind is bool:
-            args.append(bool(v))
-        else:
-            try:
-                args.append(kind(int(v)))
-            except ValueError:  # an IntEnum without this value
-                return None
+        try:
+            args.append(convert(v))
+        except ValueError:  # an IntEnum without this value
+            return None
     return entry.spec.record(*args)

@@ -14,6 +14,7 @@ bytes") is one line here, and the counter and sequence logic is ours.
 from __future__ import annotations
 
 import enum
+import functools
 
 from e2e.crc import calculate_crc8
 
@@ -32,15 +33,21 @@ class Sequence(enum.Enum):
     WRONG_SEQUENCE = "wrong_sequence"  #: a larger jump
 
 
+@functools.cache
+def _head(data_id: int) -> int:
+    """The CRC state after the data ID's two bytes (the same for every frame)."""
+    return calculate_crc8(bytes((data_id & 0xFF, (data_id >> 8) & 0xFF)), start_value=0xFF, first_call=False)
+
+
 def crc(data: bytes | bytearray, data_id: int) -> int:
     """Profile-1 CRC of ``data`` (byte 0 excluded) under ``data_id``.
 
     Profile 1 runs AUTOSAR's ``Crc_CalculateCRC8`` as a continued call (start
     value 0xFF, not the first call) over data ID low byte, high byte and the
     payload, then XORs with 0xFF: in effect initial value 0 and no final XOR.
+    The data ID part is computed once per ID and the call continued from it.
     """
-    head = bytes((data_id & 0xFF, (data_id >> 8) & 0xFF))
-    return calculate_crc8(head + bytes(data[1:]), start_value=0xFF, first_call=False) ^ 0xFF
+    return calculate_crc8(bytes(data[1:]), start_value=_head(data_id), first_call=False) ^ 0xFF
 
 
 def protect(buf: bytearray, data_id: int, counter: int) -> None:

@@ -111,10 +111,17 @@ class MessageEntry:
     maximum: tuple[float, ...]
     crc_signal: str
     counter_signal: str
+    converters: tuple  #: per field, from the decoded number to the record's type
 
     @property
     def name(self) -> str:
         return self.spec.name
+
+
+def _converter(kind: type):
+    if kind in (float, bool):
+        return kind
+    return lambda v: kind(int(v))  # int and the IntEnums: raw integers on the wire
 
 
 class CanMatrix:
@@ -182,6 +189,7 @@ class CanMatrix:
             maximum=tuple(highs),
             crc_signal=crc.name,
             counter_signal=counter.name,
+            converters=tuple(_converter(f.kind) for f in spec.fields),
         )
 
     @staticmethod

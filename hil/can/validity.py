@@ -83,7 +83,8 @@ class ValidityConfig:
 
 
 def _finite(record: frames.Record) -> bool:
-    return all(math.isfinite(v) for v in record)
+    # One sum: a NaN or an Inf anywhere makes it non-finite (enums and flags are ints).
+    return math.isfinite(sum(record))
 
 
 class MessageMonitor:

@@ -49,6 +49,7 @@ def format_summary(s: dict) -> str:
         rows.append(f"{name:<22}" + "".join(f"{d[k]:>10.1f}" for k in keys))
 
     row("cycle", s["cycle_us"])
+    row("camera to command", s["camera_to_command_us"])
     for stage in STAGES:
         if stage in s["stages_us"]:
             row(f"  {stage}", s["stages_us"][stage])
@@ -56,8 +57,9 @@ def format_summary(s: dict) -> str:
     row("PIQP run_time", s["piqp_own_run_time_us"])
     t = s["targets"]
     rows += [
-        f"overhead beyond PIQP at the median: {s['overhead_p50_us']:.1f} us "
-        f"(cycle/PIQP {s['cycle_over_piqp_p50']:.2f})",
+        f"overhead beyond PIQP at the median: {s['overhead_p50_us']:.1f} us for the cycle "
+        f"(cycle/PIQP {s['cycle_over_piqp_p50']:.2f}), "
+        f"{s['camera_to_command_overhead_p50_us']:.1f} us from camera to command",
         f"iterations p50 {s['iterations']['p50']:.0f}, max {s['iterations']['max']}; "
         f"CPU {s['cpu_us_per_cycle']:.1f} us per cycle (plant included); peak RSS {s['peak_rss_mib']:.0f} MiB",
         f"cycles over 10 ms: {s['cycles_over_10ms']}",
