@@ -33,12 +33,14 @@ from hil.can.matrix import CanMatrix
 from hil.config import ControllerConfig
 from hil.controller import Controller, warm_up
 from hil.realtime import QuietCollector
+from hil.service import DeadlineGuard
 from plant.emulator import Emulator
 from plant.scenario import BUILTIN, Request
 
 STAGES = ("decode", "camera", "validity", "estimator", "reference", "mpc", "command", "status")
 PERCENTILES = (50, 90, 99, 99.9)
 WARM_UP_CYCLES = 200  # not counted: READY cycles and first touches
+PIQP_SAMPLE = 5  # every 5th QP is kept to time PIQP alone (all of them would dominate the memory figure)
 
 
 def bench_scenario(cycles: int, model: str = "linear"):
@@ -59,7 +61,8 @@ class BenchResult:
     piqp_own_ns: np.ndarray  #: PIQP's own run_time, as it reports it
     iterations: np.ndarray
     cpu_ns_per_cycle: float
-    peak_rss_kib: int
+    peak_rss_kib: int  #: of the whole process (controller, plant, the recorded timings)
+    rss_growth_kib: int  #: peak during the timed loop minus peak before it
 
     def summary(self) -> dict:
         def pct(a: np.ndarray) -> dict:
@@ -83,6 +86,7 @@ class BenchResult:
             "iterations": {"p50": float(np.median(self.iterations)), "max": int(self.iterations.max())},
             "cpu_us_per_cycle": round(self.cpu_ns_per_cycle / 1e3, 2),
             "peak_rss_mib": round(self.peak_rss_kib / 1024, 1),
+            "rss_growth_during_run_mib": round(self.rss_growth_kib / 1024, 1),
             "cycles_over_10ms": int((self.cycle_ns > 10_000_000).sum()),
             "targets": {
                 "cycle_p99_under_500us": bool(np.percentile(self.cycle_ns, 99) < 500_000),
@@ -107,7 +111,8 @@ def run_bench(
     marks: list[tuple[str, int]] = []
     controller = Controller(config, matrix, mark=lambda stage: marks.append((stage, clock_ns())))
     warm_up(controller)
-    emulator = Emulator(scenario, matrix)
+    emulator = Emulator(scenario, matrix, keep_series=False)
+    rss_start_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
     total = cycles + WARM_UP_CYCLES
     cycle_ns = np.zeros(total, dtype=np.int64)
@@ -115,6 +120,7 @@ def run_bench(
     stage_ns = {s: np.full(total, -1, dtype=np.int64) for s in STAGES}
     iterations = np.zeros(total, dtype=np.int64)
     recorded = []  # (mpc, vectors) of every solved tick, for PIQP alone
+    guard = DeadlineGuard(lambda frame: None, clock_ns)
     collector = QuietCollector(every_cycles=100)
     collector.__enter__()
     cpu_start = cpu_ns()
@@ -130,7 +136,10 @@ def run_bench(
             marks.append(("decode", camera_in))
             controller.on_frame(*frames[-1], t_ns)  # the camera's frame comes last
             marks.append(("camera", clock_ns()))
+            guard.arm(camera_in + 8_000_000, controller.fallback())  # as the service does
             result = controller.tick(t_ns)
+            if guard.finish() is not None:
+                raise RuntimeError("a cycle of the benchmark missed its deadline")
             command_out = clock_ns()
             marks.append(("command", command_out))
             status = controller.status(cycle_time_us=int(cycle_ns[k - 1] // 1000) if k else 0, deadline_missed=False)
@@ -143,7 +152,7 @@ def run_bench(
                 stage_ns[stage][k] = t - previous
                 previous = t
             iterations[k] = controller.iterations
-            if result.solved:
+            if result.solved and k % PIQP_SAMPLE == 0:
                 recorded.append(controller.last_mpc.last_vectors())
             emulator.on_frame(*result.frame)
             emulator.on_frame(*status)
@@ -153,8 +162,10 @@ def run_bench(
                 progress(k + 1, total)
     finally:
         collector.__exit__()
+        guard.stop()
     cpu = (cpu_ns() - cpu_start) / total
-    piqp_ns, piqp_own = time_piqp_alone(recorded[WARM_UP_CYCLES:], clock_ns)
+    peak_rss_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    piqp_ns, piqp_own = time_piqp_alone(recorded[WARM_UP_CYCLES // PIQP_SAMPLE :], clock_ns)
     keep = slice(WARM_UP_CYCLES, total)
     return BenchResult(
         cycles=cycles,
@@ -165,7 +176,8 @@ def run_bench(
         piqp_own_ns=piqp_own,
         iterations=iterations[keep],
         cpu_ns_per_cycle=cpu,
-        peak_rss_kib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+        peak_rss_kib=peak_rss_kib,
+        rss_growth_kib=peak_rss_kib - rss_start_kib,
     )
 
 

@@ -31,7 +31,7 @@ SERIES_COLUMNS = (
 
 
 class Emulator:
-    def __init__(self, scenario: Scenario, matrix: CanMatrix) -> None:
+    def __init__(self, scenario: Scenario, matrix: CanMatrix, keep_series: bool = True) -> None:
         self.scenario = scenario
         self.matrix = matrix
         self.codec = Codec(matrix)
@@ -53,6 +53,9 @@ class Emulator:
         self._target = (0.0, 1.0)
         self.k = 0
         self.rows: list[tuple] = []
+        self._keep_series = keep_series
+        self._err_sq = 0.0  # running figures, so a run without a kept series still has its summary
+        self._err_max = 0.0
         # What the summary reports.
         self.frames_sent = 0
         self.frames_received = 0
@@ -136,26 +139,28 @@ class Emulator:
         self.eps.step(self.t_ns)
         ref = self.follower.outputs(np.array([t_s]), pose.speed_mps, self.scenario.lookahead_m)[0]
         cmd = self.last_command or SteerCommand(0.0, False)
-        self.rows.append(
-            (
-                t_s, pose.e_y_m + self.scenario.lookahead_m * pose.e_psi_rad, ref[0], pose.e_y_m, pose.e_psi_rad,
-                ref[1], pose.yaw_rate_rps, pose.speed_mps, cmd.angle_rad, int(cmd.active), self.eps.angle,
-                int(self.eps.state),
-            )
-        )  # fmt: skip
+        e_yl = pose.e_y_m + self.scenario.lookahead_m * pose.e_psi_rad
+        err = ref[0] - e_yl
+        self._err_sq += err * err
+        self._err_max = max(self._err_max, abs(err))
+        if self._keep_series:
+            self.rows.append(
+                (
+                    t_s, e_yl, ref[0], pose.e_y_m, pose.e_psi_rad, ref[1], pose.yaw_rate_rps, pose.speed_mps,
+                    cmd.angle_rad, int(cmd.active), self.eps.angle, int(self.eps.state),
+                )
+            )  # fmt: skip
         self.vehicle.step(self.eps.angle, self.scenario.speed_at(t_s + self.dt))
         self.k += 1
 
     def summary(self) -> dict:
-        rows = np.array(self.rows) if self.rows else np.zeros((0, len(SERIES_COLUMNS)))
-        err = rows[:, 2] - rows[:, 1] if len(rows) else np.zeros(1)
         cyc = np.array(self.cycle_us) if self.cycle_us else None
         return {
             "scenario": self.scenario.name,
             "model": self.scenario.model,
             "duration_s": round(self.k * self.dt, 6),
-            "rms_eyL_error_m": float(np.sqrt(np.mean(err**2))),
-            "max_eyL_error_m": float(np.abs(err).max()),
+            "rms_eyL_error_m": float(np.sqrt(self._err_sq / max(self.k, 1))),
+            "max_eyL_error_m": float(self._err_max),
             "max_abs_steer_rad": self.max_abs_steer_rad,
             "frames": {
                 "sent": self.frames_sent,

@@ -61,7 +61,8 @@ def format_summary(s: dict) -> str:
         f"(cycle/PIQP {s['cycle_over_piqp_p50']:.2f}), "
         f"{s['camera_to_command_overhead_p50_us']:.1f} us from camera to command",
         f"iterations p50 {s['iterations']['p50']:.0f}, max {s['iterations']['max']}; "
-        f"CPU {s['cpu_us_per_cycle']:.1f} us per cycle (plant included); peak RSS {s['peak_rss_mib']:.0f} MiB",
+        f"CPU {s['cpu_us_per_cycle']:.1f} us per cycle (plant included); peak RSS {s['peak_rss_mib']:.0f} MiB "
+        f"(+{s['rss_growth_during_run_mib']:.1f} MiB during the run)",
         f"cycles over 10 ms: {s['cycles_over_10ms']}",
         "targets: " + ", ".join(f"{name} {'met' if ok else 'MISSED'}" for name, ok in t.items()),
     ]
