@@ -105,8 +105,10 @@ BUILTIN: dict[str, Scenario] = {
         imu=ImuParams(yaw_rate_noise_rps=0.001, yaw_rate_bias_rps=0.0005, lat_accel_noise_mps2=0.05),
         eps=ActuatorParams(tau_s=0.05, rate_limit_rps=0.5, dead_time_steps=1),
     ),
-    # Speed from 30 down to 15 and back to 25 m/s on a gentle bend, with one
-    # lane change: exercises the speed schedule of the controller.
+    # Speed from 30 down to 15 and back to 25 m/s through a gentle bend, then a
+    # lane change on the straight: exercises the speed schedule of the
+    # controller. (A lane change inside the bend would need more than the
+    # paper's 0.007 rad of steer.)
     "speed_profile": Scenario(
         "speed_profile",
         duration_s=40.0,
@@ -114,7 +116,7 @@ BUILTIN: dict[str, Scenario] = {
         vehicle="bmw_320i",
         road=(Segment(300.0, 0.0), Segment(400.0, 0.002), Segment(600.0, 0.0)),
         speed=((0.0, 30.0), (10.0, 30.0), (20.0, 15.0), (30.0, 25.0)),
-        requests=(Request(25.0, LANE, 6.0),),
+        requests=(Request(32.0, LANE, 6.0),),
         eps=ActuatorParams(tau_s=0.05, rate_limit_rps=0.5, dead_time_steps=1),
     ),
 }
