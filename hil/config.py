@@ -44,13 +44,26 @@ class EstimatorConfig:
     process_std: tuple[float, float, float, float] = (1e-3, 2e-2, 2e-4, 2e-3)
     #: Measurement noise standard deviations (e_yL m, e_psi rad, psi_dot rad/s).
     measurement_std: tuple[float, float, float] = (5e-3, 1e-3, 1e-3)
+    #: A measurement this far from the filter's prediction (e_yL m, e_psi rad,
+    #: psi_dot rad/s) is not used; several in a row make the sensor implausible.
+    #: About 10 measurement standard deviations: a stuck or drifting sensor
+    #: crosses it within a few periods once the car moves, noise never does.
+    innovation_gate: tuple[float, float, float] = (0.05, 0.01, 0.02)
+    #: Consecutive out-of-gate measurements that make the sensor implausible.
+    gate_frames: int = 3
+    #: After this many, the filter starts over from the measurement.
+    reinit_after: int = 20
 
     def __post_init__(self) -> None:
         for name in ("camera_latency_steps", "actuator_latency_steps"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or not 0 <= v <= 20:
                 raise ConfigError(f"estimator.{name} must be an integer in 0..20, got {v!r}")
-        for name, n in (("process_std", 4), ("measurement_std", 3)):
+        for name in ("gate_frames", "reinit_after"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ConfigError(f"estimator.{name} must be a positive integer, got {v!r}")
+        for name, n in (("process_std", 4), ("measurement_std", 3), ("innovation_gate", 3)):
             v = getattr(self, name)
             if len(v) != n or any(not (math.isfinite(s) and s > 0) for s in v):
                 raise ConfigError(f"estimator.{name} must be {n} positive numbers, got {v!r}")
@@ -123,12 +136,17 @@ _VALIDITY_KINDS = {
     "recover_frames": int,
     "yaw_accel_tolerance_mps2": float,
     "plausibility_min_speed_mps": float,
+    "stuck_frames": int,
+    "turning_rps": float,
 }
 _ESTIMATOR_KINDS = {
     "camera_latency_steps": int,
     "actuator_latency_steps": int,
     "process_std": "floats",
     "measurement_std": "floats",
+    "innovation_gate": "floats",
+    "gate_frames": int,
+    "reinit_after": int,
 }
 _TIMING_KINDS = {f.name: (int if f.type in ("int", int) else float) for f in dataclasses.fields(TimingConfig)}
 _SOLVER_KINDS = {"eps_abs": float, "eps_rel": float, "max_iter": int, "preconditioner_iter": int}

@@ -166,6 +166,12 @@ class Controller:
             camera = (cam.lat_offset_m, cam.heading_err_rad) if self._camera_new else None
             x0 = self.estimator.update(op.model, op.gain, camera, imu.yaw_rate_rps, psi_dot_d)
             self._camera_new = False
+            if self.estimator.implausible and inputs_ok:
+                # A stuck or drifting sensor passes every frame check: only the
+                # model can tell. Blame it, and do not steer on it this cycle.
+                name = "CAM_LANE" if self.estimator.suspect == 0 else "IMU"
+                self.inputs.monitors[name].mark_implausible()
+                self._advance_state(False, 16 * REQUIRED.index(name) + int(Reason.IMPLAUSIBLE))
             if mark is not None:
                 mark("estimator")
             if self.state in (ControllerState.READY, ControllerState.ACTIVE):

@@ -46,11 +46,22 @@ class LateralEstimator:
         self._yaw: deque[float] = deque([0.0] * (self._dc + 1), maxlen=self._dc + 1)  # [0] is d_c ticks old
         self.x = np.zeros(N_STATES)  #: estimate at the camera's time, k - d_c
         self.initialised = False
+        self._gate = np.array(config.innovation_gate)
+        self._gate_frames = config.gate_frames
+        self._reinit_after = config.reinit_after
+        self.rejected_in_a_row = 0
+        #: Which measurement left the gate last: 0 camera (e_yL, e_psi), 1 IMU (psi_dot), or None.
+        self.suspect: int | None = None
 
     def reset(self) -> None:
         self.x = np.zeros(N_STATES)
         self.initialised = False
         self._commands.extend([0.0] * self._commands.maxlen)
+
+    @property
+    def implausible(self) -> bool:
+        """Several measurements in a row were far from the prediction."""
+        return self.rejected_in_a_row >= self._gate_frames
 
     @property
     def last_command(self) -> float:
@@ -78,8 +89,18 @@ class LateralEstimator:
         if camera is not None:
             y = np.array([camera[0], camera[1], self._yaw[0]])
             if self.initialised:
-                x = x + gain @ (y - model.C @ x)
-            else:  # start from the measurement; de_y/dt converges within a few periods
+                innovation = y - model.C @ x
+                outside = np.abs(innovation) > self._gate
+                if not outside.any():
+                    x = x + gain @ innovation
+                    self.rejected_in_a_row = 0
+                    self.suspect = None
+                else:  # coast on the model; the measurement is not trusted
+                    self.rejected_in_a_row += 1
+                    self.suspect = 0 if outside[0] or outside[1] else 1
+                    if self.rejected_in_a_row >= self._reinit_after:
+                        self.initialised = False
+            if not self.initialised:  # start from the measurement; de_y/dt converges within a few periods
                 x = np.array([y[0], 0.0, y[1], y[2]])
                 self.initialised = True
         self.x = x

@@ -16,6 +16,7 @@ from hil.bus import open_bus
 from hil.can.matrix import DEFAULT_DBC, CanMatrix
 from hil.errors import UserError
 from plant.emulator import Emulator
+from plant.faults import parse_fault
 from plant.node import PlantNode
 from plant.scenario import BUILTIN, load_scenario
 
@@ -33,6 +34,13 @@ def build_parser() -> argparse.ArgumentParser:
     mode.add_argument("--lockstep", action="store_true", help="advance one step per EPS_CMD received (deterministic)")
     mode.add_argument("--realtime", action="store_true", help="pace at the sensor rates (the default)")
     run.add_argument("--duration", type=float, help="override the scenario's duration, s")
+    run.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="KIND@START+DURATION[:k=v,...]",
+        help="inject a fault (repeatable; added to the scenario's): e.g. loss@10+0.5:message=CAM_LANE",
+    )
     run.add_argument("--dbc", type=Path, default=DEFAULT_DBC, help="CAN matrix (default: dbc/hil.dbc)")
     run.add_argument("--log", type=Path, help="write a CAN log (.log candump, .asc or .blf)")
     run.add_argument("--series", type=Path, help="write the run's time series as CSV")
@@ -73,6 +81,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         from dataclasses import replace
 
         scenario = replace(scenario, duration_s=args.duration)
+    if args.fault:
+        from dataclasses import replace
+
+        scenario = replace(scenario, faults=scenario.faults + tuple(parse_fault(f) for f in args.fault))
     for path, suffixes in ((args.log, LOG_SUFFIXES), (args.series, None), (args.json, None)):
         _check_output(path, suffixes)
     matrix = CanMatrix(args.dbc)
@@ -115,7 +127,21 @@ def format_summary(s: dict) -> str:
             f"  frames sent {s['frames']['sent']}, received {s['frames']['received']}, "
             f"commands {s['frames']['commands']}, lost commands {s['frames']['lost_commands']}",
             f"  controller cycle: {cyc_txt}; deadline misses {s['controller']['deadline_misses']}",
+            *(_fault_line(f) for f in s.get("faults", [])),
         ]
+    )
+
+
+def _fault_line(f: dict) -> str:
+    det = f"detected after {f['detection_latency_s'] * 1e3:.0f} ms" if f["detected"] else "not detected"
+    safe = f["safe_command_latency_s"]
+    safe_txt = f"safe command after {safe * 1e3:.0f} ms" if safe is not None else "no safe command"
+    back = f["back_to_active_s"]
+    back_txt = f"ACTIVE again {back:.2f} s after it ended" if back is not None else "not ACTIVE again"
+    return (
+        f"  fault {f['kind']} on {f['message']} at {f['start_s']:g} s for {f['duration_s']:g} s: {det}, {safe_txt}, "
+        f"largest steer {f['max_abs_steer_rad'] * 1e3:.3f} mrad, step {f['max_steer_step_rad'] * 1e3:.3f} mrad, "
+        f"{len(f['limit_violations'])} limit violations, {back_txt}"
     )
 
 

@@ -19,6 +19,8 @@ from hil.can.matrix import CanMatrix
 from hil.reference import TargetFollower
 from hil.vehicle import PRESETS
 from plant.eps import Eps
+from plant.faults import FaultInjector
+from plant.report import fault_report
 from plant.road import Road
 from plant.scenario import Scenario
 from plant.sensors import Camera, ImuModel
@@ -49,6 +51,12 @@ class Emulator:
         self.camera = Camera(scenario.camera, scenario.lookahead_m, rng)
         self.imu = ImuModel(scenario.imu, rng)
         self.follower = TargetFollower()
+        self.injector = FaultInjector(scenario.faults, self.codec, scenario.seed)
+        # Per step: the controller's CTRL_STATUS (state, reason) and EPS_CMD seen, for the fault report.
+        self.status_log: dict[int, tuple[int, int]] = {}
+        self.command_log: dict[int, SteerCommand] = {}
+        self.command_counters: list[int] = []
+        self._command_step = 0
         self._requests = sorted(scenario.requests, key=lambda r: r.t_s)
         self._target = (0.0, 1.0)
         self.k = 0
@@ -84,21 +92,26 @@ class Emulator:
         return target
 
     def frames(self, lockstep: bool) -> list[tuple[int, bytes]]:
-        """Sensor frames of this step, the camera last (it is the controller's tick)."""
+        """Sensor frames of this step, the camera last (it is the controller's tick),
+        after the active faults have done their work."""
         pose = self.vehicle.pose()
         t_s = self.k * self.dt
-        out = [self.codec.encode(self.imu.measure(pose))]
+        records = [("IMU", self.imu.measure(pose))]
         if self.k % 2 == 0:  # VEH_SPEED is a 20 ms message
-            out.append(self.codec.encode(VehicleSpeed(pose.speed_mps)))
-        out.append(self.codec.encode(self.eps.status()))
+            records.append(("VEH_SPEED", VehicleSpeed(pose.speed_mps)))
+        self.injector.apply_eps(self.eps, t_s)
+        records.append(("EPS_STATUS", self.eps.status()))
         target = self._lat_request(t_s)
         changed = target != self._target or self.k == 0
         if changed:
             self.follower.request(target[0], target[1], t_s)
             self._target = target
         if changed or self.k % 10 == 0:  # every 100 ms, and at once on change
-            out.append(self.codec.encode(LatRequest(*target)))
-        out.append(self.codec.encode(self.camera.measure(pose)))
+            records.append(("LAT_REQUEST", LatRequest(*target)))
+        records.append(("CAM_LANE", self.camera.measure(pose)))
+        out = self.injector.flood(t_s)
+        for name, record in records:
+            out.extend(self.injector.encode(name, record, t_s))
         if lockstep:
             out.append(self.codec.encode(SimStep(self.k)))
         self.frames_sent += len(out)
@@ -119,6 +132,9 @@ class Emulator:
             if decoded.ok:
                 self.commands_received += 1
                 self.last_command = decoded.record
+                self.command_log[self.k] = decoded.record
+                self.command_counters.append(decoded.counter)
+                self._command_step = self.k
                 if decoded.record.active:
                     self.max_abs_steer_rad = max(self.max_abs_steer_rad, abs(decoded.record.angle_rad))
                 return "EPS_CMD"
@@ -128,6 +144,8 @@ class Emulator:
         return None
 
     def _on_status(self, status: ControllerStatus) -> None:
+        # CTRL_STATUS follows its cycle's EPS_CMD, possibly after the plant moved on.
+        self.status_log[self._command_step] = (int(status.state), status.reason)
         self.cycle_us.append(status.cycle_time_us)
         if self._misses_wire is not None:
             self.deadline_misses += (status.deadline_misses - self._misses_wire) % 128  # sent modulo 128
@@ -186,7 +204,11 @@ class Emulator:
                     "max": float(max(self.response_us)),
                 },
             },
+            "faults": self.fault_reports(),
         }
+
+    def fault_reports(self) -> list[dict]:
+        return [fault_report(f, self) for f in self.scenario.faults]
 
     def write_series(self, path: Path) -> None:
         with open(path, "w", newline="") as fh:

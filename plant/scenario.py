@@ -14,6 +14,8 @@ A scenario file (every key optional except where noted; unknown keys are errors)
     [camera]   latency_steps, lat_offset_noise_m, heading_noise_rad
     [imu]      yaw_rate_noise_rps, yaw_rate_bias_rps, lat_accel_noise_mps2
     [eps]      tau_s, rate_limit_rps, dead_time_steps, startup_steps, command_timeout_cycles
+    faults = [{kind = "loss", start_s = 12, duration_s = 0.5, message = "CAM_LANE", rate = 1.0}]
+                                # see plant/faults.py for the kinds and their options
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from hil.errors import UserError
 from hil.tables import ConfigError, build, check_keys, typed
 from hil.vehicle import PRESETS
 from plant.eps import ActuatorParams
+from plant.faults import Fault
 from plant.road import STRAIGHT, Segment
 from plant.sensors import CameraParams, ImuParams
 
@@ -55,6 +58,7 @@ class Scenario:
     camera: CameraParams = CameraParams()
     imu: ImuParams = ImuParams()
     eps: ActuatorParams = ActuatorParams()
+    faults: tuple[Fault, ...] = ()
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration_s) and 0 < self.duration_s <= 7200):
@@ -148,6 +152,27 @@ def _rows(value, keys: dict, where: str) -> list[dict]:
     return rows
 
 
+_FAULT = {"kind": str, "start_s": float, "duration_s": float, "message": str, "rate": float, "value": float}
+
+
+def _fault_rows(value) -> list[Fault]:
+    if not isinstance(value, list):
+        raise ConfigError("faults must be a list of tables")
+    faults = []
+    for i, row in enumerate(value):
+        if not isinstance(row, dict):
+            raise ConfigError(f"faults[{i}] must be a table")
+        check_keys(row, _FAULT, f"faults[{i}]")
+        missing = {"kind", "start_s", "duration_s"} - set(row)
+        if missing:
+            raise ConfigError(f"faults[{i}] needs {', '.join(sorted(missing))}")
+        try:
+            faults.append(Fault(**{k: typed(v, _FAULT[k], f"faults[{i}].{k}") for k, v in row.items()}))
+        except UserError as err:
+            raise ConfigError(f"faults[{i}]: {err}") from None
+    return faults
+
+
 def scenario_from_dict(doc: dict, default_name: str) -> Scenario:
     check_keys(doc, _TOP, "")
     kinds = {"name": str, "duration_s": float, "model": str, "vehicle": str, "lookahead_m": float, "seed": int}
@@ -171,6 +196,8 @@ def scenario_from_dict(doc: dict, default_name: str) -> Scenario:
             values["imu"] = build(ImuParams, doc["imu"], "imu", _IMU)
         if "eps" in doc:
             values["eps"] = build(ActuatorParams, doc["eps"], "eps", _EPS)
+        if "faults" in doc:
+            values["faults"] = tuple(_fault_rows(doc["faults"]))
         return Scenario(**values)
     except ConfigError:
         raise

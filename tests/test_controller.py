@@ -6,7 +6,7 @@ import pytest
 
 from hil.can import frames as F
 from hil.can.codec import Codec
-from hil.config import ControllerConfig, TimingConfig
+from hil.config import ControllerConfig, EstimatorConfig, TimingConfig
 from hil.controller import REASON_DRIVER_OVERRIDE, REASON_EPS_NOT_READY, Controller
 
 MS = 1_000_000
@@ -17,7 +17,10 @@ class Rig:
     """A controller fed with hand-made frames on a fabricated clock."""
 
     def __init__(self, **timing):
-        config = replace(ControllerConfig(), timing=replace(TimingConfig(), **timing))
+        # The rig's camera does not answer the steering (the world is not simulated),
+        # which the estimator's innovation gate would rightly call implausible.
+        no_gate = EstimatorConfig(innovation_gate=(1e3, 1e3, 1e3))
+        config = replace(ControllerConfig(), timing=replace(TimingConfig(), **timing), estimator=no_gate)
         self.ctl = Controller(config)
         self.codec = Codec(self.ctl.matrix)  # the senders' side, with their own counters
         self.k = 0

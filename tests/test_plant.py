@@ -117,3 +117,50 @@ def test_plant_cli_help_and_errors(capsys, tmp_path):
     assert "a CAN log must end in" in capsys.readouterr().err
     assert plant_main(["run", "--interface", "no-such-bus"]) == 2
     assert "unknown CAN interface 'no-such-bus'" in capsys.readouterr().err
+
+
+def test_fault_specs_parse_and_bad_ones_are_named():
+    from plant.faults import Fault, parse_fault
+
+    assert parse_fault("loss@10+0.5:message=IMU,rate=0.3") == Fault("loss", 10.0, 0.5, "IMU", 0.3)
+    assert parse_fault("driver_torque@1+2:value=4").value == 4.0
+    for spec, match in [
+        ("meteor@1+1", "unknown fault kind 'meteor'"),
+        ("loss@x+1", "expected KIND@START"),
+        ("loss@1+1:colour=red", "unknown option 'colour'"),
+        ("loss@1+0", "duration must be positive"),
+        ("loss@1+1:message=EPS_CMD", "message must be one of"),
+        ("loss@1+1:rate=2", "rate must be in"),
+    ]:
+        with pytest.raises(UserError, match=match):
+            parse_fault(spec)
+
+
+def test_faults_in_a_scenario_file(tmp_path):
+    path = tmp_path / "s.toml"
+    path.write_text('faults = [{kind = "delay", start_s = 2, duration_s = 1, value = 4}]\n')
+    (fault,) = load_scenario(str(path)).faults
+    assert (fault.kind, fault.start_s, fault.value) == ("delay", 2.0, 4.0)
+    path.write_text('faults = [{kind = "delay", start_s = 2}]\n')
+    with pytest.raises(ConfigError, match=r"faults\[0\] needs duration_s"):
+        load_scenario(str(path))
+
+
+def test_plant_json_reports_each_fault(tmp_path):
+    from hil.cli.main import main as hil_main
+
+    out = tmp_path / "s.json"
+    assert (
+        hil_main(["demo", "--scenario", str(write_short(tmp_path)), "--fault", "loss@1+0.2", "--json", str(out)]) == 0
+    )
+    import json
+
+    (report,) = json.loads(out.read_text())["faults"]
+    assert report["kind"] == "loss" and report["detected"] and report["detection_latency_s"] <= 0.02
+    assert set(report) >= {"safe_command_latency_s", "max_abs_steer_rad", "max_steer_step_rad", "limit_violations"}
+
+
+def write_short(tmp_path):
+    path = tmp_path / "short.toml"
+    path.write_text("duration_s = 3\n")
+    return path

@@ -49,11 +49,24 @@ def test_timeout_detected_within_two_missed_periods():
     [
         (DecodeStatus.WRONG_CRC, Reason.WRONG_CRC),
         (DecodeStatus.WRONG_LENGTH, Reason.WRONG_LENGTH),
-        (DecodeStatus.OUT_OF_RANGE, Reason.OUT_OF_RANGE),
         (DecodeStatus.MALFORMED, Reason.MALFORMED),
     ],
 )
-def test_a_bad_frame_invalidates_until_enough_good_frames(status, reason):
+def test_a_frame_that_is_not_the_senders_is_dropped_not_a_fault(status, reason):
+    m = monitor()
+    m.on_frame(good(0), 0)
+    for k in range(1, 50):  # a babbling node between the sender's frames
+        assert m.on_frame(Decoded(status, "IMU"), k * MS) is reason
+    assert m.status(10 * MS) is Reason.OK and m.dropped == 49
+    assert m.on_frame(good(1), 10 * MS) is Reason.OK
+    # If only corrupt frames come, the message times out within two missed periods.
+    for k in range(2, 5):
+        m.on_frame(Decoded(status, "IMU"), k * 10 * MS)
+    assert m.status(36 * MS) is Reason.TIMEOUT
+
+
+def test_an_out_of_range_frame_invalidates_until_enough_good_frames():
+    status, reason = DecodeStatus.OUT_OF_RANGE, Reason.OUT_OF_RANGE
     m = monitor(recover_frames=3)
     m.on_frame(good(0), 0)
     assert m.on_frame(Decoded(status, "IMU"), 10 * MS) is reason

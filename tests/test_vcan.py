@@ -142,3 +142,44 @@ while True:
             pass
     time.sleep(0.01)
 """
+
+
+def test_killed_controller_the_eps_times_out_and_a_restart_returns_through_ready(vcan0):
+    import signal
+    import threading
+    from dataclasses import replace
+
+    import numpy as np
+
+    from hil.can.frames import ControllerState
+    from hil.can.matrix import CanMatrix
+    from plant.emulator import Emulator
+    from plant.node import PlantNode
+    from plant.scenario import load_scenario
+
+    scenario = replace(load_scenario("lane_change"), duration_s=4.0)
+    emulator = Emulator(scenario, CanMatrix())
+    with can.Bus(interface="socketcan", channel=vcan0) as bus:
+        node = PlantNode(emulator, bus, lockstep=True, command_timeout_s=0.5, startup_timeout_s=600)
+        plant = threading.Thread(target=node.run, daemon=True)
+        controller = start_controller(vcan0)
+        plant.start()
+        while emulator.k < 150 and plant.is_alive():
+            time.sleep(0.05)
+        controller.send_signal(signal.SIGKILL)  # no last frame
+        controller.wait(timeout=60)
+        killed_at = emulator.k
+        while emulator.k < killed_at + 20:
+            time.sleep(0.05)
+        restarted_at = emulator.k
+        controller = start_controller(vcan0)
+        plant.join(timeout=1500)
+        rc, out = stop(controller)
+    assert not plant.is_alive()
+    rows = np.array(emulator.rows)
+    assert np.all(rows[killed_at + 5 : restarted_at, 11] == 1)  # the EPS's watchdog: READY, not following
+    assert np.all(rows[killed_at + 5 : restarted_at, 10] == 0.0)  # the wheel released, not frozen
+    states = [emulator.status_log[k][0] for k in sorted(emulator.status_log) if k >= restarted_at]
+    assert ControllerState.ACTIVE in states, out
+    first_active = states.index(ControllerState.ACTIVE)
+    assert states[:first_active].count(ControllerState.READY) >= 10

@@ -2,9 +2,12 @@
 
 A message is valid when its last accepted frame is fresh (younger than
 ``timeout_cycles`` cycle times), and no fault has been seen since the last
-``recover_frames`` consecutive good frames. Faults: wrong length or CRC, a
-counter out of sequence, a signal outside its range or not finite, an
-implausible value. A repeated counter is not a fault by itself but brings no
+``recover_frames`` consecutive good frames. Faults of the sender, in frames
+whose CRC is right: a counter out of sequence, a signal outside its range or
+not finite, an implausible value. A frame with a wrong CRC or length is not the
+sender's (noise, a babbling node, a forgery): it is dropped and counted, and if
+the sender's own frames stop getting through, the message times out within
+two missed periods. A repeated counter is not a fault by itself but brings no
 new data, so a stuck sender times out (with the reason ``COUNTER_STUCK``).
 
 Time comes in as ``t_ns``; nothing here reads a clock.
@@ -14,6 +17,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections import deque
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -43,10 +47,11 @@ class Reason(enum.IntEnum):
     MALFORMED = 11
 
 
-_FROM_DECODE = {
+_FROM_DECODE = {DecodeStatus.OUT_OF_RANGE: Reason.OUT_OF_RANGE}
+#: Frames that are not the sender's: dropped without a fault (see above).
+_DROPPED = {
     DecodeStatus.WRONG_CRC: Reason.WRONG_CRC,
     DecodeStatus.WRONG_LENGTH: Reason.WRONG_LENGTH,
-    DecodeStatus.OUT_OF_RANGE: Reason.OUT_OF_RANGE,
     DecodeStatus.MALFORMED: Reason.MALFORMED,
 }
 
@@ -68,6 +73,13 @@ class ValidityConfig:
     yaw_accel_tolerance_mps2: float = 2.0
     #: Below this speed a_y and Vx r are too small to compare, m/s.
     plausibility_min_speed_mps: float = 5.0
+    #: A stuck sensor: over this many camera frames the heading error must move
+    #: as the IMU's yaw rate says (within ``turning_rps``); if it does not and
+    #: the camera's heading or the IMU's yaw rate did not change at all, that
+    #: one is stuck. 0.02 rad/s is 3 standard deviations of the heading rate a
+    #: camera with 0.5 mrad of noise shows over 100 ms.
+    stuck_frames: int = 10
+    turning_rps: float = 0.02
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.timeout_cycles) and self.timeout_cycles >= 1.0):
@@ -80,6 +92,10 @@ class ValidityConfig:
             raise UserError("validity.yaw_accel_tolerance_mps2 must be positive")
         if not (math.isfinite(self.plausibility_min_speed_mps) and self.plausibility_min_speed_mps >= 0):
             raise UserError("validity.plausibility_min_speed_mps must be >= 0")
+        if not (isinstance(self.stuck_frames, int) and self.stuck_frames >= 2):
+            raise UserError(f"validity.stuck_frames must be an integer >= 2, got {self.stuck_frames!r}")
+        if not (math.isfinite(self.turning_rps) and self.turning_rps > 0):
+            raise UserError("validity.turning_rps must be positive")
 
 
 def _finite(record: frames.Record) -> bool:
@@ -102,9 +118,14 @@ class MessageMonitor:
         self._fault = Reason.OK
         self._good_run = 0
         self._repeats = 0
+        self.dropped = 0  #: frames with a wrong CRC or length
 
     def on_frame(self, decoded: Decoded, t_ns: int) -> Reason:
         """Take one frame of this message; returns the frame's own verdict."""
+        dropped = _DROPPED.get(decoded.status)
+        if dropped is not None:
+            self.dropped += 1
+            return dropped
         reason = _FROM_DECODE.get(decoded.status)
         if reason is not None:
             return self._reject(reason)
@@ -164,6 +185,8 @@ class InputMonitor:
         self.config = config
         self.monitors = {n: MessageMonitor(n, matrix[n].cycle_ns, config) for n in names}
         self._required = tuple(n for n in REQUIRED if n in self.monitors)
+        # (camera heading, IMU yaw rate, yaw rate relative to the road) at the last camera frames
+        self._window: deque[tuple[float, float, float]] = deque(maxlen=config.stuck_frames + 1)
 
     def on_frame(self, decoded: Decoded, t_ns: int) -> Reason | None:
         """Route one decoded frame; ``None`` if it is not an input of ours."""
@@ -171,8 +194,11 @@ class InputMonitor:
         if monitor is None:
             return None
         reason = monitor.on_frame(decoded, t_ns)
-        if reason is Reason.OK and decoded.name in ("IMU", "VEH_SPEED"):
-            self._check_yaw_against_accel()
+        if reason is Reason.OK:
+            if decoded.name in ("IMU", "VEH_SPEED"):
+                self._check_yaw_against_accel()
+            if decoded.name == "CAM_LANE" and "IMU" in self.monitors and "VEH_SPEED" in self.monitors:
+                self._check_stuck(decoded.record)
         return reason
 
     def latest(self, name: str):
@@ -184,6 +210,28 @@ class InputMonitor:
         if imu is None or speed is None or speed.speed_mps < self.config.plausibility_min_speed_mps:
             return
         if abs(imu.lat_accel_mps2 - speed.speed_mps * imu.yaw_rate_rps) > self.config.yaw_accel_tolerance_mps2:
+            self.monitors["IMU"].mark_implausible()
+
+    def _check_stuck(self, lane) -> None:
+        """The camera's heading error must change as the IMU says the car turns
+        relative to the road: d(e_psi)/dt = -(r - Vx kappa) (eq. 1, row 3).
+        Over ``stuck_frames`` camera frames, if it does not, and one of the two
+        did not change at all (bit for bit), that one is stuck."""
+        imu, speed = self.monitors["IMU"].latest, self.monitors["VEH_SPEED"].latest
+        if imu is None or speed is None:
+            return
+        window = self._window
+        window.append((lane.heading_err_rad, imu.yaw_rate_rps, imu.yaw_rate_rps - speed.speed_mps * lane.curvature_1pm))
+        if len(window) < window.maxlen:
+            return
+        n = len(window) - 1
+        rate = (window[-1][0] - window[0][0]) / (n * self.monitors["CAM_LANE"].cycle_ns * 1e-9)
+        expected = -sum(w[2] for w in list(window)[1:]) / n
+        if abs(rate - expected) <= self.config.turning_rps:
+            return
+        if all(w[0] == window[0][0] for w in window):
+            self.monitors["CAM_LANE"].mark_implausible()
+        elif all(w[1] == window[0][1] for w in window):
             self.monitors["IMU"].mark_implausible()
 
     def verdict(self, t_ns: int) -> Verdict:

@@ -25,6 +25,7 @@ from hil.errors import UserError
 from hil.service import Service
 from hil.vehicle import PRESETS
 from plant.emulator import Emulator
+from plant.faults import parse_fault
 from plant.node import PlantNode
 from plant.scenario import BUILTIN, load_scenario
 
@@ -42,6 +43,13 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", type=Path, metavar="PATH", help="write the plant's summary as JSON")
     p.add_argument("--channel", default="vcan0", help="SocketCAN channel to use when the host has it (default vcan0)")
     p.add_argument("--in-process", action="store_true", help="use the in-process virtual bus even if vcan0 exists")
+    p.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="KIND@START+DURATION[:k=v,...]",
+        help="inject a fault in the plant (repeatable), e.g. loss@12+0.3:message=IMU",
+    )
     p.set_defaults(func=run)
 
 
@@ -71,6 +79,8 @@ def config_toml(config: ControllerConfig) -> str:
 
 def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
+    if args.fault:
+        scenario = replace(scenario, faults=scenario.faults + tuple(parse_fault(f) for f in args.fault))
     out = args.out
     if out is not None:
         try:
@@ -81,7 +91,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"cannot write {args.json}: directory {args.json.parent} does not exist")
     if not args.in_process and host_has_vcan(args.channel):
         print(f"{args.channel} found: plant and controller run as two processes on SocketCAN")
-        summary, series = run_two_processes(args.scenario, controller_config_for(scenario), args.channel, out)
+        faults = [arg for f in args.fault for arg in ("--fault", f)]
+        summary, series = run_two_processes(args.scenario, controller_config_for(scenario), args.channel, out, faults)
     else:
         print("no vcan0 on this host: plant and controller run in this process on python-can's virtual bus")
         summary, series = run_in_process(scenario, out)
@@ -128,7 +139,9 @@ def run_in_process(scenario, out: Path | None, channel: str = "hil-demo") -> tup
     return summary, series
 
 
-def run_two_processes(scenario: str, config: ControllerConfig, channel: str, out: Path | None) -> tuple[dict, Path]:
+def run_two_processes(
+    scenario: str, config: ControllerConfig, channel: str, out: Path | None, extra: list[str] = ()
+) -> tuple[dict, Path]:
     """``hil run`` and ``plant run`` as child processes on SocketCAN, in lock-step."""
     work = out or Path(tempfile.mkdtemp())
     summary_path, series = work / "demo_summary.json", work / "demo_series.csv"
@@ -142,7 +155,7 @@ def run_two_processes(scenario: str, config: ControllerConfig, channel: str, out
         plant = subprocess.run(
             [
                 sys.executable, "-m", "plant", "run", "--scenario", scenario, *bus, "--lockstep",
-                "--json", str(summary_path), "--series", str(series), "--log", str(work / "demo.log"),
+                "--json", str(summary_path), "--series", str(series), "--log", str(work / "demo.log"), *extra,
             ],
             check=False,
         )  # fmt: skip

@@ -1,0 +1,61 @@
+"""What a run says about each injected fault: how fast it was detected, when
+the safe command came, what was sent meanwhile, and how control came back."""
+
+from __future__ import annotations
+
+from hil.can.frames import ControllerState
+from hil.presets import PAPER_CASES
+
+#: The limits every command must respect (the paper's, as the controller's defaults).
+U_MAX_RAD = PAPER_CASES["A"].u_max_rad
+DU_MAX_RAD = PAPER_CASES["A"].du_max_rad
+TOLERANCE_RAD = 1.5e-6  # one step of EPS_CMD's resolution, plus rounding
+TAIL_S = 2.0  # observed after the fault ends, for recovery
+
+
+def fault_report(fault, em) -> dict:
+    dt = em.dt
+    start = int(round(fault.start_s / dt))
+    end = int(round(fault.end_s / dt))
+    last = min(em.k, end + int(round(TAIL_S / dt)))
+    status = em.status_log
+    active_before = status.get(start - 1, (None, None))[0] == ControllerState.ACTIVE
+
+    detected = next((k for k in range(start, last) if k in status and status[k][1] != 0), None)
+    safe = next((k for k in range(start, last) if k in status and status[k][0] != ControllerState.ACTIVE), None)
+    commands = [(k, em.command_log[k]) for k in range(start, last) if k in em.command_log]
+    angles = [abs(c.angle_rad) for _, c in commands if c.active]
+    rates = []
+    violations = []
+    previous = em.command_log.get(start - 1)
+    prev_k = start - 1
+    for k, c in commands:
+        if c.active and abs(c.angle_rad) > U_MAX_RAD + TOLERANCE_RAD:
+            violations.append({"t_s": round(k * dt, 3), "angle_rad": c.angle_rad, "limit": "angle"})
+        if c.active and previous is not None and previous.active and k == prev_k + 1:
+            rate = abs(c.angle_rad - previous.angle_rad)
+            rates.append(rate)
+            if rate > DU_MAX_RAD + TOLERANCE_RAD:
+                violations.append({"t_s": round(k * dt, 3), "step_rad": rate, "limit": "rate"})
+        previous, prev_k = c, k
+    recovered = next((k for k in range(end, last) if k in status and status[k][0] == ControllerState.ACTIVE), None)
+    through_ready = None
+    if recovered is not None:
+        states = [status[k][0] for k in range(safe if safe is not None else end, recovered) if k in status]
+        through_ready = ControllerState.READY in states or active_before is False
+    return {
+        "kind": fault.kind,
+        "message": fault.message,
+        "start_s": fault.start_s,
+        "duration_s": fault.duration_s,
+        "controller_active_before": active_before,
+        "detected": detected is not None,
+        "detection_latency_s": None if detected is None else round((detected - start) * dt, 6),
+        "detection_reason": None if detected is None else status[detected][1],
+        "safe_command_latency_s": None if safe is None else round((safe - start) * dt, 6),
+        "max_abs_steer_rad": max(angles, default=0.0),
+        "max_steer_step_rad": max(rates, default=0.0),
+        "limit_violations": violations,
+        "back_to_active_s": None if recovered is None else round((recovered - end) * dt, 6),
+        "back_through_ready": through_ready,
+    }
