@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,7 +23,7 @@ from hil.prediction import Horizon
 from hil.presets import PAPER_CASES, PAPER_LOOKAHEAD_M
 from hil.qp import SolverSettings
 from hil.realtime import RealtimeConfig
-from hil.tables import ConfigError
+from hil.tables import ConfigError, load_toml
 from hil.tables import build as _build
 from hil.tables import check_keys as _check_keys
 from hil.tables import typed as _typed
@@ -236,18 +235,4 @@ def config_from_dict(doc: dict, base_dir: Path = Path(".")) -> ControllerConfig:
 
 def load_config(path: str | Path) -> ControllerConfig:
     path = Path(path)
-    try:
-        with path.open("rb") as fh:
-            doc = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such file") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{path}: not valid TOML: {err}") from None
-    try:
-        return config_from_dict(doc, base_dir=path.parent)
-    except ConfigError as err:
-        raise ConfigError(f"{path}: {err}") from None
-
-
-def default_config(**overrides) -> ControllerConfig:
-    return dataclasses.replace(ControllerConfig(), **overrides)
+    return load_toml(path, lambda doc: config_from_dict(doc, base_dir=path.parent))

@@ -195,6 +195,8 @@ class Controller:
                     u_req = self._plan.input_at(self._plan_age) if self._plan is not None else u_prev
                     if self.state is ControllerState.ACTIVE:
                         self.reason = REASON_QP_FALLBACK
+                        if self._plan_age > op.mpc.horizon.span_steps:  # the plan has run out
+                            self._advance_state(False, REASON_QP_FALLBACK)
 
         if self.state is ControllerState.ACTIVE:
             command = SteerCommand(u_req, True)

@@ -6,13 +6,34 @@ Shared by the controller's configuration and the plant's scenario files.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+import tomllib
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, TypeVar
 
 from hil.errors import UserError
 
 
 class ConfigError(UserError):
     """A bad configuration file or value; the message names the key."""
+
+
+T = TypeVar("T")
+
+
+def load_toml(path: Path, parse: Callable[[dict], T]) -> T:
+    """Read a TOML file and ``parse`` it; every error names the file."""
+    try:
+        with path.open("rb") as fh:
+            doc = tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: not valid TOML: {err}") from None
+    try:
+        return parse(doc)
+    except ConfigError as err:
+        raise ConfigError(f"{path}: {err}") from None
 
 
 def check_keys(table: dict, allowed, path: str) -> None:

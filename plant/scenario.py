@@ -22,14 +22,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from hil.errors import UserError
-from hil.tables import ConfigError, build, check_keys, typed
+from hil.tables import ConfigError, build, check_keys, load_toml, typed
 from hil.vehicle import PRESETS
 from plant.eps import ActuatorParams
 from plant.faults import Fault
@@ -212,14 +211,4 @@ def load_scenario(name_or_path: str) -> Scenario:
     path = Path(name_or_path)
     if path.suffix != ".toml":
         raise UserError(f"unknown scenario {name_or_path!r}: built in are {', '.join(BUILTIN)}, or give a .toml file")
-    try:
-        with path.open("rb") as fh:
-            doc = tomllib.load(fh)
-    except FileNotFoundError:
-        raise UserError(f"{path}: no such file") from None
-    except tomllib.TOMLDecodeError as err:
-        raise UserError(f"{path}: not valid TOML: {err}") from None
-    try:
-        return scenario_from_dict(doc, path.stem)
-    except ConfigError as err:
-        raise ConfigError(f"{path}: {err}") from None
+    return load_toml(path, lambda doc: scenario_from_dict(doc, path.stem))

@@ -187,3 +187,18 @@ def test_garbage_on_the_bus_changes_nothing(rng):
     for _ in range(2000):
         rig.ctl.on_frame(int(rng.integers(0, 0x800)), rng.bytes(int(rng.integers(0, 9))), rig.t)
     assert rig.ctl.state is S.ACTIVE and rig.ctl._command == before
+
+
+def test_a_solver_that_keeps_failing_degrades_once_the_plan_runs_out(monkeypatch):
+    from hil.qp import QpStatus
+
+    rig = Rig()
+    rig.run(30)
+    point = rig.ctl.schedule.at(30.0)
+    real = point.mpc.solve
+    monkeypatch.setattr(point.mpc, "solve", lambda *a, **k: real(*a, **k)._replace(status=QpStatus.NUMERICS))
+    results = rig.run(40)
+    assert results[0].state is S.ACTIVE and results[0].reason == 62  # the shifted plan, counted
+    degraded = [i for i, r in enumerate(results) if r.state is S.DEGRADED]
+    assert degraded and degraded[0] == 20  # the plan (20 fine steps) used up, then DEGRADED
+    assert rig.ctl.fallbacks >= 21
