@@ -8,6 +8,7 @@ import logging
 import signal
 import sys
 import threading
+from dataclasses import replace
 from pathlib import Path
 
 import can
@@ -78,12 +79,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.duration is not None:
         if not 0 < args.duration <= 7200:
             raise UserError("--duration must be in (0, 7200] s")
-        from dataclasses import replace
-
         scenario = replace(scenario, duration_s=args.duration)
     if args.fault:
-        from dataclasses import replace
-
         scenario = replace(scenario, faults=scenario.faults + tuple(parse_fault(f) for f in args.fault))
     for path, suffixes in ((args.log, LOG_SUFFIXES), (args.series, None), (args.json, None)):
         _check_output(path, suffixes)
