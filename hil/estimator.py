@@ -46,7 +46,7 @@ class LateralEstimator:
         self._yaw: deque[float] = deque([0.0] * (self._dc + 1), maxlen=self._dc + 1)  # [0] is d_c ticks old
         self.x = np.zeros(N_STATES)  #: estimate at the camera's time, k - d_c
         self.initialised = False
-        self._gate = np.array(config.innovation_gate)
+        self._gate = tuple(config.innovation_gate)
         self._gate_frames = config.gate_frames
         self._reinit_after = config.reinit_after
         self.rejected_in_a_row = 0
@@ -90,14 +90,16 @@ class LateralEstimator:
             y = np.array([camera[0], camera[1], self._yaw[0]])
             if self.initialised:
                 innovation = y - model.C @ x
-                outside = np.abs(innovation) > self._gate
-                if not outside.any():
+                i_yl, i_psi, i_yaw = innovation.tolist()  # three floats: cheaper than numpy here
+                g_yl, g_psi, g_yaw = self._gate
+                camera_out = abs(i_yl) > g_yl or abs(i_psi) > g_psi
+                if not (camera_out or abs(i_yaw) > g_yaw):
                     x = x + gain @ innovation
                     self.rejected_in_a_row = 0
                     self.suspect = None
                 else:  # coast on the model; the measurement is not trusted
                     self.rejected_in_a_row += 1
-                    self.suspect = 0 if outside[0] or outside[1] else 1
+                    self.suspect = 0 if camera_out else 1
                     if self.rejected_in_a_row >= self._reinit_after:
                         self.initialised = False
             if not self.initialised:  # start from the measurement; de_y/dt converges within a few periods

@@ -62,6 +62,7 @@ class Emulator:
         self.k = 0
         self.rows: list[tuple] = []
         self._keep_series = keep_series
+        self._keep_log = keep_series or bool(scenario.faults)  # the per-step logs the fault report reads
         self._err_sq = 0.0  # running figures, so a run without a kept series still has its summary
         self._err_max = 0.0
         # What the summary reports.
@@ -132,7 +133,8 @@ class Emulator:
             if decoded.ok:
                 self.commands_received += 1
                 self.last_command = decoded.record
-                self.command_log[self.k] = decoded.record
+                if self._keep_log:
+                    self.command_log[self.k] = decoded.record
                 self.command_counters.append(decoded.counter)
                 self._command_step = self.k
                 if decoded.record.active:
@@ -145,7 +147,8 @@ class Emulator:
 
     def _on_status(self, status: ControllerStatus) -> None:
         # CTRL_STATUS follows its cycle's EPS_CMD, possibly after the plant moved on.
-        self.status_log[self._command_step] = (int(status.state), status.reason)
+        if self._keep_log:
+            self.status_log[self._command_step] = (int(status.state), status.reason)
         self.cycle_us.append(status.cycle_time_us)
         if self._misses_wire is not None:
             self.deadline_misses += (status.deadline_misses - self._misses_wire) % 128  # sent modulo 128

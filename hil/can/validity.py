@@ -187,6 +187,7 @@ class InputMonitor:
         self._required = tuple(n for n in REQUIRED if n in self.monitors)
         # (camera heading, IMU yaw rate, yaw rate relative to the road) at the last camera frames
         self._window: deque[tuple[float, float, float]] = deque(maxlen=config.stuck_frames + 1)
+        self._relative_sum = 0.0  #: of the relative yaw rates of window[1:]
 
     def on_frame(self, decoded: Decoded, t_ns: int) -> Reason | None:
         """Route one decoded frame; ``None`` if it is not an input of ours."""
@@ -221,13 +222,19 @@ class InputMonitor:
         if imu is None or speed is None:
             return
         window = self._window
-        window.append((lane.heading_err_rad, imu.yaw_rate_rps, imu.yaw_rate_rps - speed.speed_mps * lane.curvature_1pm))
+        relative = imu.yaw_rate_rps - speed.speed_mps * lane.curvature_1pm
+        full = len(window) == window.maxlen
+        if full:
+            self._relative_sum -= window[1][2]  # it leaves the last n (window[0]'s is not in the sum)
+        window.append((lane.heading_err_rad, imu.yaw_rate_rps, relative))
+        self._relative_sum += relative
         if len(window) < window.maxlen:
+            if len(window) == 1:
+                self._relative_sum = 0.0  # the first frame's rate is not part of any sum
             return
         n = len(window) - 1
         rate = (window[-1][0] - window[0][0]) / (n * self.monitors["CAM_LANE"].cycle_ns * 1e-9)
-        expected = -sum(w[2] for w in list(window)[1:]) / n
-        if abs(rate - expected) <= self.config.turning_rps:
+        if abs(rate + self._relative_sum / n) <= self.config.turning_rps:
             return
         if all(w[0] == window[0][0] for w in window):
             self.monitors["CAM_LANE"].mark_implausible()
