@@ -26,12 +26,15 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 
+from hil.can.frames import ControllerStatus, SteerCommand
 from hil.can.matrix import CanMatrix
 from hil.config import ControllerConfig
 from hil.controller import Controller, warm_up
+from hil.errors import UserError
 from hil.realtime import QuietCollector
 from hil.service import DeadlineGuard
 from plant.emulator import Emulator
@@ -49,6 +52,63 @@ def bench_scenario(cycles: int, model: str = "linear"):
     requests = tuple(Request(t, 3.5 if i % 2 == 0 else -3.5, 5.0) for i, t in enumerate(np.arange(5.0, duration, 10.0)))
     base = BUILTIN["lane_change"] if model == "linear" else BUILTIN["curvy_road"]
     return replace(base, name=f"bench_{model}", duration_s=duration, requests=requests)
+
+
+class PlantStream:
+    """Periods of frames from the plant models, in closed loop with the commands."""
+
+    def __init__(self, cycles: int, model: str, matrix: CanMatrix) -> None:
+        self.scenario = bench_scenario(cycles, model)
+        self.emulator = Emulator(self.scenario, matrix, keep_series=False)
+
+    def period(self) -> tuple[int, list[tuple[int, bytes]]] | None:
+        return self.emulator.t_ns, self.emulator.frames(lockstep=False)
+
+    def answer(self, *frames: tuple[int, bytes]) -> None:
+        for frame in frames:
+            self.emulator.on_frame(*frame)
+        self.emulator.advance()
+
+
+class LogStream:
+    """Periods of frames replayed from a CAN log (candump .log, .asc, .blf), open
+    loop: a period ends with each CAM_LANE frame, the log's time stamps are the
+    clock, and the controller's answers go nowhere."""
+
+    def __init__(self, path: Path, matrix: CanMatrix) -> None:
+        import can
+
+        camera, sim_step = matrix["CAM_LANE"].frame_id, matrix["SIM_STEP"].frame_id
+        ours = {e.frame_id for e in matrix.by_name.values() if e.spec.record not in (SteerCommand, ControllerStatus)}
+        self.periods: list[tuple[int, list[tuple[int, bytes]]]] = []
+        pending: list[tuple[int, bytes]] = []
+        t0 = None
+        try:
+            reader = can.LogReader(str(path))
+            for msg in reader:
+                if msg.is_error_frame or msg.is_remote_frame or msg.arbitration_id == sim_step:
+                    continue
+                if msg.arbitration_id not in ours:  # the controller's own frames of the recorded run
+                    continue
+                t0 = msg.timestamp if t0 is None else t0
+                pending.append((msg.arbitration_id, bytes(msg.data)))
+                if msg.arbitration_id == camera:
+                    self.periods.append((int(round((msg.timestamp - t0) * 1e9)), pending))
+                    pending = []
+        except (OSError, ValueError) as err:
+            raise UserError(f"cannot read the CAN log {path}: {err}") from err
+        if len(self.periods) <= WARM_UP_CYCLES + 100:
+            raise UserError(f"{path}: {len(self.periods)} camera frames; at least {WARM_UP_CYCLES + 101} are needed")
+        self._i = 0
+
+    def period(self) -> tuple[int, list[tuple[int, bytes]]] | None:
+        if self._i >= len(self.periods):
+            return None
+        self._i += 1
+        return self.periods[self._i - 1]
+
+    def answer(self, *frames: tuple[int, bytes]) -> None:
+        pass
 
 
 @dataclass
@@ -104,14 +164,21 @@ def run_bench(
     clock_ns: Callable[[], int] = time.perf_counter_ns,
     cpu_ns: Callable[[], int] = time.process_time_ns,
     progress: Callable[[int, int], None] | None = None,
+    log: Path | None = None,
 ) -> BenchResult:
-    scenario = bench_scenario(cycles, model)
-    config = config or replace(ControllerConfig(), lookahead_m=scenario.lookahead_m)
+    """Time ``cycles`` cycles on the plant's stream, or on the periods of a
+    recorded CAN log (``log``; then at most as many as it holds)."""
+    config = config or ControllerConfig()
     matrix = CanMatrix(config.dbc)
+    if log is not None:
+        stream = LogStream(log, matrix)
+        cycles = min(cycles, len(stream.periods) - WARM_UP_CYCLES)
+    else:
+        stream = PlantStream(cycles, model, matrix)
+        config = replace(config, lookahead_m=stream.scenario.lookahead_m)
     marks: list[tuple[str, int]] = []
     controller = Controller(config, matrix, mark=lambda stage: marks.append((stage, clock_ns())))
     warm_up(controller)
-    emulator = Emulator(scenario, matrix, keep_series=False)
     rss_start_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
     total = cycles + WARM_UP_CYCLES
@@ -126,8 +193,7 @@ def run_bench(
     cpu_start = cpu_ns()
     try:
         for k in range(total):
-            frames = emulator.frames(lockstep=False)
-            t_ns = emulator.t_ns
+            t_ns, frames = stream.period()
             marks.clear()
             start = clock_ns()
             for frame_id, data in frames[:-1]:
@@ -154,9 +220,7 @@ def run_bench(
             iterations[k] = controller.iterations
             if result.solved and k % PIQP_SAMPLE == 0:
                 recorded.append(controller.last_mpc.last_vectors())
-            emulator.on_frame(*result.frame)
-            emulator.on_frame(*status)
-            emulator.advance()
+            stream.answer(result.frame, status)
             collector.slack()  # untimed, as in the service: after the command is out
             if progress is not None and k % 1000 == 999:
                 progress(k + 1, total)

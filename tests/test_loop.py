@@ -67,3 +67,24 @@ def test_nonlinear_plant_with_latencies_tracks_the_curvy_road():
     assert summary["rms_eyL_error_m"] < 0.05
     assert summary["max_eyL_error_m"] < 0.2
     assert controller_config_for(scenario).estimator.actuator_latency_steps == 6
+
+
+def test_bench_replays_a_recorded_can_log(lane_change_run):
+    from hil.bench import WARM_UP_CYCLES, run_bench
+
+    _, series = lane_change_run
+    result = run_bench(100_000, log=series.parent / "demo.log")
+    assert result.cycles == 3000 - WARM_UP_CYCLES  # one cycle per camera frame of the log
+    assert result.iterations.max() > 0  # the replayed frames made the controller solve
+    summary = result.summary()
+    assert summary["cycle_us"]["p50"] > summary["piqp_alone_us"]["p50"] > 0
+
+
+def test_bench_refuses_a_log_that_is_too_short(tmp_path):
+    from hil.bench import run_bench
+    from hil.errors import UserError
+
+    path = tmp_path / "short.log"
+    path.write_text("(0.000000) vcan0 120#0000000000000000 R\n")
+    with pytest.raises(UserError, match="camera frames; at least"):
+        run_bench(1000, log=path)

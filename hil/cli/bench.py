@@ -16,12 +16,15 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         help="time the complete control cycle (decode to encode) and each stage",
         description=(
             "Run the controller's complete cycle on a frame stream from the plant models (lane changes "
-            "back and forth, in closed loop) and report percentiles of the cycle and of each stage, "
+            "back and forth, in closed loop) or from a recorded CAN log, and report percentiles of the cycle and of each stage, "
             "PIQP alone on the same QPs, CPU time per cycle and peak memory."
         ),
     )
     p.add_argument("-n", "--cycles", type=int, default=100_000, help="cycles to time (default 100000)")
     p.add_argument("--plant", choices=("linear", "nonlinear"), default="linear", help="plant model of the stream")
+    p.add_argument(
+        "--log", type=Path, metavar="PATH", help="replay the frames of a CAN log (.log/.asc/.blf) instead, open loop"
+    )
     p.add_argument("--json", type=Path, metavar="PATH", help="write the figures as JSON")
     p.set_defaults(func=run)
 
@@ -31,7 +34,9 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--cycles must be at least 100")
     if args.json is not None and not args.json.parent.is_dir():
         raise UserError(f"cannot write {args.json}: directory {args.json.parent} does not exist")
-    result = run_bench(args.cycles, model=args.plant, progress=print_progress)
+    if args.log is not None and not args.log.is_file():
+        raise UserError(f"{args.log}: no such file")
+    result = run_bench(args.cycles, model=args.plant, progress=print_progress, log=args.log)
     summary = result.summary()
     print(format_summary(summary))
     if args.json is not None:
@@ -61,7 +66,7 @@ def format_summary(s: dict) -> str:
         f"(cycle/PIQP {s['cycle_over_piqp_p50']:.2f}), "
         f"{s['camera_to_command_overhead_p50_us']:.1f} us from camera to command",
         f"iterations p50 {s['iterations']['p50']:.0f}, max {s['iterations']['max']}; "
-        f"CPU {s['cpu_us_per_cycle']:.1f} us per cycle (plant included); peak RSS {s['peak_rss_mib']:.0f} MiB "
+        f"CPU {s['cpu_us_per_cycle']:.1f} us per cycle (with the stream's source); peak RSS {s['peak_rss_mib']:.0f} MiB "
         f"(+{s['rss_growth_during_run_mib']:.1f} MiB during the run)",
         f"cycles over 10 ms: {s['cycles_over_10ms']}",
         "targets: " + ", ".join(f"{name} {'met' if ok else 'MISSED'}" for name, ok in t.items()),
