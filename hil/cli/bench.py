@@ -16,8 +16,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         help="time the complete control cycle (decode to encode) and each stage",
         description=(
             "Run the controller's complete cycle on a frame stream from the plant models (lane changes "
-            "back and forth, in closed loop) or from a recorded CAN log, and report percentiles of the cycle and of each stage, "
-            "PIQP alone on the same QPs, CPU time per cycle and peak memory."
+            "back and forth, in closed loop) or from a recorded CAN log, and report percentiles of the "
+            "cycle and of each stage, PIQP alone on the same QPs, CPU time per cycle and peak memory."
         ),
     )
     p.add_argument("-n", "--cycles", type=int, default=100_000, help="cycles to time (default 100000)")
@@ -66,7 +66,8 @@ def format_summary(s: dict) -> str:
         f"(cycle/PIQP {s['cycle_over_piqp_p50']:.2f}), "
         f"{s['camera_to_command_overhead_p50_us']:.1f} us from camera to command",
         f"iterations p50 {s['iterations']['p50']:.0f}, max {s['iterations']['max']}; "
-        f"CPU {s['cpu_us_per_cycle']:.1f} us per cycle (with the stream's source); peak RSS {s['peak_rss_mib']:.0f} MiB "
+        f"CPU {s['cpu_us_per_cycle']:.1f} us per cycle (with the stream's source); "
+        f"peak RSS {s['peak_rss_mib']:.0f} MiB "
         f"(+{s['rss_growth_during_run_mib']:.1f} MiB during the run)",
         f"cycles over 10 ms: {s['cycles_over_10ms']}",
         "targets: " + ", ".join(f"{name} {'met' if ok else 'MISSED'}" for name, ok in t.items()),
