@@ -180,9 +180,12 @@ class Service:
 
     def _cycle(self, t_ns: int) -> None:
         start = self.clock_ns()
-        self.guard.arm(start + self.deadline_ns, self.controller.fallback())
+        # In lock-step the plant waits for the command, and a fallback sent on
+        # wall-clock time would make the run depend on the machine's speed.
+        if not self.lockstep:
+            self.guard.arm(start + self.deadline_ns, self.controller.fallback())
         result = self.controller.tick(t_ns)
-        fallback = self.guard.finish()
+        fallback = None if self.lockstep else self.guard.finish()
         if fallback is None:
             self._send(result.frame)
         else:
