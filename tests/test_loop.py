@@ -88,3 +88,36 @@ def test_bench_refuses_a_log_that_is_too_short(tmp_path):
     path.write_text("(0.000000) vcan0 120#0000000000000000 R\n")
     with pytest.raises(UserError, match="camera frames; at least"):
         run_bench(1000, log=path)
+
+
+def test_real_time_mode_paces_itself_and_the_commands_keep_up():
+    # Real time on a shared machine: generous bounds only (the timing itself is hil bench's).
+    import threading
+
+    from hil.bus import open_bus
+    from hil.controller import Controller, warm_up
+    from hil.service import Service
+    from plant.emulator import Emulator
+    from plant.node import PlantNode
+
+    scenario = replace(load_scenario("lane_change"), duration_s=3.0)
+    controller = Controller(controller_config_for(scenario))
+    warm_up(controller)
+    ctrl_bus = open_bus({"interface": "virtual", "channel": "realtime"})
+    plant_bus = open_bus({"interface": "virtual", "channel": "realtime"})
+    stop = threading.Event()
+    service = Service(controller, ctrl_bus, lockstep=False)
+    thread = threading.Thread(target=service.run, args=(stop,), daemon=True)
+    thread.start()
+    emulator = Emulator(scenario, controller.matrix)
+    try:
+        summary = PlantNode(emulator, plant_bus, lockstep=False).run()
+    finally:
+        stop.set()
+        thread.join(timeout=10)
+        ctrl_bus.shutdown()
+        plant_bus.shutdown()
+    assert summary["frames"]["lost_commands"] <= 30  # of 300 periods
+    assert summary["frames"]["commands"] >= 270
+    assert summary["max_eyL_error_m"] < 0.05
+    assert service.stats.cycles >= 270 and service.stats.send_errors == 0
