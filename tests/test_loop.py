@@ -5,7 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hil.cli.demo import controller_config_for, run_in_process
+from hil.cli.demo import controller_config_for, run_in_process, run_pair
 from hil.closed_loop import case_summary, simulate
 from hil.presets import PAPER_CASES, PAPER_EXPERIMENT
 from plant.scenario import load_scenario
@@ -92,31 +92,8 @@ def test_bench_refuses_a_log_that_is_too_short(tmp_path):
 
 def test_real_time_mode_paces_itself_and_the_commands_keep_up():
     # Real time on a shared machine: generous bounds only (the timing itself is hil bench's).
-    import threading
-
-    from hil.bus import open_bus
-    from hil.controller import Controller, warm_up
-    from hil.service import Service
-    from plant.emulator import Emulator
-    from plant.node import PlantNode
-
     scenario = replace(load_scenario("lane_change"), duration_s=3.0)
-    controller = Controller(controller_config_for(scenario))
-    warm_up(controller)
-    ctrl_bus = open_bus({"interface": "virtual", "channel": "realtime"})
-    plant_bus = open_bus({"interface": "virtual", "channel": "realtime"})
-    stop = threading.Event()
-    service = Service(controller, ctrl_bus, lockstep=False)
-    thread = threading.Thread(target=service.run, args=(stop,), daemon=True)
-    thread.start()
-    emulator = Emulator(scenario, controller.matrix)
-    try:
-        summary = PlantNode(emulator, plant_bus, lockstep=False).run()
-    finally:
-        stop.set()
-        thread.join(timeout=10)
-        ctrl_bus.shutdown()
-        plant_bus.shutdown()
+    summary, _, service = run_pair(scenario, "realtime", lockstep=False)
     assert summary["frames"]["lost_commands"] <= 30  # of 300 periods
     assert summary["frames"]["commands"] >= 270
     assert summary["max_eyL_error_m"] < 0.05

@@ -18,7 +18,6 @@ from dataclasses import replace
 from pathlib import Path
 
 from hil.bus import host_has_vcan, open_bus
-from hil.can.matrix import CanMatrix
 from hil.config import ControllerConfig, EstimatorConfig
 from hil.controller import Controller, warm_up
 from hil.errors import UserError
@@ -110,23 +109,31 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_in_process(scenario, out: Path | None, channel: str = "hil-demo") -> tuple[dict, Path]:
-    """Plant in this thread, controller in another, each on its own virtual bus."""
+def run_pair(
+    scenario,
+    channel: str,
+    *,
+    lockstep: bool = True,
+    keep_series: bool = True,
+    log_path: Path | None = None,
+) -> tuple[dict, Emulator, Service]:
+    """Plant in this thread, controller in another, each on its own virtual bus
+    of ``channel``; returns the plant's summary, the emulator and the service."""
     config = controller_config_for(scenario)
     controller = Controller(config)
     warm_up(controller)
     ctrl_bus = open_bus({"interface": "virtual", "channel": channel})
     plant_bus = open_bus({"interface": "virtual", "channel": channel})
     stop = threading.Event()
-    service = Service(controller, ctrl_bus, lockstep=True)
+    service = Service(controller, ctrl_bus, lockstep=lockstep)
     thread = threading.Thread(target=service.run, args=(stop,), name="controller", daemon=True)
     thread.start()
     import can
 
-    logger = can.Logger(str(out / "demo.log")) if out is not None else None
-    emulator = Emulator(scenario, CanMatrix(config.dbc))
+    logger = can.Logger(str(log_path)) if log_path is not None else None
+    emulator = Emulator(scenario, controller.matrix, keep_series=keep_series)
     try:
-        summary = PlantNode(emulator, plant_bus, lockstep=True, logger=logger).run()
+        summary = PlantNode(emulator, plant_bus, lockstep=lockstep, logger=logger).run()
     finally:
         stop.set()
         thread.join(timeout=5)
@@ -134,6 +141,12 @@ def run_in_process(scenario, out: Path | None, channel: str = "hil-demo") -> tup
             logger.stop()
         ctrl_bus.shutdown()
         plant_bus.shutdown()
+    return summary, emulator, service
+
+
+def run_in_process(scenario, out: Path | None, channel: str = "hil-demo") -> tuple[dict, Path]:
+    """The demo in one process, lock-step: summary and the path of its time series."""
+    summary, emulator, _ = run_pair(scenario, channel, log_path=out / "demo.log" if out is not None else None)
     series = (out or Path(tempfile.mkdtemp())) / "demo_series.csv"
     emulator.write_series(series)
     return summary, series
