@@ -183,3 +183,20 @@ def test_killed_controller_the_eps_times_out_and_a_restart_returns_through_ready
     assert ControllerState.ACTIVE in states, out
     first_active = states.index(ControllerState.ACTIVE)
     assert states[:first_active].count(ControllerState.READY) >= 10
+
+
+def test_hil_demo_runs_two_processes_on_vcan0(vcan0, tmp_path):
+    scenario = tmp_path / "short.toml"
+    scenario.write_text('duration_s = 3.0\nrequests = [{t_s = 1.0, target_m = -1.0, duration_s = 1.5}]\n')
+    out = tmp_path / "out"
+    proc = subprocess.run(
+        [sys.executable, "-m", "hil", "demo", "--scenario", str(scenario), "--channel", vcan0, "--out", str(out),
+         "--json", str(tmp_path / "demo.json")],
+        capture_output=True, text=True, timeout=1800,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert f"{vcan0} found: plant and controller run as two processes on SocketCAN" in proc.stdout
+    summary = json.loads((tmp_path / "demo.json").read_text())
+    assert summary["frames"]["commands"] == 300 and summary["frames"]["lost_commands"] == 0
+    assert summary["max_eyL_error_m"] < 0.05
+    assert (out / "demo.log").is_file() and (out / "demo_series.csv").is_file()
