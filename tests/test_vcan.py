@@ -187,7 +187,8 @@ def test_killed_controller_the_eps_times_out_and_a_restart_returns_through_ready
 
 def test_hil_demo_runs_two_processes_on_vcan0(vcan0, tmp_path):
     scenario = tmp_path / "short.toml"
-    scenario.write_text('duration_s = 3.0\nrequests = [{t_s = 1.0, target_m = -1.0, duration_s = 1.5}]\n')
+    # A gentle move (0.3 m over 3 s) that the steer limits allow without saturating.
+    scenario.write_text('duration_s = 4.0\nrequests = [{t_s = 0.5, target_m = -0.3, duration_s = 3.0}]\n')
     out = tmp_path / "out"
     proc = subprocess.run(
         [sys.executable, "-m", "hil", "demo", "--scenario", str(scenario), "--channel", vcan0, "--out", str(out),
@@ -197,6 +198,6 @@ def test_hil_demo_runs_two_processes_on_vcan0(vcan0, tmp_path):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert f"{vcan0} found: plant and controller run as two processes on SocketCAN" in proc.stdout
     summary = json.loads((tmp_path / "demo.json").read_text())
-    assert summary["frames"]["commands"] == 300 and summary["frames"]["lost_commands"] == 0
-    assert summary["max_eyL_error_m"] < 0.05
+    assert summary["frames"]["commands"] == 400 and summary["frames"]["lost_commands"] == 0
+    assert summary["max_eyL_error_m"] < 0.01  # 0.5 mm in process, the same loop
     assert (out / "demo.log").is_file() and (out / "demo_series.csv").is_file()
