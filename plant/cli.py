@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import signal
 import sys
 import threading
@@ -15,7 +14,7 @@ import can
 
 from hil.bus import open_bus
 from hil.can.matrix import DEFAULT_DBC, CanMatrix
-from hil.errors import UserError
+from hil.errors import UserError, run_command
 from plant.emulator import Emulator
 from plant.faults import parse_fault
 from plant.node import PlantNode
@@ -143,13 +142,7 @@ def _fault_line(f: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s plant %(levelname)s %(name)s: %(message)s")
-    try:
-        return int(args.func(args) or 0)
-    except UserError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    return run_command(build_parser().parse_args(argv), "plant")
 
 
 if __name__ == "__main__":

@@ -188,7 +188,7 @@ def test_killed_controller_the_eps_times_out_and_a_restart_returns_through_ready
 def test_hil_demo_runs_two_processes_on_vcan0(vcan0, tmp_path):
     scenario = tmp_path / "short.toml"
     # A gentle move (0.3 m over 3 s) that the steer limits allow without saturating.
-    scenario.write_text('duration_s = 4.0\nrequests = [{t_s = 0.5, target_m = -0.3, duration_s = 3.0}]\n')
+    scenario.write_text("duration_s = 4.0\nrequests = [{t_s = 0.5, target_m = -0.3, duration_s = 3.0}]\n")
     out = tmp_path / "out"
     proc = subprocess.run(
         [sys.executable, "-m", "hil", "demo", "--scenario", str(scenario), "--channel", vcan0, "--out", str(out),
