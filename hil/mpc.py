@@ -19,7 +19,7 @@ scaled diagonal, and every constraint row divided by its own limit.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import NamedTuple
 
 import numpy as np
@@ -78,6 +78,29 @@ class MpcConfig:
         return 2 * (N_OUTPUTS * npts + npts + npts) + (N_OUTPUTS if self.terminal else 0)
 
 
+#: Penalties on the two slack variables of the soft QP, in the units of the
+#: scaled QP (its cost has a mean Hessian diagonal of 1; a slack of 1 is a
+#: violation by the whole limit). The linear term makes the penalty exact:
+#: where the hard QP is feasible the soft one has the same solution, so the
+#: soft QP only needs solving when the hard one fails. Measured on 600 random
+#: ticks against the hard solutions (tests/test_mpc.py): 1e3 differed on 19,
+#: 1e4 on 1, 1e5 on none, at 15 PIQP iterations (median) against 12 for 1e3.
+SLACK_LINEAR = 1e5
+#: The soft QP's own stopping tolerance. With penalties this large PIQP cannot
+#: reach 1e-8 on some ticks (measured: at a 4.5 m target beyond a 4 m limit it
+#: stopped at max_iter on every one); 1e-6 of the rate limit is 7e-10 rad,
+#: far below the steer request's resolution of 1e-6 rad.
+SOFT_EPS_ABS = 1e-6
+SLACK_QUADRATIC = 10.0
+#: The input limits are softened too, so that a previous input beyond them
+#: (the driver's wheel angle before engaging, a limit that tightens with speed)
+#: never leaves the controller without a plan, but at a much higher price than
+#: the outputs: the plan leaves its input limits only when nothing else is
+#: possible (and the limiter clamps what is sent anyway).
+INPUT_SLACK_FACTOR = 10.0
+N_SLACKS = 2  #: [output slack, input slack]
+
+
 @dataclass(frozen=True)
 class CondensedQp:
     """The condensed QP in the variables ``z = dU / du_max``.
@@ -98,6 +121,7 @@ class CondensedQp:
     z_bound: float  #: the box |z| <= z_bound
     du_scale: float
     cost_scale: float
+    soft: SoftQp  #: the same QP with every limit softened, for the ticks the hard one fails
 
     @property
     def n_vars(self) -> int:
@@ -107,10 +131,49 @@ class CondensedQp:
     def n_params(self) -> int:
         return N_STATES + 2 + N_OUTPUTS * self.n_vars
 
-    def unscaled_cost(self, du: np.ndarray, p: np.ndarray) -> float:
-        """``1/2 dU' H dU + f' dU`` (without the constant), for tests and diagnostics."""
-        f = self.W[: self.n_vars] @ p / (self.cost_scale * self.du_scale)
-        return float(0.5 * du @ self.H @ du + f @ du)
+
+
+@dataclass(frozen=True)
+class SoftQp:
+    """The condensed QP with soft limits, in ``v = [z, s_y, s_u]``.
+
+    Every output row may be violated by ``s_y >= 0`` and every input row by
+    ``s_u >= 0``, in units of the row's own limit, at an exact penalty: this QP
+    is feasible from every state the car can be in, and equals the hard QP
+    wherever that one is feasible. PIQP's rows hold each finite side of a hard
+    row once, with its slack: ``G z - s <= hi`` (rows ``upper``) and
+    ``G z + s >= lo`` (rows ``lower``).
+    """
+
+    P: np.ndarray
+    G: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    v_lo: np.ndarray  #: box on v: |z| <= z_bound, slacks >= 0
+    v_hi: np.ndarray
+    rows: np.ndarray  #: index of the hard row behind each soft row
+    c_slack: np.ndarray  #: the slacks' linear penalties
+
+    @classmethod
+    def of(cls, P, G, lo, hi, n_output_rows: int, z_bound: float) -> SoftQp:
+        m, n = G.shape
+        slack = np.zeros((m, N_SLACKS))
+        slack[:n_output_rows, 0] = 1.0
+        slack[n_output_rows:, 1] = 1.0
+        upper, lower = np.flatnonzero(np.isfinite(hi)), np.flatnonzero(np.isfinite(lo))
+        P_v = np.zeros((n + N_SLACKS, n + N_SLACKS))
+        P_v[:n, :n] = P
+        P_v[n:, n:] = np.diag([SLACK_QUADRATIC, SLACK_QUADRATIC * INPUT_SLACK_FACTOR])
+        return cls(
+            P=P_v,
+            G=np.vstack([np.hstack([G[upper], -slack[upper]]), np.hstack([G[lower], slack[lower]])]),
+            lo=np.concatenate([np.full(len(upper), -np.inf), lo[lower]]),
+            hi=np.concatenate([hi[upper], np.full(len(lower), np.inf)]),
+            v_lo=np.concatenate([np.full(n, -z_bound), np.zeros(N_SLACKS)]),
+            v_hi=np.concatenate([np.full(n, z_bound), np.full(N_SLACKS, np.inf)]),
+            rows=np.concatenate([upper, lower]),
+            c_slack=np.array([SLACK_LINEAR, SLACK_LINEAR * INPUT_SLACK_FACTOR]),
+        )
 
 
 def _row_scale(G: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -162,6 +225,7 @@ def condense(lifted: LiftedPrediction, config: MpcConfig) -> CondensedQp:
     # An output with no finite limit on either side is no constraint at all;
     # PIQP would zero such rows and print a warning on every update.
     keep = np.isfinite(lo) | np.isfinite(hi)
+    n_output_rows = int(keep[:ny].sum())
     G, W_g, lo, hi = G[keep], W_g[keep], lo[keep], hi[keep]
     row = _row_scale(G, lo, hi)
     G, W_g, lo, hi = G * row[:, None], W_g * row[:, None], lo * row, hi * row
@@ -192,6 +256,7 @@ def condense(lifted: LiftedPrediction, config: MpcConfig) -> CondensedQp:
         z_bound=1.0,
         du_scale=d,
         cost_scale=cost_scale,
+        soft=SoftQp.of(P, G, lo, hi, n_output_rows, 1.0),
     )
 
 
@@ -204,11 +269,15 @@ class MpcSolution(NamedTuple):
     iterations: int  #: of every QP solved this tick
     solve_time_s: float  #: PIQP's own update + solve time, every QP of this tick
     relaxed: bool = False  #: the terminal QP failed and this plan comes from the QP without it
+    #: The hard QP failed and this plan comes from the soft one; it may leave
+    #: the output limits by ``output_slack`` (in units of the limit).
+    softened: bool = False
+    output_slack: float = 0.0
 
     @property
     def ok(self) -> bool:
         """A plan is available (from the configured QP or its relaxation)."""
-        return self.status is QpStatus.SOLVED or self.relaxed
+        return self.status is QpStatus.SOLVED or self.relaxed or self.softened
 
 
 class Mpc:
@@ -220,7 +289,13 @@ class Mpc:
     With the terminal constraint the problem can be infeasible: under the
     paper's rate limit a short horizon cannot always reach the reference
     exactly. Such a tick is re-solved without the terminal rows (a second
-    solver, set up once) and marked ``relaxed``.
+    solver, set up once) and marked ``relaxed``. Any tick whose hard QP still
+    fails (a state from which the limits cannot all be kept: the car far off
+    its target, a previous input beyond the input limit) is re-solved with the
+    soft limits (a third solver) and marked ``softened``: that QP is always
+    feasible, and it equals the hard one wherever that one is, so this order
+    only saves the soft QP's cost (more rows, more iterations) on the ticks that
+    do not need it.
     """
 
     def __init__(self, qp: CondensedQp) -> None:
@@ -231,6 +306,11 @@ class Mpc:
         box = np.full(n, qp.z_bound)
         self._solver = DenseQp(qp.P, qp.G, -box, box, qp.A, qp.config.solver)
         self._relaxed = None if qp.A is None else DenseQp(qp.P, qp.G, -box, box, None, qp.config.solver)
+        soft = qp.soft
+        loose = replace(qp.config.solver, eps_abs=max(qp.config.solver.eps_abs, SOFT_EPS_ABS))
+        loose = replace(loose, eps_rel=max(loose.eps_rel, SOFT_EPS_ABS / 10))
+        self._soft = DenseQp(soft.P, soft.G, soft.v_lo, soft.v_hi, None, loose)
+        self._c_soft = np.concatenate([np.zeros(n), soft.c_slack])
         self._p = np.zeros(qp.n_params)
         self._w = np.empty(qp.W.shape[0])
         # h_l and h_u are rows of one buffer, filled by a single broadcast add.
@@ -272,15 +352,28 @@ class Mpc:
         b = w[n + ng :] if self.qp.A is not None else None
         res: QpResult = self._solver.solve(c, self._h_l, self._h_u, b, inputs_checked=True)
         status, iterations, run_time, relaxed = res.status, res.iterations, res.run_time_s, False
-        if not res.ok and self._relaxed is not None and res.status is not QpStatus.INVALID_INPUT:
+        if not res.ok and self._relaxed is not None:
             res = self._relaxed.solve(c, self._h_l, self._h_u, inputs_checked=True)
             iterations += res.iterations
             run_time += res.run_time_s
             relaxed = res.ok
+        softened, slack = False, 0.0
         if not res.ok:
-            return MpcSolution(status, np.zeros(n), float(u_prev), iterations, run_time)
-        du = np.multiply(res.z, self.qp.du_scale, out=res.z)  # z is our copy: scale it in place
-        return MpcSolution(status, du, float(u_prev + du[0]), iterations, run_time, relaxed)
+            res = self._solve_soft(c, g)
+            iterations += res.iterations
+            run_time += res.run_time_s
+            if not res.ok:
+                return MpcSolution(status, np.zeros(n), float(u_prev), iterations, run_time)
+            softened, slack = True, max(float(res.z[n]), 0.0)
+        du = np.multiply(res.z[:n], self.qp.du_scale, out=res.z[:n])  # z is our copy: scale it in place
+        return MpcSolution(status, du, float(u_prev + du[0]), iterations, run_time, relaxed, softened, slack)
+
+    def _solve_soft(self, c: np.ndarray, g: np.ndarray) -> QpResult:
+        """The soft QP on this tick's vectors (off the common path: allocations are fine)."""
+        soft = self.qp.soft
+        self._c_soft[: self._n] = c
+        g_soft = g[soft.rows]
+        return self._soft.solve(self._c_soft, soft.lo + g_soft, soft.hi + g_soft, inputs_checked=True)
 
 
 class Plan(NamedTuple):

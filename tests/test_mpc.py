@@ -8,7 +8,7 @@ import quadprog
 from hil.mpc import Mpc, MpcConfig, Plan, condense
 from hil.prediction import Horizon, lift
 from hil.presets import PAPER_CASES
-from hil.qp import QpStatus
+from hil.qp import DenseQp, QpStatus
 
 # The increments are up to 7e-4 rad. With constraints active the cost is very
 # flat along some directions: two exact answers may differ by ~4e-7 rad while
@@ -93,9 +93,15 @@ def test_piqp_agrees_with_an_active_set_solver(fine_model, rng, name):
         try:
             du_ref, _, _, _, multipliers, _ = quadprog.solve_qp(H, -f, C, b, meq)
         except ValueError:  # quadprog: "constraints are inconsistent, no solution"
+            # No plan keeps every limit: the soft QP gives the one that leaves
+            # the output limits least, by what it reports, within the rate box.
             n_infeasible += 1
-            assert sol.status is QpStatus.PRIMAL_INFEASIBLE
+            assert sol.status is not QpStatus.SOLVED
+            assert sol.ok and sol.softened and sol.output_slack > 1e-6
+            assert constraint_violation(lifted, cfg, x, u_prev, ref, sol.du) <= sol.output_slack + 1e-6
+            assert np.abs(sol.du).max() <= cfg.du_max_rad + 1e-9  # the rate box stays hard
             continue
+        assert not sol.softened
         assert sol.ok, sol.status
         np.testing.assert_allclose(sol.du, du_ref, atol=TOL_DU)
         assert sol.u0 == pytest.approx(u_prev + du_ref[0], abs=TOL_DU)
@@ -108,6 +114,51 @@ def test_piqp_agrees_with_an_active_set_solver(fine_model, rng, name):
             n_free += 1
     # The sample must exercise both regimes, or the test proves less than it says.
     assert n_active >= 30 and n_free >= 30, (n_active, n_free, n_infeasible)
+
+
+def soft_solve(qp, x, u_prev, ref):
+    """The soft QP of ``qp`` solved on its own (the Mpc only solves it when the hard one fails)."""
+    soft = qp.soft
+    solver = DenseQp(soft.P, soft.G, soft.v_lo, soft.v_hi, None, qp.config.solver)
+    p = np.concatenate([x, [u_prev, 0.0], np.ravel(ref)])
+    w = qp.W @ p
+    n, ng = qp.n_vars, qp.G.shape[0]
+    g = w[n : n + ng][soft.rows]
+    res = solver.solve(np.concatenate([w[:n], soft.c_slack]), soft.lo + g, soft.hi + g)
+    assert res.ok, res.status
+    return res.z[:n] * qp.du_scale, res.z[n:]
+
+
+@pytest.mark.parametrize("name", ["A", "tight_outputs"])
+def test_the_soft_qp_equals_the_hard_one_where_that_one_is_feasible(fine_model, rng, name):
+    # The exact penalty: softening changes nothing as long as every limit can be kept.
+    cfg = CONFIGS[name]
+    lifted = lift(fine_model, cfg.horizon)
+    qp = condense(lifted, cfg)
+    mpc = Mpc(qp)
+    compared = 0
+    for i in range(90):
+        x, u_prev, ref = random_tick(rng, cfg.horizon, [0.003, 1.0, 4.0][i % 3])
+        sol = mpc.solve(x, u_prev, ref)
+        if sol.softened:
+            continue
+        du_soft, slacks = soft_solve(qp, x, u_prev, ref)
+        np.testing.assert_allclose(du_soft, sol.du, atol=TOL_DU)
+        assert np.all(slacks < 1e-6)
+        compared += 1
+    assert compared >= 40
+
+
+def test_a_previous_input_beyond_its_limit_still_gets_a_plan_back_inside(fine_model):
+    # The driver held the wheel at 0.05 rad before engaging: no plan can keep
+    # |u| <= 0.007 at once under the rate limit, yet there must be a plan.
+    cfg = PAPER_CASES["A"]
+    mpc = Mpc(condense(lift(fine_model, cfg.horizon), cfg))
+    sol = mpc.solve(np.zeros(4), 0.05, np.zeros((12, 3)))
+    assert sol.ok and sol.softened
+    u = 0.05 + np.cumsum(sol.du)
+    assert np.all(np.diff(np.concatenate([[0.05], u])) <= 1e-9)  # heading back, as fast as the rate allows
+    np.testing.assert_allclose(sol.du[:8], -cfg.du_max_rad, atol=1e-7)  # the near steps: full rate
 
 
 def test_terminal_constraint_holds_when_feasible(fine_model, rng):
