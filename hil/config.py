@@ -23,7 +23,7 @@ from hil.prediction import Horizon
 from hil.presets import PAPER_CASES, PAPER_LOOKAHEAD_M
 from hil.qp import SolverSettings
 from hil.realtime import RealtimeConfig
-from hil.tables import ConfigError, load_toml
+from hil.tables import Bound, ConfigError, check_bounds, load_toml
 from hil.tables import build as _build
 from hil.tables import check_keys as _check_keys
 from hil.tables import typed as _typed
@@ -54,18 +54,21 @@ class EstimatorConfig:
     reinit_after: int = 20
 
     def __post_init__(self) -> None:
-        for name in ("camera_latency_steps", "actuator_latency_steps"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or not 0 <= v <= 20:
-                raise ConfigError(f"estimator.{name} must be an integer in 0..20, got {v!r}")
-        for name in ("gate_frames", "reinit_after"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ConfigError(f"estimator.{name} must be a positive integer, got {v!r}")
+        check_bounds(self, ESTIMATOR_BOUNDS, "estimator")
         for name, n in (("process_std", 4), ("measurement_std", 3), ("innovation_gate", 3)):
-            v = getattr(self, name)
-            if len(v) != n or any(not (math.isfinite(s) and s > 0) for s in v):
-                raise ConfigError(f"estimator.{name} must be {n} positive numbers, got {v!r}")
+            if len(getattr(self, name)) != n:
+                raise ConfigError(f"estimator.{name} must have {n} entries, got {getattr(self, name)!r}")
+
+
+ESTIMATOR_BOUNDS = {
+    "camera_latency_steps": Bound(0, 20, "a camera 200 ms late cannot steer a car", integer=True),
+    "actuator_latency_steps": Bound(0, 20, "an EPS 200 ms late cannot be steered through", integer=True),
+    "process_std": Bound(1e-9, 10.0, "per period, in the states' units; beyond is no model at all"),
+    "measurement_std": Bound(1e-9, 10.0, "in the outputs' units; beyond is no sensor at all"),
+    "innovation_gate": Bound(1e-6, 100.0, "in the outputs' units"),
+    "gate_frames": Bound(1, 20, "a sensor out of the gate for 200 ms is implausible", integer=True),
+    "reinit_after": Bound(1, 1000, "periods of coasting before the filter starts over", integer=True),
+}
 
 
 @dataclass(frozen=True)
@@ -90,20 +93,35 @@ class TimingConfig:
     hold_cycles: int = 5
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.period_ms) and 1.0 <= self.period_ms <= 100.0):
-            raise ConfigError(f"timing.period_ms must be in 1..100, got {self.period_ms!r}")
-        if not (math.isfinite(self.camera_late_ms) and self.camera_late_ms > self.period_ms):
-            raise ConfigError("timing.camera_late_ms must be longer than timing.period_ms")
-        if not (math.isfinite(self.deadline_ms) and 0.5 <= self.deadline_ms <= self.period_ms):
-            raise ConfigError("timing.deadline_ms must be between 0.5 ms and timing.period_ms")
-        if not (1.0 <= self.speed_min_mps < self.speed_max_mps and self.speed_step_mps > 0):
-            raise ConfigError("timing.speed_min_mps < timing.speed_max_mps and timing.speed_step_mps > 0 are needed")
+        check_bounds(self, TIMING_BOUNDS, "timing")
+        if not self.period_ms < self.camera_late_ms <= 2 * self.period_ms:
+            raise ConfigError(
+                "timing.camera_late_ms must be longer than timing.period_ms and at most twice it "
+                f"(a later timer tick delays the reaction to a lost camera), got {self.camera_late_ms!r}"
+            )
+        if not self.deadline_ms <= self.period_ms:
+            raise ConfigError("timing.deadline_ms must be at most timing.period_ms")
+        if not self.speed_min_mps < self.speed_max_mps:
+            raise ConfigError("timing.speed_min_mps must be below timing.speed_max_mps")
+        if self.speed_step_mps > 0.2 * self.speed_min_mps:
+            raise ConfigError(
+                f"timing.speed_step_mps must be at most a fifth of timing.speed_min_mps ({0.2 * self.speed_min_mps:g}), "
+                f"so that the nearest grid point is never more than 10 % off the speed, got {self.speed_step_mps!r}"
+            )
         if (self.speed_max_mps - self.speed_min_mps) / self.speed_step_mps > 200:
             raise ConfigError("timing: the speed grid would have more than 200 points")
-        for name in ("ready_cycles", "hold_cycles"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-                raise ConfigError(f"timing.{name} must be a non-negative integer, got {v!r}")
+
+
+TIMING_BOUNDS = {
+    "period_ms": Bound(1.0, 100.0, "the camera period; it must also equal CAM_LANE's cycle time in the DBC"),
+    "camera_late_ms": Bound(1.0, 200.0, "ms"),
+    "deadline_ms": Bound(0.5, 100.0, "ms after the cycle starts"),
+    "speed_min_mps": Bound(2.0, 30.0, "below it the controller does not steer"),
+    "speed_max_mps": Bound(5.0, 60.0, "above it the controller does not steer"),
+    "speed_step_mps": Bound(0.1, 6.0, "m/s between the models of the speed schedule"),
+    "ready_cycles": Bound(3, 1000, "the filter needs a few periods to reconstruct de_y/dt", integer=True),
+    "hold_cycles": Bound(0, 50, "holding a request longer than 0.5 s steers blind", integer=True),
+}
 
 
 @dataclass(frozen=True)
@@ -129,15 +147,7 @@ class ControllerConfig:
 
 
 _VEHICLE_KINDS = {f.name: float for f in dataclasses.fields(VehicleParams)}
-_VALIDITY_KINDS = {
-    "timeout_cycles": float,
-    "max_delta_counter": int,
-    "recover_frames": int,
-    "yaw_accel_tolerance_mps2": float,
-    "plausibility_min_speed_mps": float,
-    "stuck_frames": int,
-    "turning_rps": float,
-}
+_VALIDITY_KINDS = {f.name: (int if f.type in ("int", int) else float) for f in dataclasses.fields(ValidityConfig)}
 _ESTIMATOR_KINDS = {
     "camera_latency_steps": int,
     "actuator_latency_steps": int,
@@ -163,7 +173,7 @@ _MPC_KINDS = {
     "terminal": bool,
     "solver": dict,
 }
-_REALTIME_KINDS = {"priority": int, "cpus": "floats", "lock_memory": bool}
+_REALTIME_KINDS = {"priority": int, "cpus": "ints", "lock_memory": bool}
 _TOP_KEYS = {"bus", "dbc", "vehicle", "lookahead_m", "mpc", "validity", "estimator", "timing", "realtime", "log_level"}
 _BUS_VALUE_TYPES = (str, int, float, bool)
 
@@ -184,6 +194,8 @@ def _mpc(table: dict, period_ms: float) -> MpcConfig:
                 _typed(table.get("np2", horizon.np2), int, "mpc.np2"),
                 _typed(table.get("nn", horizon.nn), int, "mpc.nn"),
             )
+        except ConfigError:
+            raise
         except ValueError as err:
             raise ConfigError(f"[mpc] {err}") from err
     solver = base.solver
@@ -196,6 +208,8 @@ def _mpc(table: dict, period_ms: float) -> MpcConfig:
     }
     try:
         return dataclasses.replace(base, horizon=horizon, solver=solver, dt_s=period_ms / 1e3, **values)
+    except ConfigError:
+        raise
     except ValueError as err:
         raise ConfigError(f"[mpc] {err}") from err
 

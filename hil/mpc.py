@@ -27,13 +27,31 @@ import numpy as np
 from hil.model import N_OUTPUTS, N_STATES
 from hil.prediction import Horizon, LiftedPrediction
 from hil.qp import DenseQp, QpResult, QpStatus, SolverSettings
+from hil.tables import Bound, ConfigError, check_bounds
 
 
 def _vec3(name: str, value) -> tuple[float, float, float]:
     arr = np.asarray(value, dtype=float)
     if arr.shape != (N_OUTPUTS,):
-        raise ValueError(f"mpc.{name} must have {N_OUTPUTS} entries (e_yL, e_psi, psi_dot), got {value!r}")
+        raise ConfigError(f"mpc.{name} must have {N_OUTPUTS} entries (e_yL, e_psi, psi_dot), got {value!r}")
     return tuple(float(v) for v in arr)
+
+
+#: Largest |limit| per output (e_yL m, e_psi rad, psi_dot rad/s): what the
+#: camera and the IMU measure (plant/sensors.py, the DBC's ranges).
+OUTPUT_RANGE = (10.0, 0.6, 1.3)
+#: Decision variables: PIQP's dense solve grows with their cube (16: case C).
+MAX_POINTS = 40
+#: Fine steps of prediction: 5 s at 10 ms.
+MAX_SPAN_STEPS = 500
+
+MPC_BOUNDS = {
+    "q_diag": Bound(0.0, 1e6, "weights on e_yL, e_psi, psi_dot"),
+    "r": Bound(1e-3, 1e6, "weight on the increments; it keeps H positive definite"),
+    "u_max_rad": Bound(1e-4, 0.5, "rad; also within EPS_CMD's range"),
+    "du_max_rad": Bound(1e-6, 0.1, "rad per period"),
+    "dt_s": Bound(1e-3, 0.1, "s"),
+}
 
 
 @dataclass(frozen=True)
@@ -55,16 +73,24 @@ class MpcConfig:
         object.__setattr__(self, "q_diag", _vec3("q_diag", self.q_diag))
         object.__setattr__(self, "y_min", _vec3("y_min", self.y_min))
         object.__setattr__(self, "y_max", _vec3("y_max", self.y_max))
-        if any(not np.isfinite(q) or q < 0 for q in self.q_diag):
-            raise ValueError(f"mpc.q_diag must be finite and >= 0, got {self.q_diag}")
-        if not np.isfinite(self.r) or self.r <= 0:
-            raise ValueError(f"mpc.r must be positive (it keeps H positive definite), got {self.r!r}")
+        check_bounds(self, MPC_BOUNDS, "mpc")
         if any(lo >= hi or np.isnan(lo) or np.isnan(hi) for lo, hi in zip(self.y_min, self.y_max)):
-            raise ValueError(f"mpc.y_min must be below mpc.y_max, got {self.y_min} and {self.y_max}")
-        for name in ("u_max_rad", "du_max_rad", "dt_s"):
-            v = getattr(self, name)
-            if not np.isfinite(v) or v <= 0:
-                raise ValueError(f"mpc.{name} must be positive and finite, got {v!r}")
+            raise ConfigError(f"mpc.y_min must be below mpc.y_max, got {self.y_min} and {self.y_max}")
+        for name, side in (("y_min", -1.0), ("y_max", 1.0)):
+            for value, largest, output in zip(getattr(self, name), OUTPUT_RANGE, ("e_yL", "e_psi", "psi_dot")):
+                if not (np.isinf(value) and value * side > 0) and not abs(value) <= largest:
+                    raise ConfigError(
+                        f"mpc.{name}: the {output} limit must be within +-{largest:g} (what the sensors measure) "
+                        f"or {'-' if side < 0 else ''}inf, got {value!r}"
+                    )
+        if self.du_max_rad > self.u_max_rad:
+            raise ConfigError(f"mpc.du_max_rad must not exceed mpc.u_max_rad, got {self.du_max_rad!r}")
+        h = self.horizon
+        if h.n_points > MAX_POINTS or h.span_steps > MAX_SPAN_STEPS:
+            raise ConfigError(
+                f"mpc: a horizon of {h.n_points} points over {h.span_steps} steps is too large "
+                f"(at most {MAX_POINTS} points, the QP's variables, and {MAX_SPAN_STEPS} steps)"
+            )
 
     @property
     def horizon_s(self) -> float:

@@ -18,6 +18,8 @@ from typing import NamedTuple
 import numpy as np
 import piqp
 
+from hil.tables import Bound, check_bounds
+
 
 class QpStatus(enum.Enum):
     SOLVED = "solved"
@@ -45,24 +47,27 @@ _FROM_PIQP = {
 class SolverSettings:
     """The PIQP settings we change, chosen by measurement (see README, "Solver settings").
 
-    The QP is scaled (unit-box variables, unit-norm constraint rows, cost of
-    order one) before it reaches PIQP, so absolute tolerances mean the same on
+    The QP is scaled (unit-box variables, constraint rows in units of their
+    own limits, cost of order one) before it reaches PIQP, so absolute tolerances mean the same on
     every configuration.
     """
 
     eps_abs: float = 1e-8
     eps_rel: float = 1e-9
-    max_iter: int = 50  #: the paper's run needs at most 21-23; a stuck solve stays near 0.3 ms
+    max_iter: int = 50  #: the paper's run needs at most 16; a stuck solve stays near 0.4 ms
     preconditioner_iter: int = 0  #: our own scaling makes PIQP's Ruiz equilibration redundant
     compute_timings: bool = True
 
     def __post_init__(self) -> None:
-        if not (self.eps_abs > 0 and self.eps_rel >= 0):
-            raise ValueError("solver eps_abs must be > 0 and eps_rel >= 0")
-        if not isinstance(self.max_iter, int) or self.max_iter < 1:
-            raise ValueError(f"solver max_iter must be a positive integer, got {self.max_iter!r}")
-        if not isinstance(self.preconditioner_iter, int) or self.preconditioner_iter < 0:
-            raise ValueError(f"solver preconditioner_iter must be >= 0, got {self.preconditioner_iter!r}")
+        check_bounds(self, SOLVER_BOUNDS, "mpc.solver")
+
+
+SOLVER_BOUNDS = {
+    "eps_abs": Bound(1e-12, 1e-3, "of the scaled QP, whose variables are fractions of the rate limit"),
+    "eps_rel": Bound(0.0, 1e-3, "of the scaled QP"),
+    "max_iter": Bound(1, 500, "bounds a stuck solve to about 4 ms, inside the deadline", integer=True),
+    "preconditioner_iter": Bound(0, 100, "Ruiz iterations", integer=True),
+}
 
 
 class QpResult(NamedTuple):

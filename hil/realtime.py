@@ -11,7 +11,7 @@ import logging
 import os
 from dataclasses import dataclass
 
-from hil.tables import ConfigError
+from hil.tables import Bound, check_bounds
 
 log = logging.getLogger(__name__)
 
@@ -21,14 +21,17 @@ MCL_CURRENT, MCL_FUTURE = 1, 2
 @dataclass(frozen=True)
 class RealtimeConfig:
     priority: int = 0  #: SCHED_FIFO priority 1..99; 0 leaves the scheduler alone
-    cpus: tuple[float, ...] = ()  #: CPUs to pin the process to; empty: all
+    cpus: tuple[int, ...] = ()  #: CPUs to pin the process to; empty: all
     lock_memory: bool = False  #: mlockall(), so no page of the loop is ever swapped or faulted in late
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.priority, int) and 0 <= self.priority <= 99):
-            raise ConfigError(f"realtime.priority must be an integer in 0..99, got {self.priority!r}")
-        if any(c != int(c) or c < 0 for c in self.cpus):
-            raise ConfigError(f"realtime.cpus must be CPU numbers, got {self.cpus!r}")
+        check_bounds(self, REALTIME_BOUNDS, "realtime")
+
+
+REALTIME_BOUNDS = {
+    "priority": Bound(0, 99, "SCHED_FIFO priorities", integer=True),
+    "cpus": Bound(0, 4095, "CPU numbers", integer=True),
+}
 
 
 def apply(config: RealtimeConfig) -> list[str]:
@@ -36,9 +39,9 @@ def apply(config: RealtimeConfig) -> list[str]:
     warnings = []
     if config.cpus:
         try:
-            os.sched_setaffinity(0, {int(c) for c in config.cpus})
+            os.sched_setaffinity(0, set(config.cpus))
         except (OSError, ValueError) as err:
-            warnings.append(f"cannot pin to CPUs {list(map(int, config.cpus))}: {err}")
+            warnings.append(f"cannot pin to CPUs {list(config.cpus)}: {err}")
     if config.priority:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(config.priority))

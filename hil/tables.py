@@ -9,13 +9,38 @@ import dataclasses
 import tomllib
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, NamedTuple, TypeVar
 
 from hil.errors import UserError
 
 
-class ConfigError(UserError):
-    """A bad configuration file or value; the message names the key."""
+class ConfigError(UserError, ValueError):
+    """A bad configuration file or value; the message names the key. Also a
+    ValueError, as the frozen configuration dataclasses raise it."""
+
+
+class Bound(NamedTuple):
+    """The values a safety-relevant key may take, and why (for the docs and
+    the reviewer): a value outside is a :class:`ConfigError` at load time."""
+
+    lo: float
+    hi: float
+    why: str
+    integer: bool = False
+
+
+def check_bounds(obj, bounds: dict[str, Bound], table: str) -> None:
+    """Check every bounded field of ``obj`` (a number or a tuple of numbers)."""
+    for name, bound in bounds.items():
+        value = getattr(obj, name)
+        for v in value if isinstance(value, tuple) else (value,):
+            kind = "an integer" if bound.integer else "a number"
+            if isinstance(v, bool) or not isinstance(v, int if bound.integer else (int, float)):
+                raise ConfigError(f"{table}.{name} must be {kind} in {bound.lo:g}..{bound.hi:g}, got {value!r}")
+            if not bound.lo <= v <= bound.hi:  # also False for NaN
+                raise ConfigError(
+                    f"{table}.{name} must be in {bound.lo:g}..{bound.hi:g} ({bound.why}), got {value!r}"
+                )
 
 
 T = TypeVar("T")
@@ -44,7 +69,7 @@ def check_keys(table: dict, allowed, path: str) -> None:
 
 
 def typed(value, kind, where: str):
-    """Convert a TOML value to ``kind`` (float, int, bool, str or a tuple of floats)."""
+    """Convert a TOML value to ``kind`` (float, int, bool, str, or a tuple of ints or floats)."""
     if kind is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where} must be a number, got {value!r}")
@@ -61,6 +86,10 @@ def typed(value, kind, where: str):
         if not isinstance(value, str):
             raise ConfigError(f"{where} must be a string, got {value!r}")
         return value
+    if kind == "ints":
+        if not isinstance(value, list) or any(isinstance(v, bool) or not isinstance(v, int) for v in value):
+            raise ConfigError(f"{where} must be a list of integers, got {value!r}")
+        return tuple(value)
     if kind == "floats":
         if not isinstance(value, list) or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value):
             raise ConfigError(f"{where} must be a list of numbers, got {value!r}")

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
+
+from hil.tables import Bound, check_bounds
 
 
 @dataclass(frozen=True)
@@ -22,12 +23,7 @@ class VehicleParams:
     cr_n_per_rad: float  #: rear cornering stiffness, per tyre
 
     def __post_init__(self) -> None:
-        for name in ("mass_kg", "yaw_inertia_kgm2", "lf_m", "lr_m", "cf_n_per_rad", "cr_n_per_rad"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or isinstance(value, bool):
-                raise ValueError(f"vehicle.{name} must be a number, got {value!r}")
-            if not math.isfinite(value) or value <= 0.0:
-                raise ValueError(f"vehicle.{name} must be positive and finite, got {value!r}")
+        check_bounds(self, VEHICLE_BOUNDS, "vehicle")
 
     @property
     def wheelbase_m(self) -> float:
@@ -39,6 +35,17 @@ class VehicleParams:
         m, lf, lr = self.mass_kg, self.lf_m, self.lr_m
         return m / self.wheelbase_m * (lr / (2 * self.cf_n_per_rad) - lf / (2 * self.cr_n_per_rad))
 
+
+#: Physical ranges from a small car to a heavy truck: beyond them the model's
+#: numbers (and PIQP's) are no longer those of a vehicle.
+VEHICLE_BOUNDS = {
+    "mass_kg": Bound(100.0, 50_000.0, "kg"),
+    "yaw_inertia_kgm2": Bound(10.0, 1e6, "kg m^2"),
+    "lf_m": Bound(0.1, 10.0, "m"),
+    "lr_m": Bound(0.1, 10.0, "m"),
+    "cf_n_per_rad": Bound(1e3, 1e7, "N/rad per tyre"),
+    "cr_n_per_rad": Bound(1e3, 1e7, "N/rad per tyre"),
+}
 
 #: The standard sedan of Rajamani (2006), the example values PAPER.md prescribes
 #: because the paper gives none.

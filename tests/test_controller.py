@@ -19,7 +19,7 @@ class Rig:
     def __init__(self, **timing):
         # The rig's camera does not answer the steering (the world is not simulated),
         # which the estimator's innovation gate would rightly call implausible.
-        no_gate = EstimatorConfig(innovation_gate=(1e3, 1e3, 1e3))
+        no_gate = EstimatorConfig(innovation_gate=(100.0, 100.0, 100.0))
         config = replace(ControllerConfig(), timing=replace(TimingConfig(), **timing), estimator=no_gate)
         self.ctl = Controller(config)
         self.codec = Codec(self.ctl.matrix)  # the senders' side, with their own counters

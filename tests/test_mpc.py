@@ -297,13 +297,13 @@ def test_shifted_plan_reads_the_input_in_force():
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        (dict(r=0.0), "mpc.r must be positive"),
+        (dict(r=0.0), r"mpc.r must be in 0.001..1e\+06"),
         (dict(q_diag=(1.0, 2.0)), "mpc.q_diag must have 3 entries"),
-        (dict(q_diag=(1.0, -2.0, 1.0)), "mpc.q_diag must be finite and >= 0"),
+        (dict(q_diag=(1.0, -2.0, 1.0)), r"mpc.q_diag must be in 0..1e\+06"),
         (dict(y_min=(4.0, -0.3, -0.3)), "mpc.y_min must be below mpc.y_max"),
-        (dict(u_max_rad=0.0), "mpc.u_max_rad must be positive"),
-        (dict(du_max_rad=math.nan), "mpc.du_max_rad must be positive"),
-        (dict(dt_s=-0.01), "mpc.dt_s must be positive"),
+        (dict(u_max_rad=0.0), "mpc.u_max_rad must be in"),
+        (dict(du_max_rad=math.nan), "mpc.du_max_rad must be in"),
+        (dict(dt_s=-0.01), "mpc.dt_s must be in"),
     ],
 )
 def test_bad_mpc_configuration_is_rejected(kwargs, match):

@@ -1,4 +1,5 @@
 import gc
+import math
 import os
 
 import pytest
@@ -9,8 +10,8 @@ from hil.tables import ConfigError
 
 def test_a_refused_request_is_a_warning_not_a_crash():
     before = os.sched_getaffinity(0)
-    warnings = apply(RealtimeConfig(cpus=(4096.0,)))  # no such CPU
-    assert len(warnings) == 1 and "cannot pin to CPUs [4096]" in warnings[0]
+    warnings = apply(RealtimeConfig(cpus=(4095,)))  # no such CPU
+    assert len(warnings) == 1 and "cannot pin to CPUs [4095]" in warnings[0]
     assert os.sched_getaffinity(0) == before
 
 
@@ -18,7 +19,7 @@ def test_pinning_to_an_existing_cpu_works_and_is_undone():
     before = os.sched_getaffinity(0)
     cpu = min(before)
     try:
-        assert apply(RealtimeConfig(cpus=(float(cpu),))) == []
+        assert apply(RealtimeConfig(cpus=(cpu,))) == []
         assert os.sched_getaffinity(0) == {cpu}
     finally:
         os.sched_setaffinity(0, before)
@@ -28,7 +29,7 @@ def test_nothing_asked_nothing_done():
     assert apply(RealtimeConfig()) == []
 
 
-@pytest.mark.parametrize("kwargs", [dict(priority=100), dict(priority=-1), dict(cpus=(1.5,))])
+@pytest.mark.parametrize("kwargs", [dict(priority=100), dict(priority=-1), dict(cpus=(1.5,)), dict(cpus=(math.inf,)), dict(cpus=(-1,))])
 def test_bad_realtime_configuration(kwargs):
     with pytest.raises(ConfigError, match="realtime"):
         RealtimeConfig(**kwargs)

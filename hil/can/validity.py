@@ -24,7 +24,7 @@ from typing import NamedTuple
 from hil.can import e2e, frames
 from hil.can.codec import Decoded, DecodeStatus
 from hil.can.matrix import CanMatrix
-from hil.errors import UserError
+from hil.tables import Bound, check_bounds
 
 #: Messages the controller must have, valid, before it may steer.
 REQUIRED = ("CAM_LANE", "IMU", "VEH_SPEED", "EPS_STATUS")
@@ -81,21 +81,24 @@ class ValidityConfig:
     stuck_frames: int = 10
     turning_rps: float = 0.02
 
+    #: A speed that changes faster than this between two frames is implausible:
+    #: full braking on dry asphalt is about 10 m/s^2.
+    max_accel_mps2: float = 15.0
+
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.timeout_cycles) and self.timeout_cycles >= 1.0):
-            raise UserError(f"validity.timeout_cycles must be >= 1, got {self.timeout_cycles!r}")
-        if not (isinstance(self.max_delta_counter, int) and 1 <= self.max_delta_counter < e2e.COUNTER_MODULO):
-            raise UserError(f"validity.max_delta_counter must be an integer in 1..15, got {self.max_delta_counter!r}")
-        if not (isinstance(self.recover_frames, int) and self.recover_frames >= 1):
-            raise UserError(f"validity.recover_frames must be a positive integer, got {self.recover_frames!r}")
-        if not (math.isfinite(self.yaw_accel_tolerance_mps2) and self.yaw_accel_tolerance_mps2 > 0):
-            raise UserError("validity.yaw_accel_tolerance_mps2 must be positive")
-        if not (math.isfinite(self.plausibility_min_speed_mps) and self.plausibility_min_speed_mps >= 0):
-            raise UserError("validity.plausibility_min_speed_mps must be >= 0")
-        if not (isinstance(self.stuck_frames, int) and self.stuck_frames >= 2):
-            raise UserError(f"validity.stuck_frames must be an integer >= 2, got {self.stuck_frames!r}")
-        if not (math.isfinite(self.turning_rps) and self.turning_rps > 0):
-            raise UserError("validity.turning_rps must be positive")
+        check_bounds(self, VALIDITY_BOUNDS, "validity")
+
+
+VALIDITY_BOUNDS = {
+    "timeout_cycles": Bound(1.5, 5.0, "cycle times; 5 is four missed periods of data steered on"),
+    "max_delta_counter": Bound(1, 7, "half the 4-bit counter: beyond, an old frame's counter looks new", integer=True),
+    "recover_frames": Bound(1, 100, "good frames in a row to clear a fault", integer=True),
+    "yaw_accel_tolerance_mps2": Bound(0.1, 5.0, "m/s^2; beyond, the check no longer sees a wrong sensor"),
+    "plausibility_min_speed_mps": Bound(0.0, 10.0, "m/s"),
+    "stuck_frames": Bound(2, 100, "camera frames in the stuck-sensor window", integer=True),
+    "turning_rps": Bound(1e-4, 0.2, "rad/s"),
+    "max_accel_mps2": Bound(5.0, 30.0, "m/s^2; a car brakes at about 10"),
+}
 
 
 def _finite(record: frames.Record) -> bool:
