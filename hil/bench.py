@@ -202,7 +202,7 @@ def run_bench(
             marks.append(("decode", camera_in))
             controller.on_frame(*frames[-1], t_ns)  # the camera's frame comes last
             marks.append(("camera", clock_ns()))
-            guard.arm(camera_in + 8_000_000, controller.fallback())  # as the service does
+            guard.arm(camera_in + 8_000_000, controller.fallback(t_ns))  # as the service does
             result = controller.tick(t_ns)
             if guard.finish() is not None:
                 raise RuntimeError("a cycle of the benchmark missed its deadline")

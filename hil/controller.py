@@ -23,13 +23,15 @@ source, and a command is never NaN or Inf (:func:`hil.limits.limit_steer`).
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
 
+from hil.can import e2e
 from hil.can.codec import Codec
-from hil.can.frames import ControllerState, ControllerStatus, EpsState, SteerCommand
+from hil.can.frames import ControllerState, ControllerStatus, EpsState, LatRequest, SteerCommand
 from hil.can.matrix import CanMatrix
 from hil.can.validity import REQUIRED, InputMonitor, Reason
 from hil.config import ControllerConfig
@@ -38,6 +40,8 @@ from hil.limits import limit_steer
 from hil.mpc import Plan
 from hil.reference import TargetFollower
 from hil.schedule import SpeedSchedule
+from hil.shaping import SteerLimits, shape
+from hil.tables import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +54,14 @@ REASON_EPS_NOT_READY = 60
 REASON_DRIVER_OVERRIDE = 61
 REASON_QP_FALLBACK = 62
 REASON_INTERNAL_FAULT = 63
+
+#: A camera frame less than this share of the period after the last tick does
+#: not start a cycle: frames faster than the camera's rate (a babbling or
+#: forged sender) must not run the estimator's clock fast.
+MIN_TICK_SHARE = 0.5
+#: A plan that leaves its output limits by more than this share of them means
+#: the controller cannot follow (CTRL_STATUS.Limited).
+SLACK_REPORTED = 1e-3
 
 
 class TickResult(NamedTuple):
@@ -73,30 +85,54 @@ class Controller:
         self.config = config
         self._mark = mark
         self.matrix = matrix if matrix is not None else CanMatrix(config.dbc)
+        _check_against_matrix(config, self.matrix)
         self.codec = Codec(self.matrix)
         self.inputs = InputMonitor(self.matrix, config.validity)
         self.schedule = SpeedSchedule(config.vehicle, config.lookahead_m, config.mpc, config.estimator, config.timing)
         self.estimator = LateralEstimator(config.estimator)
         self.target = TargetFollower()
         self._period_s = config.timing.period_ms / 1e3
+        self._period_ns = int(round(config.timing.period_ms * 1e6))
         self._offsets_s = config.mpc.horizon.output_offsets * self._period_s
         self._u_max = config.mpc.u_max_rad
         self._du_max = config.mpc.du_max_rad
+        self._speed_range = (
+            float(self.schedule.speeds[0]),
+            float(self.schedule.speeds[-1]) + 0.5 * config.timing.speed_step_mps,
+        )
+        self._steer_limits = SteerLimits(
+            self._u_max,
+            self._du_max / self._period_s,
+            min(-config.mpc.y_min[0], config.mpc.y_max[0]),
+        )
 
         self.state = ControllerState.INIT
         self.reason = 0
         self._valid_run = 0
         self._degraded_for = 0
         self._command = SteerCommand(0.0, False)
+        self._command_ns: int | None = None  #: when the last command was made
+        self._tick_ns: int | None = None  #: time of the last tick
         self._plan: Plan | None = None
         self._plan_age = 0
         self._camera_new = False
+        # LAT_REQUEST: the last one acted on, as received, and what shaping made of it.
+        self._request: LatRequest | None = None
+        self._shaped_until_s = -math.inf
+        self._refused = False
+        self._cannot_follow = False
+        self.limited = False  #: CTRL_STATUS.Limited
+        # Lock-step time: the last SIM_STEP taken, and its counter.
+        self._step: int | None = None
+        self._step_counter: int | None = None
         # Figures for CTRL_STATUS and the logs.
         self.solve_time_s = 0.0
         self.iterations = 0
         self.fallbacks = 0
         self.deadline_misses = 0
         self.ticks = 0
+        self.early_camera_frames = 0  #: camera frames too soon after a tick to start one
+        self.rejected_steps = 0  #: SIM_STEP frames that were not the next step
         self.last_mpc = None  #: the solver of the last MPC solve (for the benchmark)
 
     # -- receive -----------------------------------------------------------
@@ -110,55 +146,120 @@ class Controller:
         is_extended: bool = False,
         is_error: bool = False,
         is_remote: bool = False,
-    ) -> str | None:
-        """Take one received frame; returns its message name if it is in the matrix."""
+    ) -> bool:
+        """Take one received frame; True if it starts a control cycle now: a
+        valid, new camera frame, not sooner than half a period after the last
+        tick. Nothing else does (junk on the camera's ID, a remote frame, a
+        repeated counter, frames faster than the camera's rate)."""
         decoded = self.codec.decode(frame_id, data, is_extended=is_extended, is_error=is_error, is_remote=is_remote)
-        reason = self.inputs.on_frame(decoded, t_ns)
-        if reason is Reason.OK:
-            if decoded.name == "CAM_LANE":
-                self._camera_new = True
-            elif decoded.name == "LAT_REQUEST":
-                req = decoded.record
-                if self.target.request(req.target_offset_m, req.duration_s, t_ns * 1e-9):
-                    log.info("new lateral target %.3f m over %.1f s", req.target_offset_m, req.duration_s)
-        return decoded.name
+        if self.inputs.on_frame(decoded, t_ns) is not Reason.OK:
+            return False
+        if decoded.name == "CAM_LANE":
+            self._camera_new = True
+            if self._tick_ns is not None and t_ns - self._tick_ns < MIN_TICK_SHARE * self._period_ns:
+                self.early_camera_frames += 1
+                return False
+            return True
+        if decoded.name == "LAT_REQUEST" and self.inputs.monitors["LAT_REQUEST"].status(t_ns) is Reason.OK:
+            # Only a valid message is acted on: a frame inside the message's
+            # recovery (after a fault, before recover_frames good ones) is not.
+            self._take_request(decoded.record, t_ns * 1e-9)
+        return False
 
-    def decode_step(self, data: bytes) -> int | None:
-        """The step index of a SIM_STEP frame (lock-step), or None if it is not valid."""
+    def _take_request(self, request: LatRequest, t_s: float) -> None:
+        """Follow a new LAT_REQUEST, shaped to what the steer limits can do."""
+        if request == self._request:
+            return  # repeated every 100 ms
+        self._request = request
+        speed = self.inputs.latest("VEH_SPEED")
+        lane = self.inputs.latest("CAM_LANE")
+        shaped = shape(
+            request.target_offset_m,
+            request.duration_s,
+            -self.target.lateral_at(t_s),
+            max(speed.speed_mps if speed is not None else 0.0, self._speed_range[0]),
+            lane.curvature_1pm if lane is not None else 0.0,
+            self.config.vehicle,
+            self._steer_limits,
+        )
+        self._refused = shaped.refused
+        if shaped.why:
+            log.warning(
+                "LAT_REQUEST %.3f m in %.2f s: %s", request.target_offset_m, request.duration_s, shaped.why
+            )
+        if shaped.refused:
+            return
+        self._shaped_until_s = t_s + shaped.duration_s if shaped.limited else -math.inf
+        if self.target.request(shaped.offset_m, shaped.duration_s, t_s):
+            log.info("new lateral target %.3f m over %.2f s", shaped.offset_m, shaped.duration_s)
+
+    def on_sim_step(self, data: bytes) -> int | None:
+        """Lock-step: the step of a SIM_STEP frame to tick at, or None if the
+        frame is not the plant's next step (a bad CRC, a counter out of
+        sequence, a step that jumps or goes back): such a frame never sets the
+        time, which every freshness check depends on."""
         decoded = self.codec.decode(self.matrix["SIM_STEP"].frame_id, data)
-        return decoded.record.step if decoded.ok else None
+        if not decoded.ok:
+            return self._reject_step(f"a SIM_STEP frame that is not valid ({decoded.status.value})")
+        seq = e2e.sequence(self._step_counter, decoded.counter, self.config.validity.max_delta_counter)
+        if seq in (e2e.Sequence.REPEATED, e2e.Sequence.WRONG_SEQUENCE):
+            return self._reject_step(f"a SIM_STEP counter out of sequence ({decoded.counter})")
+        step = decoded.record.step
+        # The plant repeats step 0 while it waits for a controller, and a lost
+        # frame skips a step (as many as the counter tolerates).
+        if self._step is not None and not self._step <= step <= self._step + self.config.validity.max_delta_counter:
+            return self._reject_step(f"SIM_STEP {step} after {self._step}: time may not jump or go back")
+        self._step, self._step_counter = step, decoded.counter
+        return step
+
+    def _reject_step(self, what: str) -> None:
+        self.rejected_steps += 1
+        if self.rejected_steps == 1 or self.rejected_steps % 1000 == 0:
+            log.warning("ignored %s (%d so far)", what, self.rejected_steps)
+        return None
 
     # -- one cycle -----------------------------------------------------------
 
     def tick(self, t_ns: int) -> TickResult:
         self.ticks += 1
+        if self._tick_ns is not None and t_ns < self._tick_ns:
+            # Every freshness check measures against this clock: if it goes
+            # back, nothing the inputs say can be trusted any more.
+            if self.state is not ControllerState.FAULT:
+                log.error("time went back from %d to %d ns; entering FAULT", self._tick_ns, t_ns)
+            return self._fault()
+        self._tick_ns = t_ns
         try:
             return self._tick(t_ns)
         except Exception:  # an internal error must not take the loop down: FAULT, no request
             if self.state is not ControllerState.FAULT:
                 log.exception("internal error in the control cycle; entering FAULT")
-            self.state = ControllerState.FAULT
-            self.reason = REASON_INTERNAL_FAULT
-            self._command = SteerCommand(0.0, False)
-            return TickResult(self.codec.encode(self._command), self._command, self.state, self.reason, False)
+            return self._fault()
+
+    def _fault(self) -> TickResult:
+        """FAULT until restart: no request, the safe command now."""
+        self.state = ControllerState.FAULT
+        self.reason = REASON_INTERNAL_FAULT
+        self._command = SteerCommand(0.0, False)
+        return TickResult(self.codec.encode(self._command), self._command, self.state, self.reason, False)
 
     def _tick(self, t_ns: int) -> TickResult:
         if self.state is ControllerState.FAULT:
-            return self._send(SteerCommand(0.0, False), solved=False)
+            return self._send(SteerCommand(0.0, False), False, t_ns)
         verdict = self.inputs.verdict(t_ns)
         eps = self.inputs.latest("EPS_STATUS")
         cam = self.inputs.latest("CAM_LANE")
         imu = self.inputs.latest("IMU")
         speed = self.inputs.latest("VEH_SPEED")
 
-        reason = self._input_reason(verdict, eps)
+        reason = self._input_reason(verdict, eps, speed)
         inputs_ok = reason == 0
         self._advance_state(inputs_ok, reason)
         mark = self._mark
         if mark is not None:
             mark("validity")
 
-        solved = False
+        solved = cannot_follow = False
         u_req = self._command.angle_rad
         if cam is not None and imu is not None and speed is not None:
             op = self.schedule.at(speed.speed_mps)
@@ -187,6 +288,7 @@ class Controller:
                 self.solve_time_s, self.iterations = sol.solve_time_s, sol.iterations
                 if sol.ok:
                     solved = True
+                    cannot_follow = sol.output_slack > SLACK_REPORTED
                     self._plan, self._plan_age = Plan(op.mpc.horizon, u_prev, sol.du), 0
                     u_req = sol.u0
                 else:
@@ -198,6 +300,7 @@ class Controller:
                         if self._plan_age > op.mpc.horizon.span_steps:  # the plan has run out
                             self._advance_state(False, REASON_QP_FALLBACK)
 
+        self._report_limited(t_ns * 1e-9, cannot_follow)
         if self.state is ControllerState.ACTIVE:
             command = SteerCommand(u_req, True)
         elif self.state is ControllerState.DEGRADED:
@@ -205,12 +308,27 @@ class Controller:
         else:
             # Not steering: the EPS follows the driver, so the MPC's u(k-1) is the wheel angle.
             command = SteerCommand(eps.steer_angle_rad if eps is not None else 0.0, False)
-        return self._send(command, solved)
+        return self._send(command, solved, t_ns)
 
-    def _input_reason(self, verdict, eps) -> int:
+    def _report_limited(self, t_s: float, cannot_follow: bool) -> None:
+        """CTRL_STATUS.Limited: a request refused or shaped to the limits (while
+        its manoeuvre lasts), or a plan that must leave its output limits. Logged
+        once per episode."""
+        limited = self._refused or t_s < self._shaped_until_s or cannot_follow
+        if cannot_follow and not self._cannot_follow:
+            log.warning("the steer limits cannot keep the output limits: the plan leaves them")
+        self._cannot_follow = cannot_follow
+        if limited != self.limited:
+            log.log(logging.WARNING if limited else logging.INFO, "limited %s", "on" if limited else "off")
+        self.limited = limited
+
+    def _input_reason(self, verdict, eps, speed) -> int:
         for name, reason in verdict.reasons:
             if name in REQUIRED:
                 return 16 * REQUIRED.index(name) + int(reason)
+        if not self._speed_range[0] <= speed.speed_mps <= self._speed_range[1]:
+            # No model for this speed (below the schedule: not a speed to steer at).
+            return 16 * REQUIRED.index("VEH_SPEED") + int(Reason.OUTSIDE_ENVELOPE)
         if eps.state not in (EpsState.READY, EpsState.ACTIVE):
             return REASON_EPS_NOT_READY
         if abs(eps.driver_torque_nm) > DRIVER_OVERRIDE_NM:
@@ -250,28 +368,37 @@ class Controller:
         log.info("state DEGRADED -> INIT (request ramped out)")
         return SteerCommand(0.0, False)
 
-    def _send(self, command: SteerCommand, solved: bool) -> TickResult:
+    def _rate_step(self, t_ns: int) -> float:
+        """The largest steer change allowed at ``t_ns``: the rate limit holds
+        per unit of time (the EPS sees rad/s), so a cycle that comes early gets
+        a share of a period's step; never more than one period's."""
+        if self._command_ns is None:
+            return self._du_max
+        return self._du_max * min(max(t_ns - self._command_ns, 0) / self._period_ns, 1.0)
+
+    def _send(self, command: SteerCommand, solved: bool, t_ns: int) -> TickResult:
         if command.active:
-            angle = limit_steer(command.angle_rad, self._command.angle_rad, self._u_max, self._du_max)
+            angle = limit_steer(command.angle_rad, self._command.angle_rad, self._u_max, self._rate_step(t_ns))
         else:
             angle = limit_steer(command.angle_rad, command.angle_rad, 0.5, 0.5)  # only the NaN guard
         command = SteerCommand(angle, command.active)
-        self._command = command
+        self._command, self._command_ns = command, t_ns
         self.estimator.commanded(angle)
         frame = self.codec.encode(command)
         return TickResult(frame, command, self.state, self.reason, solved)
 
-    def fallback(self) -> Callable[[], tuple[SteerCommand, tuple[int, bytes]]]:
-        """The command to send if this cycle misses its deadline, as a function
-        of immutable values only: the service's deadline guard may call it from
-        its own thread while :meth:`tick` runs. It carries the counter the
-        cycle's own EPS_CMD would have, so exactly one of the two goes out.
+    def fallback(self, t_ns: int) -> Callable[[], tuple[SteerCommand, tuple[int, bytes]]]:
+        """The command to send if the cycle of ``t_ns`` misses its deadline, as
+        a function of immutable values only: the service's deadline guard may
+        call it from its own thread while :meth:`tick` runs. It carries the
+        counter the cycle's own EPS_CMD would have, so exactly one of the two
+        goes out.
 
         Active: the next step of the last plan, within the limits; otherwise
         the last command again."""
         last, plan, age = self._command, self._plan, self._plan_age + 1
         counter = self.codec.next_counter("EPS_CMD")
-        codec, u_max, du_max = self.codec, self._u_max, self._du_max
+        codec, u_max, du_max = self.codec, self._u_max, self._rate_step(t_ns)
         steering = self.state is ControllerState.ACTIVE and last.active and plan is not None
 
         def make() -> tuple[SteerCommand, tuple[int, bytes]]:
@@ -297,6 +424,7 @@ class Controller:
             int(round(self.solve_time_s * 1e6)),
             self.iterations,
             self.deadline_misses,
+            self.limited,
         )
         return self.codec.encode(status)
 
@@ -304,6 +432,21 @@ class Controller:
         """A final inactive command (on shutdown)."""
         self._command = SteerCommand(0.0, False)
         return self.codec.encode(self._command)
+
+
+def _check_against_matrix(config: ControllerConfig, matrix: CanMatrix) -> None:
+    """What the configuration needs from the CAN matrix: a cycle the camera
+    really has, and steer angles EPS_CMD can carry."""
+    camera_ms = matrix["CAM_LANE"].cycle_ns / 1e6
+    if abs(config.timing.period_ms - camera_ms) > 1e-9:
+        raise ConfigError(
+            f"timing.period_ms = {config.timing.period_ms:g} but CAM_LANE's cycle time in {matrix.path} is {camera_ms:g} ms"
+        )
+    entry = matrix["EPS_CMD"]
+    i = entry.spec.fields.index(next(f for f in entry.spec.fields if f.attr == "angle_rad"))
+    largest = min(-entry.minimum[i], entry.maximum[i])
+    if config.mpc.u_max_rad > largest:
+        raise ConfigError(f"mpc.u_max_rad = {config.mpc.u_max_rad:g} is beyond EPS_CMD's range of +-{largest:g} rad")
 
 
 def warm_up(controller: Controller, solves: int = 20) -> None:

@@ -22,11 +22,16 @@ from dataclasses import dataclass
 import can
 
 from hil.controller import Controller
+from hil.errors import UserError
 from hil.realtime import QuietCollector
 
 log = logging.getLogger(__name__)
 
 SWITCH_INTERVAL_S = 0.0005
+
+
+class BusLost(UserError):
+    """The CAN interface failed while serving (unplugged, taken down)."""
 
 #: Tries per frame: a full transmit queue (ENOBUFS) usually clears within one
 #: frame time; python-can waits up to the send timeout for writability.
@@ -134,10 +139,15 @@ class Service:
             with QuietCollector() as collector:
                 self._collector = collector
                 self._loop(stop, max_cycles)
+        except BusLost:
+            log.error("lost the CAN bus; trying a final inactive command")
+            raise
         finally:
             self.guard.stop()
             sys.setswitchinterval(switch)
-        self._send(self.controller.release())
+            # Whatever ended the loop: the EPS must not keep following an
+            # active request (its own watchdog is the last line).
+            self._send(self.controller.release())
         return self.stats
 
     def _loop(self, stop: threading.Event, max_cycles: int | None) -> None:
@@ -150,18 +160,18 @@ class Service:
                 timeout = 0.1  # only to look at `stop` now and then
             else:
                 timeout = max(0.0, (last_tick + self.late_ns - self.clock_ns()) * 1e-9)
-            msg = self.bus.recv(timeout)
+            msg = self._recv(timeout)
             now = self.clock_ns()
             if msg is not None:
                 self.stats.frames_received += 1
                 if self.lockstep and msg.arbitration_id == self._sim_step_id and not msg.is_extended_id:
-                    step = self.controller.decode_step(bytes(msg.data))
+                    step = None if msg.is_remote_frame or msg.is_error_frame else self.controller.on_sim_step(bytes(msg.data))
                     if step is not None:
                         sim_next_ns = (step + 1) * self.period_ns
                         self._cycle(step * self.period_ns)
                     continue
                 t = sim_next_ns if self.lockstep else now
-                self.controller.on_frame(
+                tick = self.controller.on_frame(
                     msg.arbitration_id,
                     bytes(msg.data),
                     t,
@@ -169,7 +179,7 @@ class Service:
                     is_error=msg.is_error_frame,
                     is_remote=msg.is_remote_frame,
                 )
-                if not self.lockstep and msg.arbitration_id == self._camera_id and not msg.is_extended_id:
+                if tick and not self.lockstep:  # only a valid, new camera frame
                     last_tick = now
                     self._cycle(now)
                     continue
@@ -178,12 +188,18 @@ class Service:
                 self.stats.timer_ticks += 1
                 self._cycle(now)
 
+    def _recv(self, timeout: float) -> can.Message | None:
+        try:
+            return self.bus.recv(timeout)
+        except (can.CanError, OSError, ValueError) as err:  # the interface is gone
+            raise BusLost(f"lost the CAN bus: {err}") from err
+
     def _cycle(self, t_ns: int) -> None:
         start = self.clock_ns()
         # In lock-step the plant waits for the command, and a fallback sent on
         # wall-clock time would make the run depend on the machine's speed.
         if not self.lockstep:
-            self.guard.arm(start + self.deadline_ns, self.controller.fallback())
+            self.guard.arm(start + self.deadline_ns, self.controller.fallback(t_ns))
         result = self.controller.tick(t_ns)
         fallback = None if self.lockstep else self.guard.finish()
         if fallback is None:
@@ -206,7 +222,7 @@ class Service:
             try:
                 self.bus.send(msg, timeout=0.002)
                 return
-            except can.CanError as err:  # e.g. ENOBUFS: the interface queue is full for a moment
+            except (can.CanError, OSError) as err:  # e.g. ENOBUFS: the queue is full for a moment
                 error = err
         self.stats.send_errors += 1
         now = self.clock_ns()

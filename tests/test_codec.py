@@ -48,7 +48,7 @@ GOLDEN = {
     ),
     "CTRL_STATUS": (
         F.ControllerStatus(F.ControllerState.ACTIVE, 0, 123, 45, 6, 3), 12, 0x200, 0x1200,
-        [(8, 4, 12), (12, 4, 2), (16, 6, 0), (22, 14, 123), (36, 14, 45), (50, 7, 6), (57, 7, 3)],
+        [(8, 4, 12), (12, 3, 2), (15, 1, 0), (16, 6, 0), (22, 14, 123), (36, 14, 45), (50, 7, 6), (57, 7, 3)],
         "dc2cc01ed0021806",
     ),
 }  # fmt: skip
@@ -163,7 +163,7 @@ def test_value_outside_the_dbc_range_is_out_of_range_on_decode(codec):
 
 def test_unknown_enum_value_is_out_of_range(codec, matrix):
     entry = matrix["CTRL_STATUS"]
-    data = protect(pack([(8, 4, 0), (12, 4, 9)]), entry.data_id)  # state 9 does not exist
+    data = protect(pack([(8, 4, 0), (12, 3, 6)]), entry.data_id)  # state 6 does not exist
     assert codec.decode(entry.frame_id, data).status is DecodeStatus.OUT_OF_RANGE
 
 

@@ -97,7 +97,7 @@ def test_deadline_must_fit_in_the_period(deadline_ms):
 
 def test_fallback_when_not_active_repeats_the_last_command():
     controller = Controller(ControllerConfig())
-    make = controller.fallback()
+    make = controller.fallback(0)
     command, frame = make()
     assert command == F.SteerCommand(0.0, False)
     assert Codec(controller.matrix).decode(*frame).ok

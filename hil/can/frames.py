@@ -71,6 +71,8 @@ class ControllerStatus(NamedTuple):
     solve_time_us: int
     qp_iterations: int
     deadline_misses: int  #: total count; sent modulo 128
+    #: The request or the road asks for more than the steer limits give (see the DBC).
+    limited: bool = False
 
 
 class SimStep(NamedTuple):

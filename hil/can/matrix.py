@@ -91,6 +91,7 @@ SPECS: tuple[MessageSpec, ...] = (
             Field("solve_time_us", "SolveTime", 1, int, Overflow.SATURATE),
             Field("qp_iterations", "QpIterations", 1, int, Overflow.SATURATE),
             Field("deadline_misses", "DeadlineMisses", 1, int, Overflow.WRAP),
+            Field("limited", "Limited", kind=bool),
         ),
     ),
     MessageSpec("SIM_STEP", frames.SimStep, (Field("step", "Step", 1, int, Overflow.WRAP),)),

@@ -26,6 +26,9 @@ from hil.can.codec import Decoded, DecodeStatus
 from hil.can.matrix import CanMatrix
 from hil.tables import Bound, check_bounds
 
+#: Two steps of VEH_SPEED's resolution (0.01 m/s): quantisation, not acceleration.
+SPEED_RESOLUTION_MPS = 0.02
+
 #: Messages the controller must have, valid, before it may steer.
 REQUIRED = ("CAM_LANE", "IMU", "VEH_SPEED", "EPS_STATUS")
 
@@ -45,6 +48,11 @@ class Reason(enum.IntEnum):
     IMPLAUSIBLE = 9
     LANE_LOST = 10
     MALFORMED = 11
+    #: Valid, but outside the controller's operating envelope (a speed below or
+    #: above its schedule): it does not steer there. Only for VEH_SPEED, whose
+    #: CTRL_STATUS code is then 44 (values of 12 and up would collide with the
+    #: controller's own codes 60-63 for EPS_STATUS, index 3).
+    OUTSIDE_ENVELOPE = 12
 
 
 _FROM_DECODE = {DecodeStatus.OUT_OF_RANGE: Reason.OUT_OF_RANGE}
@@ -166,7 +174,10 @@ class MessageMonitor:
             return self._fault if self._fault is not Reason.OK else Reason.NEVER_RECEIVED
         if self._fault is not Reason.OK:
             return self._fault
-        if t_ns - self.last_ok_ns > self.timeout_ns:
+        age = t_ns - self.last_ok_ns
+        # A frame newer than the question is a clock out of order (lock-step
+        # time from a bad SIM_STEP): its age is unknown, so it is not fresh.
+        if age > self.timeout_ns or age < 0:
             return Reason.COUNTER_STUCK if self._repeats else Reason.TIMEOUT
         return Reason.OK
 
@@ -191,6 +202,7 @@ class InputMonitor:
         # (camera heading, IMU yaw rate, yaw rate relative to the road) at the last camera frames
         self._window: deque[tuple[float, float, float]] = deque(maxlen=config.stuck_frames + 1)
         self._relative_sum = 0.0  #: of the relative yaw rates of window[1:]
+        self._last_speed: tuple[float, int] | None = None  #: (speed, t_ns) of the last VEH_SPEED frame
 
     def on_frame(self, decoded: Decoded, t_ns: int) -> Reason | None:
         """Route one decoded frame; ``None`` if it is not an input of ours."""
@@ -199,6 +211,8 @@ class InputMonitor:
             return None
         reason = monitor.on_frame(decoded, t_ns)
         if reason is Reason.OK:
+            if decoded.name == "VEH_SPEED":
+                self._check_speed_step(decoded.record.speed_mps, t_ns)
             if decoded.name in ("IMU", "VEH_SPEED"):
                 self._check_yaw_against_accel()
             if decoded.name == "CAM_LANE" and "IMU" in self.monitors and "VEH_SPEED" in self.monitors:
@@ -207,6 +221,17 @@ class InputMonitor:
 
     def latest(self, name: str):
         return self.monitors[name].latest
+
+    def _check_speed_step(self, speed_mps: float, t_ns: int) -> None:
+        """A car's speed cannot jump: from 30 to 0 m/s between two 20 ms frames
+        is not a car braking but a wrong value (which, believed, would steer
+        with the model of another speed)."""
+        previous, self._last_speed = self._last_speed, (speed_mps, t_ns)
+        if previous is None:
+            return
+        dt_s = (t_ns - previous[1]) * 1e-9
+        if abs(speed_mps - previous[0]) > self.config.max_accel_mps2 * dt_s + SPEED_RESOLUTION_MPS:
+            self.monitors["VEH_SPEED"].mark_implausible()
 
     def _check_yaw_against_accel(self) -> None:
         imu = self.monitors["IMU"].latest if "IMU" in self.monitors else None
