@@ -28,8 +28,14 @@ def load_toml(path: Path, parse: Callable[[dict], T]) -> T:
             doc = tomllib.load(fh)
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a directory, not a file") from None
+    except UnicodeDecodeError as err:  # tomllib decodes the bytes as UTF-8, which TOML requires
+        raise ConfigError(f"{path}: not UTF-8 text (byte {err.start}), TOML files must be") from None
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{path}: not valid TOML: {err}") from None
+    except OSError as err:  # permission denied, an I/O error, ...
+        raise ConfigError(f"{path}: cannot read it: {err.strerror or err}") from None
     try:
         return parse(doc)
     except ConfigError as err:
