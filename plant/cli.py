@@ -10,11 +10,10 @@ import threading
 from dataclasses import replace
 from pathlib import Path
 
-import can
-
 from hil.bus import open_bus
 from hil.can.matrix import DEFAULT_DBC, CanMatrix
 from hil.errors import UserError, run_command
+from plant.canlog import open_log
 from plant.emulator import Emulator
 from plant.faults import parse_fault
 from plant.node import PlantNode
@@ -53,13 +52,48 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _check_output(path: Path | None, suffixes=None) -> None:
-    if path is None:
-        return
-    if not path.parent.is_dir():
-        raise UserError(f"cannot write {path}: directory {path.parent} does not exist")
+def _check_output(path: Path, suffixes=None) -> None:
+    """Refuse, before the run, an output that could not be written after it."""
     if suffixes and path.suffix not in suffixes:
         raise UserError(f"{path}: a CAN log must end in {', '.join(suffixes)}")
+    if path.is_dir():
+        raise UserError(f"cannot write {path}: it is a directory")
+    if not path.parent.is_dir():
+        raise UserError(f"cannot write {path}: directory {path.parent} does not exist")
+    _probe_writable(path)
+
+
+def _probe_writable(path: Path) -> None:
+    """Open ``path`` for appending, as the real write will open it but without
+    truncating what is there; a file created by the probe is removed again.
+    (Not ``os.access``: root passes it for files nobody can write, like /proc's.)"""
+    target = path.resolve()  # a dangling symlink: its target is what gets created
+    existed = target.exists()
+    try:
+        with target.open("ab"):
+            pass
+    except OSError as err:
+        raise UserError(f"cannot write {path}: {err.strerror or err}") from None
+    if not existed:
+        target.unlink(missing_ok=True)
+
+
+def _check_outputs(args: argparse.Namespace) -> None:
+    outputs = {"--log": args.log, "--series": args.series, "--json": args.json}
+    outputs = {option: path for option, path in outputs.items() if path is not None}
+    inputs = {"the CAN matrix": args.dbc}
+    if args.scenario not in BUILTIN:
+        inputs["the scenario file"] = Path(args.scenario)
+    seen: dict[Path, str] = {}
+    for option, path in outputs.items():
+        where = path.resolve()
+        for what, source in inputs.items():
+            if source.resolve() == where:
+                raise UserError(f"{option} would overwrite {what} {source}")
+        if where in seen:
+            raise UserError(f"{seen[where]} and {option} are the same file {path}: one would overwrite the other")
+        seen[where] = option
+        _check_output(path, LOG_SUFFIXES if option == "--log" else None)
 
 
 def bus_kwargs(interface: str | None, channel: str | None) -> dict | None:
@@ -81,12 +115,15 @@ def cmd_run(args: argparse.Namespace) -> int:
         scenario = replace(scenario, duration_s=args.duration)
     if args.fault:
         scenario = replace(scenario, faults=scenario.faults + tuple(parse_fault(f) for f in args.fault))
-    for path, suffixes in ((args.log, LOG_SUFFIXES), (args.series, None), (args.json, None)):
-        _check_output(path, suffixes)
+    _check_outputs(args)
     matrix = CanMatrix(args.dbc)
     emulator = Emulator(scenario, matrix)
     bus = open_bus(bus_kwargs(args.interface, args.channel))
-    logger = can.Logger(str(args.log)) if args.log is not None else None
+    try:
+        logger = open_log(args.log) if args.log is not None else None
+    except UserError:
+        bus.shutdown()
+        raise
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -104,11 +141,25 @@ def cmd_run(args: argparse.Namespace) -> int:
             logger.stop()
         bus.shutdown()
     print(format_summary(summary))
-    if args.series is not None:
-        emulator.write_series(args.series)
-    if args.json is not None:
-        args.json.write_text(json.dumps(summary, indent=2) + "\n")
+    _write_results(args, summary, emulator)
     return 0
+
+
+def _write_results(args: argparse.Namespace, summary: dict, emulator: Emulator) -> None:
+    """Write the summary, then the series; one failing does not stop the other."""
+    writers = []
+    if args.json is not None:
+        writers.append((args.json, lambda: args.json.write_text(json.dumps(summary, indent=2) + "\n")))
+    if args.series is not None:
+        writers.append((args.series, lambda: emulator.write_series(args.series)))
+    failed = []
+    for path, write in writers:
+        try:
+            write()
+        except OSError as err:  # checked before the run, but a disk fills up, a directory goes
+            failed.append(f"cannot write {path}: {err.strerror or err}")
+    if failed:
+        raise UserError("; ".join(failed))
 
 
 def format_summary(s: dict) -> str:
