@@ -8,20 +8,24 @@ In a scenario file: ``faults = [{kind = "loss", start_s = 10, duration_s = 0.5, 
 Kinds (``message`` picks the frame they act on, CAM_LANE by default):
 
 - ``loss``: drop frames with probability ``rate`` (1: a burst);
-- ``delay``: hold frames back ``value`` periods (default 3);
+- ``delay``: hold frames back ``value`` periods (default 3, at most 100);
 - ``repeat``: send the previous frame again instead of the new one;
 - ``reorder``: swap each pair of consecutive frames;
 - ``corrupt_crc``: flip a bit of the CRC;
 - ``counter_stuck``: keep the alive counter at the last value sent before the fault;
-- ``counter_skip``: advance the counter by ``value`` (default 5) per frame;
+- ``counter_skip``: advance the counter by ``value`` (default 5, 1..15) per frame;
 - ``sensor_stuck``: freeze the values (counter and CRC stay right);
-- ``out_of_range``: send the first signal at ``value`` (default: twice its limit);
+- ``out_of_range``: send the first signal at ``value`` (default: twice its limit), outside
+  its DBC range but inside what its bits can carry;
 - ``nan``: the sensor yields NaN; it goes on the wire as the signal's largest
   raw value (fixed-point signals cannot carry a NaN), outside its range;
 - ``eps_not_ready``, ``eps_fault``: the EPS reports that state and does not follow;
-- ``driver_torque``: the driver applies ``value`` Nm (default 5) at the wheel;
-- ``flood``: ``value`` random frames per period (default 200) on top: random
+- ``driver_torque``: the driver applies ``value`` Nm (default 5, within the DBC's range) at the wheel;
+- ``flood``: ``value`` random frames per period (default 200, at most 2000) on top: random
   IDs, lengths and payloads, and our own IDs with wrong CRCs.
+
+Only these five take a ``value``; every value is checked when the fault is made
+(and against the CAN matrix when the plant starts), never found bad mid-run.
 """
 
 from __future__ import annotations
@@ -43,6 +47,18 @@ KINDS = (
 )  # fmt: skip
 FRAME_KINDS = KINDS[:10]
 TARGETS = ("CAM_LANE", "IMU", "VEH_SPEED", "EPS_STATUS", "LAT_REQUEST")
+VALUE_KINDS = ("delay", "counter_skip", "out_of_range", "driver_torque", "flood")  #: the kinds that take a value
+#: A delay longer than a second is a lost message to any receiver (timeouts are
+#: a few periods), and the plant holds every delayed frame meanwhile.
+MAX_DELAY_PERIODS = 100
+#: The alive counter is 4 bits: a skip of 16 is no skip, 17 the same as 1.
+MAX_COUNTER_SKIP = e2e.COUNTER_MODULO - 1
+#: Frames per 10 ms period. A saturated 1 Mbit/s classic CAN bus carries about
+#: 210 (the shortest frame is 47 bits with its gap), the default is 200; 2000 is
+#: ten times any real bus, and what the flood test uses. Each frame costs the
+#: plant about 20 us to make and send, so 2000 already stretch a period to about
+#: 40 ms; 1e6 made one period take 20 s.
+MAX_FLOOD_FRAMES = 2000
 
 
 @dataclass(frozen=True)
@@ -65,6 +81,23 @@ class Fault:
             raise UserError(f"fault {self.kind}: message must be one of {', '.join(TARGETS)}")
         if not 0 < self.rate <= 1:
             raise UserError(f"fault {self.kind}: rate must be in (0, 1]")
+        if self.value is not None:
+            self._check_value(self.value)
+
+    def _check_value(self, v: float) -> None:
+        """What can be checked without the CAN matrix; :func:`check_against` does the rest."""
+        if self.kind not in VALUE_KINDS:
+            raise UserError(f"fault {self.kind} takes no value (only {', '.join(VALUE_KINDS)} do)")
+        if not math.isfinite(v):
+            raise UserError(f"fault {self.kind}: value must be finite, got {v!r}")
+        if self.kind == "delay" and not _whole(v, 1, MAX_DELAY_PERIODS):
+            raise UserError(f"fault delay: value must be a whole number of periods in 1..{MAX_DELAY_PERIODS}, got {v:g}")
+        if self.kind == "counter_skip" and not _whole(v, 1, MAX_COUNTER_SKIP):
+            raise UserError(f"fault counter_skip: value must be a whole number in 1..{MAX_COUNTER_SKIP}, got {v:g}")
+        if self.kind == "flood" and not _whole(v, 1, MAX_FLOOD_FRAMES):
+            raise UserError(
+                f"fault flood: value must be a whole number of frames per period in 1..{MAX_FLOOD_FRAMES}, got {v:g}"
+            )
 
     @property
     def end_s(self) -> float:
@@ -72,6 +105,54 @@ class Fault:
 
     def active(self, t_s: float) -> bool:
         return self.start_s <= t_s + 1e-9 < self.end_s
+
+
+def _whole(v: float, lo: int, hi: int) -> bool:
+    return float(v).is_integer() and lo <= v <= hi
+
+
+def check_against(fault: Fault, matrix) -> None:
+    """Refuse a value the fault's signal cannot carry: it would fail to encode mid-run."""
+    if fault.value is None:
+        return
+    if fault.kind == "driver_torque":
+        entry = matrix["EPS_STATUS"]
+        i = next(i for i, field in enumerate(entry.spec.fields) if field.attr == "driver_torque_nm")
+        lo, hi = entry.minimum[i], entry.maximum[i]
+        if not lo <= fault.value <= hi:  # beyond it the controller sees an out-of-range frame, not a driver
+            raise UserError(
+                f"fault driver_torque: value {fault.value:g} Nm is outside {entry.signals[i]}'s range [{lo:g}, {hi:g}]"
+            )
+    elif fault.kind == "out_of_range":
+        entry = matrix[fault.message]
+        i = _first_number(entry)
+        lo, hi = _carried(entry, i)
+        if not lo <= fault.value <= hi:
+            raise UserError(
+                f"fault out_of_range: value {fault.value:g} is beyond what {entry.signals[i]} can carry "
+                f"([{lo:g}, {hi:g}] in its bits)"
+            )
+        if entry.minimum[i] <= fault.value <= entry.maximum[i]:
+            raise UserError(
+                f"fault out_of_range: value {fault.value:g} is inside {entry.signals[i]}'s range "
+                f"[{entry.minimum[i]:g}, {entry.maximum[i]:g}]: not a fault"
+            )
+
+
+def _first_number(entry) -> int:
+    """The index of the message's first numeric signal: the one ``out_of_range`` and ``nan`` act on."""
+    return next(i for i, field in enumerate(entry.spec.fields) if field.kind is float)
+
+
+def _carried(entry, i: int) -> tuple[float, float]:
+    """The physical values signal ``i``'s bits can carry, in or out of its DBC range."""
+    signal = entry.message.get_signal_by_name(entry.signals[i])
+    if signal.is_signed:
+        raw_lo, raw_hi = -(1 << (signal.length - 1)), (1 << (signal.length - 1)) - 1
+    else:
+        raw_lo, raw_hi = 0, (1 << signal.length) - 1
+    ends = (raw_lo * signal.scale + signal.offset, raw_hi * signal.scale + signal.offset)
+    return min(ends), max(ends)
 
 
 def parse_fault(spec: str) -> Fault:
@@ -98,6 +179,8 @@ class FaultInjector:
     """Encodes the plant's records into frames, doing to them what the active faults say."""
 
     def __init__(self, faults: tuple[Fault, ...], codec: Codec, seed: int) -> None:
+        for fault in faults:
+            check_against(fault, codec.matrix)
         self.faults = faults
         self.codec = codec
         self.rng = np.random.default_rng(seed + 7919)
@@ -177,10 +260,8 @@ class FaultInjector:
     def _out_of_range(self, name: str, record, value: float | None, raw_max: bool = False):
         """``record`` with its first numeric signal beyond its range."""
         entry = self.codec.matrix[name]
-        i = next(i for i, field in enumerate(entry.spec.fields) if field.kind is float)
-        signal = entry.message.get_signal_by_name(entry.signals[i])
-        raw = (1 << (signal.length - 1)) - 1 if signal.is_signed else (1 << signal.length) - 1
-        largest = raw * signal.scale + signal.offset  # what the bits can carry
+        i = _first_number(entry)
+        largest = _carried(entry, i)[1]
         if raw_max:
             v = largest
         else:

@@ -113,3 +113,65 @@ def test_an_output_that_fails_after_the_run_keeps_the_others(tmp_path, capsys, m
     err = plant_error(capsys, *RUN, "--json", str(summary), "--series", str(tmp_path / "s.csv"))
     assert "cannot write" in err and "No space left on device" in err
     assert '"scenario": "lane_change"' in summary.read_text()
+
+
+# -- fault values: refused at parse time, not mid-run --------------------------
+
+
+@pytest.mark.parametrize(
+    ("spec", "match"),
+    [
+        ("delay@1+1:value=nan", "value must be finite, got nan"),
+        ("driver_torque@1+1:value=inf", "value must be finite, got inf"),
+        ("out_of_range@1+1:value=-inf", "value must be finite, got -inf"),
+        ("delay@1+1:value=0", r"delay: value must be a whole number of periods in 1\.\.100, got 0"),
+        ("delay@1+1:value=-3", "delay: value must be a whole number"),
+        ("delay@1+1:value=2.5", "delay: value must be a whole number"),
+        ("delay@1+1:value=1e9", "delay: value must be a whole number"),
+        ("counter_skip@1+1:value=0", r"counter_skip: value must be a whole number in 1\.\.15"),
+        ("counter_skip@1+1:value=16", "counter_skip: value must be a whole number in 1..15"),
+        ("flood@1+1:value=1e6", r"flood: value must be a whole number of frames per period in 1\.\.2000"),
+        ("flood@1+1:value=0.5", "flood: value must be a whole number of frames"),
+        ("loss@1+1:value=3", "loss takes no value"),
+        ("nan@1+1:value=1", "nan takes no value"),
+        ("loss@1+1:rate=nan", "rate must be in"),
+        ("loss@inf+1", "start must be"),
+        ("loss@1+nan", "duration must be positive"),
+    ],
+)
+def test_a_fault_value_that_would_crash_the_run_is_refused(spec, match):
+    from hil.errors import UserError
+    from plant.faults import parse_fault
+
+    with pytest.raises(UserError, match=match):
+        parse_fault(spec)
+
+
+@pytest.mark.parametrize(
+    ("spec", "match"),
+    [
+        ("driver_torque@0+1:value=50", r"driver_torque: value 50 Nm is outside EPS_STATUS_DriverTorque's range \[-20, 20\]"),
+        ("out_of_range@0+1:value=1e9", r"out_of_range: value 1e\+09 is beyond what CAM_LANE_LatOffsetLA can carry"),
+        ("out_of_range@0+1:value=-5,message=VEH_SPEED", "beyond what VEH_SPEED_Speed can carry"),
+        ("out_of_range@0+1:value=1", r"value 1 is inside CAM_LANE_LatOffsetLA's range \[-10, 10\]: not a fault"),
+    ],
+)
+def test_a_fault_value_beyond_its_signal_is_refused_before_the_run(capsys, spec, match):
+    import re
+
+    err = plant_error(capsys, *RUN, "--fault", spec)
+    assert re.search(match, err), err
+    assert capsys.readouterr().out == ""
+
+
+def test_a_bad_fault_value_in_a_scenario_file_names_the_fault(tmp_path):
+    path = scenario_file(tmp_path, 'faults = [{kind = "loss", start_s = 1, duration_s = 1}, {kind = "delay", start_s = 2, duration_s = 1, value = nan}]\n')
+    with pytest.raises(ConfigError, match=r"faults\[1\]: fault delay: value must be finite, got nan"):
+        load_scenario(str(path))
+
+
+def test_the_largest_values_allowed_still_run(tmp_path, capsys):
+    faults = ["delay@0+0.05:value=100", "counter_skip@0+0.05:value=15", "flood@0+0.02:value=2000",
+              "driver_torque@0+0.05:value=-20", "out_of_range@0+0.05:value=32,message=LAT_REQUEST"]  # fmt: skip
+    assert plant_main([*RUN, *(f"--fault={f}" for f in faults)]) == 0
+    assert "fault flood" in capsys.readouterr().out
