@@ -10,6 +10,18 @@ from dataclasses import dataclass
 from hil.can.codec import Decoded
 from hil.can.frames import EpsState, EpsStatus
 from hil.can.validity import MessageMonitor, Reason, ValidityConfig
+from plant import bounds
+
+
+# Bounds a reviewer can check against a real EPS: a steering actuator's lag is
+# tens of ms (1 s is ten times the slowest), its dead time a few periods, its
+# start-up well under 10 s; a watchdog must see at least one period's silence
+# (less would time out a healthy controller) and releases within 200 ms (more
+# is no watchdog for a 10 ms command).
+MAX_TAU_S = 1.0
+MAX_DEAD_TIME_STEPS = 50
+MAX_STARTUP_STEPS = 1000
+MAX_TIMEOUT_CYCLES = 20.0
 
 
 @dataclass(frozen=True)
@@ -22,12 +34,12 @@ class ActuatorParams:
     command_timeout_cycles: float = 3.0
 
     def __post_init__(self) -> None:
-        if not (self.tau_s >= 0 and self.rate_limit_rps > 0):
-            raise ValueError("eps tau_s must be >= 0 and rate_limit_rps > 0")
-        if not (isinstance(self.dead_time_steps, int) and 0 <= self.dead_time_steps <= 50):
-            raise ValueError("eps dead_time_steps must be an integer in 0..50")
-        if not (isinstance(self.startup_steps, int) and self.startup_steps >= 0):
-            raise ValueError("eps startup_steps must be a non-negative integer")
+        bounds.number("tau_s", self.tau_s, 0.0, MAX_TAU_S, "s")
+        if not self.rate_limit_rps > 0:  # also refuses NaN; inf is the default, no limit
+            raise ValueError(f"rate_limit_rps must be positive (inf: no limit), got {self.rate_limit_rps!r}")
+        bounds.whole("dead_time_steps", self.dead_time_steps, 0, MAX_DEAD_TIME_STEPS)
+        bounds.whole("startup_steps", self.startup_steps, 0, MAX_STARTUP_STEPS)
+        bounds.number("command_timeout_cycles", self.command_timeout_cycles, 1.0, MAX_TIMEOUT_CYCLES, "cycles")
 
 
 class Eps:

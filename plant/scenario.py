@@ -16,6 +16,10 @@ A scenario file (every key optional except where noted; unknown keys are errors)
     [eps]      tau_s, rate_limit_rps, dead_time_steps, startup_steps, command_timeout_cycles
     faults = [{kind = "loss", start_s = 12, duration_s = 0.5, message = "CAM_LANE", rate = 1.0}]
                                 # see plant/faults.py for the kinds and their options
+
+Every value is range-checked when the file is read (NaN and infinity never
+pass): the bounds are the constants below and in ``plant/sensors.py`` and
+``plant/eps.py``, each with why; an error names the key.
 """
 
 from __future__ import annotations
@@ -30,10 +34,19 @@ import numpy as np
 from hil.errors import UserError
 from hil.tables import ConfigError, build, check_keys, load_toml, typed
 from hil.vehicle import PRESETS
+from plant import bounds
 from plant.eps import ActuatorParams
 from plant.faults import Fault
 from plant.road import STRAIGHT, Segment
 from plant.sensors import CameraParams, ImuParams
+
+
+MAX_DURATION_S = 7200.0
+MIN_SPEED_MPS, MAX_SPEED_MPS = 1.0, 60.0
+MAX_ROAD_M = MAX_DURATION_S * MAX_SPEED_MPS
+MAX_LOOKAHEAD_M = 50.0  # the controller's bound (hil/config.py)
+MAX_TARGET_M = 10.0
+MIN_REQUEST_S, MAX_REQUEST_S = 0.01, 60.0
 
 
 @dataclass(frozen=True)
@@ -60,17 +73,55 @@ class Scenario:
     faults: tuple[Fault, ...] = ()
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.duration_s) and 0 < self.duration_s <= 7200):
-            raise ConfigError(f"duration_s must be in (0, 7200] s, got {self.duration_s!r}")
+        if not (math.isfinite(self.duration_s) and 0 < self.duration_s <= MAX_DURATION_S):
+            raise ConfigError(f"duration_s must be in (0, {MAX_DURATION_S:g}] s, got {self.duration_s!r}")
         if self.model not in ("linear", "nonlinear"):
             raise ConfigError(f"model must be 'linear' or 'nonlinear', got {self.model!r}")
         if self.vehicle not in PRESETS:
             raise ConfigError(f"vehicle must be one of {', '.join(PRESETS)}, got {self.vehicle!r}")
-        times = [t for t, _ in self.speed]
-        if not self.speed or times != sorted(times) or any(not (1.0 <= v <= 60.0) for _, v in self.speed):
-            raise ConfigError("speed must be points in time order with speeds in 1..60 m/s")
-        if any(r.duration_s <= 0 or abs(r.target_m) > 10 for r in self.requests):
-            raise ConfigError("requests need a positive duration_s and |target_m| <= 10")
+        try:
+            bounds.number("lookahead_m", self.lookahead_m, 0.0, MAX_LOOKAHEAD_M, "m")
+            self._check_seed()
+            self._check_road()
+            self._check_speed()
+            self._check_requests()
+        except ValueError as err:
+            raise ConfigError(str(err)) from None
+
+    def _check_seed(self) -> None:
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:  # numpy's seeds
+            raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
+
+    def _check_road(self) -> None:
+        if not self.road:
+            raise ValueError("road needs at least one segment")
+        length_m = sum(s.length_m for s in self.road)
+        if length_m > MAX_ROAD_M:  # sampled every 0.25 m: a longer road only costs memory
+            raise ValueError(
+                f"road must be at most {MAX_ROAD_M / 1e3:g} km long (the longest run, {MAX_DURATION_S:g} s "
+                f"at {MAX_SPEED_MPS:g} m/s), got {length_m / 1e3:g} km"
+            )
+
+    def _check_speed(self) -> None:
+        if not self.speed:
+            raise ValueError("speed needs at least one point")
+        for i, (t_s, speed_mps) in enumerate(self.speed):
+            bounds.time_s(f"speed[{i}].t_s", t_s)
+            bounds.number(f"speed[{i}].speed_mps", speed_mps, MIN_SPEED_MPS, MAX_SPEED_MPS, "m/s")
+            if i and t_s < self.speed[i - 1][0]:
+                raise ValueError(f"speed[{i}].t_s is before speed[{i - 1}]'s: the points must be in time order")
+
+    def _check_requests(self) -> None:
+        seen: dict[float, int] = {}
+        for i, r in enumerate(self.requests):
+            bounds.time_s(f"requests[{i}].t_s", r.t_s)
+            # LAT_REQUEST's signals: TargetOffset [-10|10] m, Duration [0|60] s in steps of 0.01 s
+            # (a shorter duration would go out as 0).
+            bounds.number(f"requests[{i}].target_m", r.target_m, -MAX_TARGET_M, MAX_TARGET_M, "m")
+            bounds.number(f"requests[{i}].duration_s", r.duration_s, MIN_REQUEST_S, MAX_REQUEST_S, "s")
+            if r.t_s in seen:  # which would win is an accident of the sort
+                raise ValueError(f"requests[{i}].t_s repeats requests[{seen[r.t_s]}]'s ({r.t_s:g} s)")
+            seen[r.t_s] = i
 
     def speed_at(self, t_s: float) -> float:
         times = [t for t, _ in self.speed]
@@ -172,6 +223,16 @@ def _fault_rows(value) -> list[Fault]:
     return faults
 
 
+def _segments(rows: list[dict]) -> list[Segment]:
+    segments = []
+    for i, row in enumerate(rows):
+        try:
+            segments.append(Segment(**row))
+        except ValueError as err:
+            raise ConfigError(f"road[{i}]: {err}") from None
+    return segments
+
+
 def scenario_from_dict(doc: dict, default_name: str) -> Scenario:
     check_keys(doc, _TOP, "")
     kinds = {"name": str, "duration_s": float, "model": str, "vehicle": str, "lookahead_m": float, "seed": int}
@@ -179,9 +240,7 @@ def scenario_from_dict(doc: dict, default_name: str) -> Scenario:
     values.setdefault("name", default_name)
     try:
         if "road" in doc:
-            values["road"] = tuple(
-                Segment(**r) for r in _rows(doc["road"], {"length_m": float, "curvature_1pm": float}, "road")
-            )
+            values["road"] = tuple(_segments(_rows(doc["road"], {"length_m": float, "curvature_1pm": float}, "road")))
         if "speed" in doc:
             values["speed"] = tuple(
                 (r["t_s"], r["speed_mps"]) for r in _rows(doc["speed"], {"t_s": float, "speed_mps": float}, "speed")

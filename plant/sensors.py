@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hil.can.frames import CameraLane, Imu, LaneQuality
+from plant import bounds
 from plant.vehicles import Pose
 
 LANE_RANGE_M = 9.9  # inside the DBC ranges of CAM_LANE and IMU
@@ -17,11 +18,22 @@ YAW_RANGE_RPS = 1.29
 ACCEL_RANGE_MPS2 = 19.9
 
 
+#: Half a second: a camera later than that is broken, not slow (and the EPS's
+#: dead time has the same bound).
+MAX_LATENCY_STEPS = 50
+
+
 @dataclass(frozen=True)
 class CameraParams:
     latency_steps: int = 0
     lat_offset_noise_m: float = 0.0
     heading_noise_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        # A noise wider than the sensor's whole range is no longer a measurement.
+        bounds.whole("latency_steps", self.latency_steps, 0, MAX_LATENCY_STEPS)
+        bounds.number("lat_offset_noise_m", self.lat_offset_noise_m, 0.0, LANE_RANGE_M, "m")
+        bounds.number("heading_noise_rad", self.heading_noise_rad, 0.0, HEADING_RANGE_RAD, "rad")
 
 
 @dataclass(frozen=True)
@@ -29,6 +41,11 @@ class ImuParams:
     yaw_rate_noise_rps: float = 0.0
     yaw_rate_bias_rps: float = 0.0
     lat_accel_noise_mps2: float = 0.0
+
+    def __post_init__(self) -> None:
+        bounds.number("yaw_rate_noise_rps", self.yaw_rate_noise_rps, 0.0, YAW_RANGE_RPS, "rad/s")
+        bounds.number("yaw_rate_bias_rps", self.yaw_rate_bias_rps, -YAW_RANGE_RPS, YAW_RANGE_RPS, "rad/s")
+        bounds.number("lat_accel_noise_mps2", self.lat_accel_noise_mps2, 0.0, ACCEL_RANGE_MPS2, "m/s^2")
 
 
 class Camera:

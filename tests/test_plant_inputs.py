@@ -175,3 +175,84 @@ def test_the_largest_values_allowed_still_run(tmp_path, capsys):
               "driver_torque@0+0.05:value=-20", "out_of_range@0+0.05:value=32,message=LAT_REQUEST"]  # fmt: skip
     assert plant_main([*RUN, *(f"--fault={f}" for f in faults)]) == 0
     assert "fault flood" in capsys.readouterr().out
+
+
+# -- scenario keys: every one, as an adversary would set it --------------------
+
+BAD_SCENARIO_KEYS = [
+    ("lookahead_m = -1", r"lookahead_m must be in 0\.\.50 m, got -1"),
+    ("lookahead_m = nan", "lookahead_m must be in 0..50 m, got nan"),
+    ("lookahead_m = inf", "lookahead_m must be in 0..50 m, got inf"),
+    ("seed = -1", "seed must be an integer >= 0, got -1"),
+    ("seed = 1.5", "seed must be an integer"),
+    ("road = []", "road needs at least one segment"),
+    ("road = [{length_m = nan, curvature_1pm = 0}]", r"road\[0\]: road segment length must be positive"),
+    ("road = [{length_m = 1e12, curvature_1pm = 0}]", "road must be at most 432 km long"),
+    ("road = {length_m = 100}", "road must be a list of tables"),
+    ("speed = []", "speed needs at least one point"),
+    ("speed = [{t_s = nan, speed_mps = 30}]", r"speed\[0\]\.t_s must be finite and >= 0 s, got nan"),
+    ("speed = [{t_s = -1, speed_mps = 30}]", r"speed\[0\]\.t_s must be finite and >= 0 s, got -1"),
+    ("speed = [{t_s = 0, speed_mps = 30}, {t_s = 5, speed_mps = nan}]", r"speed\[1\]\.speed_mps must be in 1\.\.60 m/s"),
+    ("speed = [{t_s = 5, speed_mps = 30}, {t_s = 1, speed_mps = 20}]", r"speed\[1\]\.t_s is before speed\[0\]"),
+    ("requests = [{t_s = nan, target_m = 1, duration_s = 3}]", r"requests\[0\]\.t_s must be finite and >= 0 s"),
+    ("requests = [{t_s = inf, target_m = 1, duration_s = 3}]", r"requests\[0\]\.t_s must be finite"),
+    ("requests = [{t_s = 1, target_m = nan, duration_s = 3}]", r"requests\[0\]\.target_m must be in -10\.\.10 m"),
+    ("requests = [{t_s = 1, target_m = 1, duration_s = nan}]", r"requests\[0\]\.duration_s must be in 0\.01\.\.60 s"),
+    ("requests = [{t_s = 1, target_m = 1, duration_s = 100}]", r"requests\[0\]\.duration_s must be in 0\.01\.\.60 s"),
+    ("requests = [{t_s = 1, target_m = 1, duration_s = 0.001}]", r"requests\[0\]\.duration_s must be in 0\.01"),
+    (
+        "requests = [{t_s = 1, target_m = 1, duration_s = 3}, {t_s = 1, target_m = 2, duration_s = 3}]",
+        r"requests\[1\]\.t_s repeats requests\[0\]'s",
+    ),
+    ("camera = 3", "camera must be a table"),
+    ("[camera]\nlatency_steps = -1", r"\[camera\] latency_steps must be a whole number in 0\.\.50, got -1"),
+    ("[camera]\nlatency_steps = 1.5", "camera.latency_steps must be an integer"),
+    ("[camera]\nlat_offset_noise_m = nan", r"\[camera\] lat_offset_noise_m must be in 0\.\.9\.9 m, got nan"),
+    ("[camera]\nlat_offset_noise_m = -0.1", r"\[camera\] lat_offset_noise_m must be in 0\.\.9\.9 m"),
+    ("[camera]\nheading_noise_rad = inf", r"\[camera\] heading_noise_rad must be in 0\.\.0\.59 rad"),
+    ("[imu]\nyaw_rate_noise_rps = -1", r"\[imu\] yaw_rate_noise_rps must be in 0\.\.1\.29 rad/s"),
+    ("[imu]\nyaw_rate_bias_rps = nan", r"\[imu\] yaw_rate_bias_rps must be in -1\.29\.\.1\.29 rad/s"),
+    ("[imu]\nyaw_rate_bias_rps = 5", r"\[imu\] yaw_rate_bias_rps must be in -1\.29\.\.1\.29 rad/s"),
+    ("[imu]\nlat_accel_noise_mps2 = 1e300", r"\[imu\] lat_accel_noise_mps2 must be in 0\.\.19\.9 m/s\^2"),
+    ("[eps]\ntau_s = nan", r"\[eps\] tau_s must be in 0\.\.1 s, got nan"),
+    ("[eps]\ntau_s = inf", r"\[eps\] tau_s must be in 0\.\.1 s"),
+    ("[eps]\ntau_s = -0.1", r"\[eps\] tau_s must be in 0\.\.1 s"),
+    ("[eps]\nrate_limit_rps = nan", r"\[eps\] rate_limit_rps must be positive \(inf: no limit\), got nan"),
+    ("[eps]\nrate_limit_rps = 0", r"\[eps\] rate_limit_rps must be positive"),
+    ("[eps]\ndead_time_steps = -1", r"\[eps\] dead_time_steps must be a whole number in 0\.\.50"),
+    ("[eps]\nstartup_steps = 1000000000", r"\[eps\] startup_steps must be a whole number in 0\.\.1000"),
+    ("[eps]\ncommand_timeout_cycles = nan", r"\[eps\] command_timeout_cycles must be in 1\.\.20 cycles, got nan"),
+    ("[eps]\ncommand_timeout_cycles = 0.5", r"\[eps\] command_timeout_cycles must be in 1\.\.20 cycles"),
+    ("[eps]\ncommand_timeout_cycles = 1e6", r"\[eps\] command_timeout_cycles must be in 1\.\.20 cycles"),
+]
+
+
+@pytest.mark.parametrize(("text", "match"), BAD_SCENARIO_KEYS, ids=[t for t, _ in BAD_SCENARIO_KEYS])
+def test_a_bad_scenario_key_is_an_error_naming_it(tmp_path, text, match):
+    with pytest.raises(ConfigError, match=match):
+        load_scenario(str(scenario_file(tmp_path, text + "\n")))
+
+
+def test_a_bad_scenario_key_ends_in_an_error_on_the_command_line(tmp_path, capsys):
+    path = scenario_file(tmp_path, "seed = -1\n")
+    assert plant_error(capsys, "run", "--scenario", str(path)) == f"error: {path}: seed must be an integer >= 0, got -1\n"
+
+
+def test_a_scenario_at_every_limit_runs(tmp_path):
+    from hil.can.matrix import CanMatrix
+    from plant.emulator import Emulator
+
+    path = scenario_file(
+        tmp_path,
+        "lookahead_m = 50\nseed = 9223372036854775807\nmodel = 'nonlinear'\n"
+        "road = [{length_m = 0.1, curvature_1pm = 0.05}, {length_m = 1000, curvature_1pm = -0.05}]\n"
+        "speed = [{t_s = 0, speed_mps = 60}, {t_s = 0, speed_mps = 1}]\n"
+        "requests = [{t_s = 0, target_m = -10, duration_s = 0.01}, {t_s = 0.05, target_m = 10, duration_s = 60}]\n"
+        "[camera]\nlatency_steps = 50\nlat_offset_noise_m = 9.9\nheading_noise_rad = 0.59\n"
+        "[imu]\nyaw_rate_noise_rps = 1.29\nyaw_rate_bias_rps = -1.29\nlat_accel_noise_mps2 = 19.9\n"
+        "[eps]\ntau_s = 1\nrate_limit_rps = inf\ndead_time_steps = 50\nstartup_steps = 1000\ncommand_timeout_cycles = 20\n",
+    )
+    emulator = Emulator(load_scenario(str(path)), CanMatrix())
+    for _ in range(20):
+        assert emulator.frames(lockstep=True)
+        emulator.advance()
