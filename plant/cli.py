@@ -17,7 +17,7 @@ from plant.canlog import open_log
 from plant.emulator import Emulator
 from plant.faults import parse_fault
 from plant.node import PlantNode
-from plant.scenario import BUILTIN, load_scenario
+from plant.scenario import BUILTIN, MAX_DURATION_S, load_scenario
 
 LOG_SUFFIXES = (".log", ".asc", ".blf")
 
@@ -96,6 +96,19 @@ def _check_outputs(args: argparse.Namespace) -> None:
         _check_output(path, LOG_SUFFIXES if option == "--log" else None)
 
 
+#: Bounds of the time options, s. The plant waits for a command in slices,
+#: so a bound only stops a typo (a wait of days); NaN would wait for ever
+#: (every comparison with it is false) and inf overflows the bus's timeout.
+TIME_OPTIONS = {"--command-timeout": 60.0, "--startup-timeout": 3600.0, "--duration": MAX_DURATION_S}
+
+
+def _check_times(args: argparse.Namespace) -> None:
+    for option, most in TIME_OPTIONS.items():
+        value = getattr(args, option[2:].replace("-", "_"))
+        if value is not None and not 0 < value <= most:  # also refuses NaN
+            raise UserError(f"{option} must be in (0, {most:g}] s, got {value:g}")
+
+
 def bus_kwargs(interface: str | None, channel: str | None) -> dict | None:
     if interface is None and channel is None:
         return None
@@ -108,10 +121,9 @@ def bus_kwargs(interface: str | None, channel: str | None) -> dict | None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    _check_times(args)
     scenario = load_scenario(args.scenario)
     if args.duration is not None:
-        if not 0 < args.duration <= 7200:
-            raise UserError("--duration must be in (0, 7200] s")
         scenario = replace(scenario, duration_s=args.duration)
     if args.fault:
         scenario = replace(scenario, faults=scenario.faults + tuple(parse_fault(f) for f in args.fault))

@@ -256,3 +256,21 @@ def test_a_scenario_at_every_limit_runs(tmp_path):
     for _ in range(20):
         assert emulator.frames(lockstep=True)
         emulator.advance()
+
+
+# -- command-line options ------------------------------------------------------
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf", "-1", "0", "1e300"])
+@pytest.mark.parametrize(
+    ("option", "bound"),
+    [("--command-timeout", "(0, 60] s"), ("--startup-timeout", "(0, 3600] s"), ("--duration", "(0, 7200] s")],
+)
+def test_a_bad_time_option_is_refused_before_the_run(capsys, option, bound, value):
+    err = plant_error(capsys, *RUN, f"{option}={value}")  # "-1" alone would read as an option
+    assert err == f"error: {option} must be in {bound}, got {float(value):g}\n"
+
+
+def test_a_bad_fault_option_names_the_fault(capsys):
+    err = plant_error(capsys, *RUN, "--fault", "delay@1+1:value=nan")
+    assert err.startswith("error: fault delay: value must be finite")
