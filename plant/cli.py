@@ -136,9 +136,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     except UserError:
         bus.shutdown()
         raise
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = _stop_on_signals()
     try:
         summary = PlantNode(
             emulator,
@@ -172,6 +170,22 @@ def _write_results(args: argparse.Namespace, summary: dict, emulator: Emulator) 
             failed.append(f"cannot write {path}: {err.strerror or err}")
     if failed:
         raise UserError("; ".join(failed))
+
+
+def _stop_on_signals() -> threading.Event:
+    """An event set by the first SIGINT or SIGTERM: the run stops at once and
+    still writes its outputs. A second signal acts as it would by default (a
+    Ctrl-C interrupts, a SIGTERM kills), should the shutdown itself hang."""
+    stop = threading.Event()
+
+    def on_signal(signum, _frame) -> None:
+        stop.set()
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
+    return stop
 
 
 def format_summary(s: dict) -> str:

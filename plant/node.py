@@ -14,6 +14,9 @@ from plant.emulator import Emulator
 
 log = logging.getLogger(__name__)
 
+POLL_S = 0.05  #: the longest single wait on the bus, so that a stop is seen this soon
+RESEND_S = 0.2  #: step 0 is sent again this often while no controller answers
+
 
 class PlantNode:
     def __init__(
@@ -34,6 +37,7 @@ class PlantNode:
         self.startup_timeout_s = startup_timeout_s
         self.logger = logger
         self.clock = clock
+        self._stop = threading.Event()
         self._cmd_id = emulator.matrix["EPS_CMD"].frame_id
 
     def _sim_time(self) -> float:
@@ -65,18 +69,39 @@ class PlantNode:
         )
 
     def run(self, stop: threading.Event | None = None) -> dict:
-        stop = stop or threading.Event()
+        """Run the scenario to its end, or until ``stop`` is set; the summary of
+        the steps done."""
+        self._stop = stop or threading.Event()
         step = self._step_lockstep if self.lockstep else self._step_realtime
         due = self.clock()
-        while not self.emulator.done and not stop.is_set():
+        while not self.emulator.done and not self._stop.is_set():
             due = step(due)
         return self.emulator.summary()
+
+    def _receive(self, timeout_s: float) -> None:
+        msg = self.bus.recv(timeout_s)
+        if msg is not None:
+            self._take(msg)
+
+    def _receive_until(self, done: Callable[[], bool], give_up: float) -> bool:
+        """Take frames until ``done()``; False at ``give_up`` or on a stop.
+
+        A signal handler only sets the stop flag, and python-can's ``recv``
+        resumes its wait after the handler (PEP 475), so the wait is cut into
+        slices of ``POLL_S`` to see the flag within a fraction of a second."""
+        while not done():
+            remaining = give_up - self.clock()
+            if remaining <= 0 or self._stop.is_set():
+                return False
+            self._receive(min(remaining, POLL_S))
+        return True
 
     def _step_lockstep(self, due: float) -> float:
         """Send the step's frames, then wait for the EPS_CMD that answers them.
 
         Step 0 is repeated until a controller answers (it may still be starting),
-        for at most ``startup_timeout_s``."""
+        for at most ``startup_timeout_s``. A stop while waiting leaves the step
+        undone: the summary covers the steps that had their answer or timeout."""
         em = self.emulator
         before = em.commands_received
         if em.k == 0:
@@ -84,32 +109,26 @@ class PlantNode:
         else:
             self._send(em.frames(lockstep=True))
         sent = self.clock()
-        give_up = sent + self.command_timeout_s
-        while em.commands_received == before:
-            remaining = give_up - self.clock()
-            if remaining <= 0:
-                em.lost_commands += 1
-                break
-            msg = self.bus.recv(remaining)
-            if msg is not None:
-                self._take(msg)
-        else:
-            if em.k > 0:  # step 0 may have waited for the controller to start
-                em.response_us.append(int((self.clock() - sent) * 1e6))
+        answered = self._receive_until(lambda: em.commands_received != before, sent + self.command_timeout_s)
+        if not answered and self._stop.is_set():
+            return due
+        if not answered:
+            em.lost_commands += 1
+        elif em.k > 0:  # step 0 may have waited for the controller to start
+            em.response_us.append(int((self.clock() - sent) * 1e6))
         em.advance()
         return due
 
     def _wait_for_controller(self) -> None:
         em = self.emulator
         give_up = self.clock() + self.startup_timeout_s
-        while em.commands_received == 0 and self.clock() < give_up:
+        log.info("waiting up to %g s for a controller to answer SIM_STEP 0", self.startup_timeout_s)
+        while em.commands_received == 0 and self.clock() < give_up and not self._stop.is_set():
             self._send(em.frames_again())
-            resend = self.clock() + 0.2
-            while em.commands_received == 0 and self.clock() < resend:
-                msg = self.bus.recv(max(0.0, resend - self.clock()))
-                if msg is not None:
-                    self._take(msg)
-        if em.commands_received == 0:
+            self._receive_until(lambda: em.commands_received > 0, min(self.clock() + RESEND_S, give_up))
+        if self._stop.is_set():
+            log.info("stopped while waiting for a controller")
+        elif em.commands_received == 0:
             log.warning("no controller answered within %.0f s; running without one", self.startup_timeout_s)
 
     def _step_realtime(self, due: float) -> float:

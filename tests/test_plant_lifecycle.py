@@ -1,0 +1,122 @@
+"""The plant as a process: stopped by a signal while it waits, killed while it
+logs, or losing its bus. Subprocesses on python-can's ``virtual`` bus, which
+lives inside the one process: a lone plant there never gets a controller,
+which is exactly the waiting case. Time bounds are generous: the machine may
+be loaded."""
+
+import json
+import os
+import selectors
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+STARTUP_S = 60.0  # the interpreter, numpy, cantools and the DBC, on a busy machine
+PROMPT_S = 5.0  # the bound on stopping; the defect was 120 s
+
+
+def start_plant(tmp_path: Path, *args: str) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
+    cmd = [sys.executable, "-m", "plant", "run", "--interface", "virtual", "--channel", "lone", *args]
+    return subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+def wait_for_line(proc: subprocess.Popen, text: str, timeout_s: float = STARTUP_S) -> bytes:
+    """Read the process's stderr until a line holds ``text``; what was read."""
+    seen = b""
+    deadline = time.monotonic() + timeout_s
+    with selectors.DefaultSelector() as sel:
+        sel.register(proc.stderr, selectors.EVENT_READ)
+        while text.encode() not in seen:
+            left = deadline - time.monotonic()
+            if left <= 0 or proc.poll() is not None:
+                proc.kill()
+                pytest.fail(f"no {text!r} from the plant; stderr so far:\n{seen.decode(errors='replace')}")
+            if sel.select(left):
+                chunk = os.read(proc.stderr.fileno(), 65536)
+                seen += chunk
+    return seen
+
+
+def finish(proc: subprocess.Popen, timeout_s: float) -> tuple[int, str, str]:
+    try:
+        out, err = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        pytest.fail(f"the plant did not stop within {timeout_s} s")
+    return proc.returncode, out.decode(), err.decode()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_lockstep_stops_promptly_on_a_signal_while_waiting_for_a_controller(tmp_path, sig):
+    proc = start_plant(tmp_path, "--lockstep", "--json", "s.json", "--log", "s.log")
+    early = wait_for_line(proc, "waiting up to 120 s for a controller")
+    time.sleep(0.5)  # into the wait proper, past its first resend
+    proc.send_signal(sig)
+    sent = time.monotonic()
+    code, out, err = finish(proc, timeout_s=30)
+    assert time.monotonic() - sent < PROMPT_S
+    err = early.decode() + err
+    assert code == 0 and "Traceback" not in err, err
+    assert "scenario lane_change" in out  # the summary, of what it did: no step
+    assert json.loads((tmp_path / "s.json").read_text())["duration_s"] == 0.0
+    assert (tmp_path / "s.log").stat().st_size > 0  # the frames it sent meanwhile
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+class SilentBus:
+    """A bus on which nobody answers; each wait moves the fake clock on, and
+    ``stop`` is set once the clock passes ``stop_at``."""
+
+    def __init__(self, clock: FakeClock, stop, stop_at: float) -> None:
+        self.clock, self.stop, self.stop_at = clock, stop, stop_at
+        self.waits: list[float] = []
+
+    def send(self, msg, timeout=None) -> None:
+        pass
+
+    def recv(self, timeout: float):
+        self.waits.append(timeout)
+        self.clock.now += timeout
+        if self.clock.now >= self.stop_at:
+            self.stop.set()  # as the signal handler would, during the wait
+        return None
+
+
+def lone_node(stop_at: float, **kwargs):
+    import threading
+
+    from hil.can.matrix import CanMatrix
+    from plant.emulator import Emulator
+    from plant.node import PlantNode
+    from plant.scenario import load_scenario
+
+    clock, stop = FakeClock(), threading.Event()
+    bus = SilentBus(clock, stop, stop_at)
+    node = PlantNode(Emulator(load_scenario("lane_change"), CanMatrix()), bus, lockstep=True, clock=clock, **kwargs)
+    return node, bus, clock, stop
+
+
+def test_a_stop_during_the_wait_for_a_command_is_seen_within_a_poll():
+    from plant.node import POLL_S
+
+    # Step 0 gives up on the controller after 0.1 s and on its command after 30 s;
+    # step 1 then waits up to 30 s for its command, and is stopped 0.5 s into it.
+    node, bus, clock, stop = lone_node(stop_at=30.6, startup_timeout_s=0.1, command_timeout_s=30.0)
+    summary = node.run(stop)
+    assert clock.now - bus.stop_at <= POLL_S + 1e-9
+    assert max(bus.waits) <= POLL_S
+    assert node.emulator.k == 1 and summary["frames"]["lost_commands"] == 1  # step 1 left undone, not lost
