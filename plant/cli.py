@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import signal
 import sys
 import threading
@@ -18,6 +19,8 @@ from plant.emulator import Emulator
 from plant.faults import parse_fault
 from plant.node import PlantNode
 from plant.scenario import BUILTIN, MAX_DURATION_S, load_scenario
+
+log = logging.getLogger(__name__)
 
 LOG_SUFFIXES = (".log", ".asc", ".blf")
 
@@ -137,6 +140,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         bus.shutdown()
         raise
     stop = _stop_on_signals()
+    log.info(
+        "plant running scenario %s on %s (%s)",
+        scenario.name, bus.channel_info, "lock-step" if args.lockstep else "real time",
+    )  # fmt: skip
     try:
         summary = PlantNode(
             emulator,

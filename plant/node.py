@@ -4,12 +4,14 @@ keeps time (real time or lock-step) and writes the CAN log."""
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
 
 import can
 
+from plant import canlog
 from plant.emulator import Emulator
 
 log = logging.getLogger(__name__)
@@ -38,6 +40,7 @@ class PlantNode:
         self.logger = logger
         self.clock = clock
         self._stop = threading.Event()
+        self._flush_due = -math.inf  # the first frame goes out at once (a .blf's header with it)
         self._cmd_id = emulator.matrix["EPS_CMD"].frame_id
 
     def _sim_time(self) -> float:
@@ -53,13 +56,13 @@ class PlantNode:
                 continue
             if self.logger is not None:
                 msg.timestamp = self._sim_time() if self.lockstep else time.time()
-                self.logger.on_message_received(msg)
+                self._log(msg)
 
     def _take(self, msg: can.Message) -> str | None:
         if self.logger is not None:
             if self.lockstep:
                 msg.timestamp = self._sim_time()
-            self.logger.on_message_received(msg)
+            self._log(msg)
         return self.emulator.on_frame(
             msg.arbitration_id,
             bytes(msg.data),
@@ -67,6 +70,15 @@ class PlantNode:
             is_error=msg.is_error_frame,
             is_remote=msg.is_remote_frame,
         )
+
+    def _log(self, msg: can.Message) -> None:
+        """Log a frame; flush the log if the last flush is a second old (of wall
+        time, whatever the mode), so that a kill loses at most that second."""
+        self.logger.on_message_received(msg)
+        now = self.clock()
+        if now >= self._flush_due:
+            canlog.flush(self.logger)
+            self._flush_due = now + canlog.FLUSH_INTERVAL_S
 
     def run(self, stop: threading.Event | None = None) -> dict:
         """Run the scenario to its end, or until ``stop`` is set; the summary of

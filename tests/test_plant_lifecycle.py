@@ -120,3 +120,48 @@ def test_a_stop_during_the_wait_for_a_command_is_seen_within_a_poll():
     assert clock.now - bus.stop_at <= POLL_S + 1e-9
     assert max(bus.waits) <= POLL_S
     assert node.emulator.k == 1 and summary["frames"]["lost_commands"] == 1  # step 1 left undone, not lost
+
+
+# -- the CAN log survives a kill ----------------------------------------------
+
+
+def test_the_can_log_is_flushed_once_a_second_of_wall_time(tmp_path):
+    import can
+
+    path = tmp_path / "s.blf"
+    writer = can.Logger(str(path))
+    # A lone plant sends step 0 every 0.2 s while it waits; stopped at 2.5 s.
+    node, bus, clock, stop = lone_node(stop_at=2.5, startup_timeout_s=60.0, logger=writer)
+    node.run(stop)
+    try:
+        frames = list(can.BLFReader(str(path)))  # before writer.stop(): as a kill would leave it
+    finally:
+        writer.stop()
+    assert len(frames) >= 6 * 10  # step 0's six frames, sent ten times in the first 2 s
+    assert len(frames) < node.emulator.frames_sent  # the last second's are still buffered
+    # Stopped as usual, the flushed log (a container per flush) has every frame.
+    assert len(list(can.BLFReader(str(path)))) == node.emulator.frames_sent
+
+
+@pytest.mark.parametrize(
+    ("mode", "suffix"),
+    [("--realtime", ".blf"), ("--realtime", ".log"), ("--lockstep", ".log"), ("--lockstep", ".blf")],
+)
+def test_a_killed_plant_leaves_a_readable_log_up_to_about_the_last_second(tmp_path, mode, suffix):
+    import can
+
+    path = tmp_path / f"s{suffix}"
+    proc = start_plant(tmp_path, mode, "--duration", "600", "--log", path.name)
+    wait_for_line(proc, "waiting up to" if mode == "--lockstep" else "plant running")
+    started = time.monotonic()
+    time.sleep(2.5)  # a wall-time matter: the interval of the flushes
+    alive_s = time.monotonic() - started
+    killed_at = time.time()
+    proc.kill()
+    proc.communicate(timeout=30)
+    frames = list(can.LogReader(str(path)))
+    assert frames, f"{path.name} has no frame ({path.stat().st_size} bytes)"
+    if mode == "--realtime":  # stamped with the wall clock
+        assert frames[-1].timestamp >= killed_at - 2.0, killed_at - frames[-1].timestamp
+    else:  # stamped with the simulated time (0: step 0 while waiting); six frames every 0.2 s
+        assert len(frames) >= 6 * int((alive_s - 2.0) / 0.2)
