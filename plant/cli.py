@@ -11,13 +11,15 @@ import threading
 from dataclasses import replace
 from pathlib import Path
 
+import can
+
 from hil.bus import open_bus
 from hil.can.matrix import DEFAULT_DBC, CanMatrix
 from hil.errors import UserError, run_command
 from plant.canlog import open_log
 from plant.emulator import Emulator
 from plant.faults import parse_fault
-from plant.node import PlantNode
+from plant.node import PlantNode, RunAborted
 from plant.scenario import BUILTIN, MAX_DURATION_S, load_scenario
 
 log = logging.getLogger(__name__)
@@ -144,6 +146,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         "plant running scenario %s on %s (%s)",
         scenario.name, bus.channel_info, "lock-step" if args.lockstep else "real time",
     )  # fmt: skip
+    aborted = None
     try:
         summary = PlantNode(
             emulator,
@@ -153,13 +156,29 @@ def cmd_run(args: argparse.Namespace) -> int:
             startup_timeout_s=args.startup_timeout,
             logger=logger,
         ).run(stop)
+    except RunAborted as err:  # a lost bus: what was done is still written below
+        aborted, summary = err, err.summary
     finally:
-        if logger is not None:
-            logger.stop()
-        bus.shutdown()
+        _close(logger, bus)
     print(format_summary(summary))
     _write_results(args, summary, emulator)
+    if aborted is not None:
+        raise aborted
     return 0
+
+
+def _close(logger, bus) -> None:
+    """Close the log and the bus; a failure of either is logged, not raised
+    over what is being handled (and the outputs still get written)."""
+    if logger is not None:
+        try:
+            logger.stop()
+        except OSError as err:
+            log.error("cannot finish the CAN log: %s", err)
+    try:
+        bus.shutdown()
+    except (can.CanError, OSError) as err:
+        log.warning("closing the bus: %s", err)
 
 
 def _write_results(args: argparse.Namespace, summary: dict, emulator: Emulator) -> None:
@@ -205,7 +224,8 @@ def format_summary(s: dict) -> str:
             f"max {s['max_eyL_error_m'] * 1e3:.1f} mm",
             f"  largest steer request: {s['max_abs_steer_rad'] * 1e3:.3f} mrad",
             f"  frames sent {s['frames']['sent']}, received {s['frames']['received']}, "
-            f"commands {s['frames']['commands']}, lost commands {s['frames']['lost_commands']}",
+            f"commands {s['frames']['commands']}, lost commands {s['frames']['lost_commands']}"
+            + (f", not sent {s['frames']['not_sent']}" if s["frames"].get("not_sent") else ""),
             f"  controller cycle: {cyc_txt}; deadline misses {s['controller']['deadline_misses']}",
             *(_fault_line(f) for f in s.get("faults", [])),
         ]

@@ -11,13 +11,22 @@ from collections.abc import Callable
 
 import can
 
+from hil.errors import UserError
 from plant import canlog
 from plant.emulator import Emulator
 
 log = logging.getLogger(__name__)
 
+SEND_GRACE_S = 1.0  #: failing sends are taken as transient (a full queue) for this long, then as a lost bus
 POLL_S = 0.05  #: the longest single wait on the bus, so that a stop is seen this soon
 RESEND_S = 0.2  #: step 0 is sent again this often while no controller answers
+
+
+class RunAborted(UserError):
+    """The run cannot go on: the bus failed, or the CAN log cannot be written.
+    ``summary`` is that of the steps done, for the caller to still write."""
+
+    summary: dict | None = None
 
 
 class PlantNode:
@@ -40,6 +49,8 @@ class PlantNode:
         self.logger = logger
         self.clock = clock
         self._stop = threading.Event()
+        self.not_sent = 0  #: frames a send refused
+        self._failing_since: float | None = None  #: when the current run of failed sends began
         self._flush_due = -math.inf  # the first frame goes out at once (a .blf's header with it)
         self._cmd_id = emulator.matrix["EPS_CMD"].frame_id
 
@@ -51,12 +62,29 @@ class PlantNode:
             msg = can.Message(arbitration_id=frame_id, data=data, is_extended_id=False, is_rx=False)
             try:
                 self.bus.send(msg, timeout=0.05)
-            except can.CanError as err:
-                log.warning("cannot send frame 0x%03X: %s", frame_id, err)
+            except (can.CanError, OSError) as err:
+                self._send_failed(frame_id, err)
                 continue
+            self._sent()
             if self.logger is not None:
                 msg.timestamp = self._sim_time() if self.lockstep else time.time()
                 self._log(msg)
+
+    def _send_failed(self, frame_id: int, err: Exception) -> None:
+        """Count a refused frame; a bus that refuses every frame for ``SEND_GRACE_S`` is lost.
+        (python-can raises CanOperationError for a full transmit queue, which passes.)"""
+        self.not_sent += 1
+        now = self.clock()
+        if self._failing_since is None:
+            self._failing_since = now
+            log.warning("cannot send frame 0x%03X: %s (counting the frames that fail)", frame_id, err)
+        elif now - self._failing_since >= SEND_GRACE_S:
+            raise RunAborted(f"sending on the CAN bus failed for {SEND_GRACE_S:g} s: {err}") from err
+
+    def _sent(self) -> None:
+        if self._failing_since is not None:
+            log.info("sending again; %d frames could not be sent so far", self.not_sent)
+            self._failing_since = None
 
     def _take(self, msg: can.Message) -> str | None:
         if self.logger is not None:
@@ -74,11 +102,14 @@ class PlantNode:
     def _log(self, msg: can.Message) -> None:
         """Log a frame; flush the log if the last flush is a second old (of wall
         time, whatever the mode), so that a kill loses at most that second."""
-        self.logger.on_message_received(msg)
-        now = self.clock()
-        if now >= self._flush_due:
-            canlog.flush(self.logger)
-            self._flush_due = now + canlog.FLUSH_INTERVAL_S
+        try:
+            self.logger.on_message_received(msg)
+            now = self.clock()
+            if now >= self._flush_due:
+                canlog.flush(self.logger)
+                self._flush_due = now + canlog.FLUSH_INTERVAL_S
+        except OSError as err:  # a full disk: the log is the point of the run, do not run on without it
+            raise RunAborted(f"cannot write the CAN log: {err}") from err
 
     def run(self, stop: threading.Event | None = None) -> dict:
         """Run the scenario to its end, or until ``stop`` is set; the summary of
@@ -86,12 +117,25 @@ class PlantNode:
         self._stop = stop or threading.Event()
         step = self._step_lockstep if self.lockstep else self._step_realtime
         due = self.clock()
-        while not self.emulator.done and not self._stop.is_set():
-            due = step(due)
-        return self.emulator.summary()
+        try:
+            while not self.emulator.done and not self._stop.is_set():
+                due = step(due)
+        except RunAborted as err:
+            log.error("%s; stopping after %d steps", err, self.emulator.k)
+            err.summary = self.summary()
+            raise
+        return self.summary()
+
+    def summary(self) -> dict:
+        summary = self.emulator.summary()
+        summary["frames"]["not_sent"] = self.not_sent
+        return summary
 
     def _receive(self, timeout_s: float) -> None:
-        msg = self.bus.recv(timeout_s)
+        try:
+            msg = self.bus.recv(timeout_s)
+        except (can.CanError, OSError) as err:  # a lost bus: interface down, adapter unplugged
+            raise RunAborted(f"receiving from the CAN bus failed: {err}") from err
         if msg is not None:
             self._take(msg)
 
@@ -153,9 +197,7 @@ class PlantNode:
             remaining = due - self.clock()
             if remaining <= 0:
                 break
-            msg = self.bus.recv(remaining)
-            if msg is not None:
-                self._take(msg)
+            self._receive(remaining)
         if em.commands_received == before:
             em.lost_commands += 1
         em.advance()

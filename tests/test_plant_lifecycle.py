@@ -81,6 +81,8 @@ class SilentBus:
     """A bus on which nobody answers; each wait moves the fake clock on, and
     ``stop`` is set once the clock passes ``stop_at``."""
 
+    channel_info = "a fake bus"
+
     def __init__(self, clock: FakeClock, stop, stop_at: float) -> None:
         self.clock, self.stop, self.stop_at = clock, stop, stop_at
         self.waits: list[float] = []
@@ -165,3 +167,112 @@ def test_a_killed_plant_leaves_a_readable_log_up_to_about_the_last_second(tmp_pa
         assert frames[-1].timestamp >= killed_at - 2.0, killed_at - frames[-1].timestamp
     else:  # stamped with the simulated time (0: step 0 while waiting); six frames every 0.2 s
         assert len(frames) >= 6 * int((alive_s - 2.0) / 0.2)
+
+
+# -- a lost bus: logged, the summary written, error: ... and a non-zero exit ---
+
+
+class FailingBus(SilentBus):
+    """A silent bus whose ``recv`` (or ``send``) starts raising ``error`` at ``fail_at`` s."""
+
+    def __init__(self, clock: FakeClock, fail_at: float, error: Exception, side: str = "recv") -> None:
+        import threading
+
+        super().__init__(clock, threading.Event(), stop_at=float("inf"))
+        self.fail_at, self.error, self.side = fail_at, error, side
+        self.shut_down = False
+
+    def send(self, msg, timeout=None) -> None:
+        if self.side == "send" and self.clock.now >= self.fail_at:
+            self.clock.now += 0.001
+            raise self.error
+
+    def recv(self, timeout: float):
+        if self.side == "recv" and self.clock.now >= self.fail_at:
+            raise self.error
+        return super().recv(timeout)
+
+    def shutdown(self) -> None:
+        self.shut_down = True
+
+
+def realtime_node(bus: FailingBus, **kwargs):
+    from hil.can.matrix import CanMatrix
+    from plant.emulator import Emulator
+    from plant.node import PlantNode
+    from plant.scenario import load_scenario
+
+    emulator = Emulator(load_scenario("lane_change"), CanMatrix())
+    return PlantNode(emulator, bus, lockstep=False, clock=bus.clock, **kwargs)
+
+
+@pytest.mark.parametrize(
+    "error", [OSError(100, "Network is down"), "can.CanOperationError"], ids=["OSError", "CanOperationError"]
+)
+def test_a_bus_that_fails_to_receive_ends_the_run_with_its_summary(error):
+    import can
+
+    from plant.node import RunAborted
+
+    if error == "can.CanOperationError":
+        error = can.CanOperationError("Failed to receive: [Errno 100] Network is down")
+    node = realtime_node(FailingBus(FakeClock(), fail_at=1.0, error=error))
+    with pytest.raises(RunAborted, match="receiving from the CAN bus failed: .*Network is down") as exc:
+        node.run()
+    assert exc.value.summary["duration_s"] == pytest.approx(1.0, abs=0.011)
+
+
+def test_a_frame_that_cannot_be_sent_now_and_then_is_counted_and_the_run_goes_on():
+    import can
+
+    class Flaky(FailingBus):
+        def send(self, msg, timeout=None) -> None:
+            self.sends = getattr(self, "sends", 0) + 1
+            if self.sends % 50 == 0:
+                raise can.CanOperationError("Transmit buffer full")
+
+    bus = Flaky(FakeClock(), fail_at=float("inf"), error=None)
+    summary = realtime_node(bus).run()
+    assert summary["duration_s"] == 30.0 and summary["frames"]["not_sent"] == bus.sends // 50
+
+
+def test_a_bus_that_refuses_every_frame_for_a_second_ends_the_run():
+    import can
+
+    from plant.node import RunAborted
+
+    bus = FailingBus(FakeClock(), fail_at=2.0, error=can.CanOperationError("Network is down"), side="send")
+    with pytest.raises(RunAborted, match="sending on the CAN bus failed for 1 s: Network is down") as exc:
+        realtime_node(bus).run()
+    assert 3.0 <= exc.value.summary["duration_s"] <= 3.1 and exc.value.summary["frames"]["not_sent"] > 0
+
+
+def test_a_can_log_that_cannot_be_written_ends_the_run():
+    from plant.node import RunAborted
+
+    class DiskFull:
+        def on_message_received(self, msg) -> None:
+            raise OSError(28, "No space left on device")
+
+    node = realtime_node(FailingBus(FakeClock(), fail_at=float("inf"), error=None), logger=DiskFull())
+    with pytest.raises(RunAborted, match="cannot write the CAN log: .*No space left on device"):
+        node.run()
+
+
+def test_plant_run_on_a_lost_bus_writes_its_summary_and_says_error(tmp_path, capsys, monkeypatch):
+    import functools
+
+    import plant.cli
+    from plant.node import PlantNode
+
+    bus = FailingBus(FakeClock(), fail_at=0.5, error=OSError(100, "Network is down"))
+    monkeypatch.setattr(plant.cli, "open_bus", lambda kwargs: bus)
+    monkeypatch.setattr(plant.cli, "PlantNode", functools.partial(PlantNode, clock=bus.clock))
+    summary = tmp_path / "s.json"
+    code = plant.cli.main(["run", "--json", str(summary), "--series", str(tmp_path / "s.csv")])
+    captured = capsys.readouterr()
+    assert code == 2 and "Traceback" not in captured.err
+    assert captured.err.splitlines()[-1] == "error: receiving from the CAN bus failed: [Errno 100] Network is down"
+    assert "scenario lane_change" in captured.out and bus.shut_down
+    assert json.loads(summary.read_text())["duration_s"] == pytest.approx(0.5, abs=0.011)
+    assert len((tmp_path / "s.csv").read_text().splitlines()) == 1 + 50
