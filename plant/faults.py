@@ -91,7 +91,9 @@ class Fault:
         if not math.isfinite(v):
             raise UserError(f"fault {self.kind}: value must be finite, got {v!r}")
         if self.kind == "delay" and not _whole(v, 1, MAX_DELAY_PERIODS):
-            raise UserError(f"fault delay: value must be a whole number of periods in 1..{MAX_DELAY_PERIODS}, got {v:g}")
+            raise UserError(
+                f"fault delay: value must be a whole number of periods in 1..{MAX_DELAY_PERIODS}, got {v:g}"
+            )
         if self.kind == "counter_skip" and not _whole(v, 1, MAX_COUNTER_SKIP):
             raise UserError(f"fault counter_skip: value must be a whole number in 1..{MAX_COUNTER_SKIP}, got {v:g}")
         if self.kind == "flood" and not _whole(v, 1, MAX_FLOOD_FRAMES):

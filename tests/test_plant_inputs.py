@@ -150,7 +150,10 @@ def test_a_fault_value_that_would_crash_the_run_is_refused(spec, match):
 @pytest.mark.parametrize(
     ("spec", "match"),
     [
-        ("driver_torque@0+1:value=50", r"driver_torque: value 50 Nm is outside EPS_STATUS_DriverTorque's range \[-20, 20\]"),
+        (
+            "driver_torque@0+1:value=50",
+            r"driver_torque: value 50 Nm is outside EPS_STATUS_DriverTorque's range \[-20, 20\]",
+        ),
         ("out_of_range@0+1:value=1e9", r"out_of_range: value 1e\+09 is beyond what CAM_LANE_LatOffsetLA can carry"),
         ("out_of_range@0+1:value=-5,message=VEH_SPEED", "beyond what VEH_SPEED_Speed can carry"),
         ("out_of_range@0+1:value=1", r"value 1 is inside CAM_LANE_LatOffsetLA's range \[-10, 10\]: not a fault"),
@@ -165,7 +168,11 @@ def test_a_fault_value_beyond_its_signal_is_refused_before_the_run(capsys, spec,
 
 
 def test_a_bad_fault_value_in_a_scenario_file_names_the_fault(tmp_path):
-    path = scenario_file(tmp_path, 'faults = [{kind = "loss", start_s = 1, duration_s = 1}, {kind = "delay", start_s = 2, duration_s = 1, value = nan}]\n')
+    path = scenario_file(
+        tmp_path,
+        'faults = [{kind = "loss", start_s = 1, duration_s = 1},\n'
+        '          {kind = "delay", start_s = 2, duration_s = 1, value = nan}]\n',
+    )
     with pytest.raises(ConfigError, match=r"faults\[1\]: fault delay: value must be finite, got nan"):
         load_scenario(str(path))
 
@@ -192,7 +199,10 @@ BAD_SCENARIO_KEYS = [
     ("speed = []", "speed needs at least one point"),
     ("speed = [{t_s = nan, speed_mps = 30}]", r"speed\[0\]\.t_s must be finite and >= 0 s, got nan"),
     ("speed = [{t_s = -1, speed_mps = 30}]", r"speed\[0\]\.t_s must be finite and >= 0 s, got -1"),
-    ("speed = [{t_s = 0, speed_mps = 30}, {t_s = 5, speed_mps = nan}]", r"speed\[1\]\.speed_mps must be in 1\.\.60 m/s"),
+    (
+        "speed = [{t_s = 0, speed_mps = 30}, {t_s = 5, speed_mps = nan}]",
+        r"speed\[1\]\.speed_mps must be in 1\.\.60 m/s",
+    ),
     ("speed = [{t_s = 5, speed_mps = 30}, {t_s = 1, speed_mps = 20}]", r"speed\[1\]\.t_s is before speed\[0\]"),
     ("requests = [{t_s = nan, target_m = 1, duration_s = 3}]", r"requests\[0\]\.t_s must be finite and >= 0 s"),
     ("requests = [{t_s = inf, target_m = 1, duration_s = 3}]", r"requests\[0\]\.t_s must be finite"),
@@ -235,7 +245,8 @@ def test_a_bad_scenario_key_is_an_error_naming_it(tmp_path, text, match):
 
 def test_a_bad_scenario_key_ends_in_an_error_on_the_command_line(tmp_path, capsys):
     path = scenario_file(tmp_path, "seed = -1\n")
-    assert plant_error(capsys, "run", "--scenario", str(path)) == f"error: {path}: seed must be an integer >= 0, got -1\n"
+    err = plant_error(capsys, "run", "--scenario", str(path))
+    assert err == f"error: {path}: seed must be an integer >= 0, got -1\n"
 
 
 def test_a_scenario_at_every_limit_runs(tmp_path):
@@ -250,7 +261,8 @@ def test_a_scenario_at_every_limit_runs(tmp_path):
         "requests = [{t_s = 0, target_m = -10, duration_s = 0.01}, {t_s = 0.05, target_m = 10, duration_s = 60}]\n"
         "[camera]\nlatency_steps = 50\nlat_offset_noise_m = 9.9\nheading_noise_rad = 0.59\n"
         "[imu]\nyaw_rate_noise_rps = 1.29\nyaw_rate_bias_rps = -1.29\nlat_accel_noise_mps2 = 19.9\n"
-        "[eps]\ntau_s = 1\nrate_limit_rps = inf\ndead_time_steps = 50\nstartup_steps = 1000\ncommand_timeout_cycles = 20\n",
+        "[eps]\ntau_s = 1\nrate_limit_rps = inf\ndead_time_steps = 50\nstartup_steps = 1000\n"
+        "command_timeout_cycles = 20\n",
     )
     emulator = Emulator(load_scenario(str(path)), CanMatrix())
     for _ in range(20):
@@ -274,3 +286,12 @@ def test_a_bad_time_option_is_refused_before_the_run(capsys, option, bound, valu
 def test_a_bad_fault_option_names_the_fault(capsys):
     err = plant_error(capsys, *RUN, "--fault", "delay@1+1:value=nan")
     assert err.startswith("error: fault delay: value must be finite")
+
+
+@pytest.mark.parametrize("argv", [["--duration", "abc"], ["--command-timeout", "1s"], ["--fault"]])
+def test_an_option_of_the_wrong_type_is_refused_by_the_parser(capsys, argv):
+    with pytest.raises(SystemExit) as exc:
+        plant_main(["run", *argv])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "plant run: error: argument" in err and "Traceback" not in err
