@@ -160,10 +160,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         aborted, summary = err, err.summary
     finally:
         _close(logger, bus)
+    problems = [str(aborted)] if aborted is not None else []
+    problems += _write_results(args, summary, emulator)  # the files first: a closed stdout cannot lose them
     print(format_summary(summary))
-    _write_results(args, summary, emulator)
-    if aborted is not None:
-        raise aborted
+    if problems:
+        raise UserError("; ".join(problems))
     return 0
 
 
@@ -181,8 +182,9 @@ def _close(logger, bus) -> None:
         log.warning("closing the bus: %s", err)
 
 
-def _write_results(args: argparse.Namespace, summary: dict, emulator: Emulator) -> None:
-    """Write the summary, then the series; one failing does not stop the other."""
+def _write_results(args: argparse.Namespace, summary: dict, emulator: Emulator) -> list[str]:
+    """Write the summary, then the series; one failing does not stop the other.
+    What failed, as messages."""
     writers = []
     if args.json is not None:
         writers.append((args.json, lambda: args.json.write_text(json.dumps(summary, indent=2) + "\n")))
@@ -194,8 +196,7 @@ def _write_results(args: argparse.Namespace, summary: dict, emulator: Emulator) 
             write()
         except OSError as err:  # checked before the run, but a disk fills up, a directory goes
             failed.append(f"cannot write {path}: {err.strerror or err}")
-    if failed:
-        raise UserError("; ".join(failed))
+    return failed
 
 
 def _stop_on_signals() -> threading.Event:

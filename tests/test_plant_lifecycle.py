@@ -276,3 +276,23 @@ def test_plant_run_on_a_lost_bus_writes_its_summary_and_says_error(tmp_path, cap
     assert "scenario lane_change" in captured.out and bus.shut_down
     assert json.loads(summary.read_text())["duration_s"] == pytest.approx(0.5, abs=0.011)
     assert len((tmp_path / "s.csv").read_text().splitlines()) == 1 + 50
+
+
+def test_a_lost_bus_and_a_failed_output_are_both_reported(tmp_path, capsys, monkeypatch):
+    import functools
+
+    import plant.cli
+    from plant.emulator import Emulator
+    from plant.node import PlantNode
+
+    def disk_full(self, path):
+        raise OSError(28, "No space left on device")
+
+    bus = FailingBus(FakeClock(), fail_at=0.5, error=OSError(100, "Network is down"))
+    monkeypatch.setattr(plant.cli, "open_bus", lambda kwargs: bus)
+    monkeypatch.setattr(plant.cli, "PlantNode", functools.partial(PlantNode, clock=bus.clock))
+    monkeypatch.setattr(Emulator, "write_series", disk_full)
+    assert plant.cli.main(["run", "--json", str(tmp_path / "s.json"), "--series", str(tmp_path / "s.csv")]) == 2
+    last = capsys.readouterr().err.splitlines()[-1]
+    assert "Network is down" in last and "No space left on device" in last
+    assert (tmp_path / "s.json").exists()
