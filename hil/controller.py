@@ -205,9 +205,14 @@ class Controller:
         if seq in (e2e.Sequence.REPEATED, e2e.Sequence.WRONG_SEQUENCE):
             return self._reject_step(f"a SIM_STEP counter out of sequence ({decoded.counter})")
         step = decoded.record.step
-        # The plant repeats step 0 while it waits for a controller, and a lost
-        # frame skips a step (as many as the counter tolerates).
-        if self._step is not None and not self._step <= step <= self._step + self.config.validity.max_delta_counter:
+        if self._step is not None and step == self._step:
+            # The plant repeats step 0 while it waits for a controller: answered
+            # already (a second cycle would put the plant's count of steps and
+            # commands off by one, and the run would depend on who started first).
+            self._step_counter = decoded.counter
+            return None
+        # A lost frame skips a step (as many as the counter tolerates).
+        if self._step is not None and not self._step < step <= self._step + self.config.validity.max_delta_counter:
             return self._reject_step(f"SIM_STEP {step} after {self._step}: time may not jump or go back")
         self._step, self._step_counter = step, decoded.counter
         return step

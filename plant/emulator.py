@@ -53,7 +53,7 @@ class Emulator:
         self.follower = TargetFollower()
         self.injector = FaultInjector(scenario.faults, self.codec, scenario.seed)
         # Per step: the controller's CTRL_STATUS (state, reason) and EPS_CMD seen, for the fault report.
-        self.status_log: dict[int, tuple[int, int]] = {}
+        self.status_log: dict[int, tuple[int, int, bool]] = {}  #: step -> (state, reason, limited)
         self.command_log: dict[int, SteerCommand] = {}
         self.command_counters: list[int] = []
         self._command_step = 0
@@ -75,6 +75,7 @@ class Emulator:
         self.response_us: list[int] = []  #: lock-step: from SIM_STEP sent to EPS_CMD received, as seen here
         self._misses_wire: int | None = None
         self.deadline_misses = 0
+        self.limited_cycles = 0
         self.last_command: SteerCommand | None = None
 
     @property
@@ -148,7 +149,8 @@ class Emulator:
     def _on_status(self, status: ControllerStatus) -> None:
         # CTRL_STATUS follows its cycle's EPS_CMD, possibly after the plant moved on.
         if self._keep_log:
-            self.status_log[self._command_step] = (int(status.state), status.reason)
+            self.status_log[self._command_step] = (int(status.state), status.reason, status.limited)
+        self.limited_cycles += status.limited
         self.cycle_us.append(status.cycle_time_us)
         if self._misses_wire is not None:
             self.deadline_misses += (status.deadline_misses - self._misses_wire) % 128  # sent modulo 128
@@ -198,6 +200,8 @@ class Emulator:
                     "max": float(cyc.max()),
                 },
                 "deadline_misses": self.deadline_misses,
+                #: cycles whose CTRL_STATUS said the limits could not follow (shaped or refused request)
+                "limited_cycles": self.limited_cycles,
                 "status_frames": len(self.cycle_us),
                 "response_us_seen_by_plant": None
                 if not self.response_us

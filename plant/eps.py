@@ -50,7 +50,7 @@ class Eps:
         self.params = params
         self.dt = dt_s
         self.watchdog = MessageMonitor(
-            "EPS_CMD", cycle_ns, ValidityConfig(timeout_cycles=params.command_timeout_cycles, recover_frames=1)
+            "EPS_CMD", cycle_ns, ValidityConfig(recover_frames=1), timeout_cycles=params.command_timeout_cycles
         )
         self.angle = 0.0
         self.state = EpsState.NOT_READY

@@ -6,53 +6,10 @@ import pytest
 
 from hil.can import frames as F
 from hil.can.codec import Codec
-from hil.config import ControllerConfig, EstimatorConfig, TimingConfig
-from hil.controller import REASON_DRIVER_OVERRIDE, REASON_EPS_NOT_READY, Controller
+from hil.controller import REASON_DRIVER_OVERRIDE, REASON_EPS_NOT_READY
+from rig import MS, Rig
 
-MS = 1_000_000
 S = F.ControllerState
-
-
-class Rig:
-    """A controller fed with hand-made frames on a fabricated clock."""
-
-    def __init__(self, **timing):
-        # The rig's camera does not answer the steering (the world is not simulated),
-        # which the estimator's innovation gate would rightly call implausible.
-        no_gate = EstimatorConfig(innovation_gate=(100.0, 100.0, 100.0))
-        config = replace(ControllerConfig(), timing=replace(TimingConfig(), **timing), estimator=no_gate)
-        self.ctl = Controller(config)
-        self.codec = Codec(self.ctl.matrix)  # the senders' side, with their own counters
-        self.k = 0
-        self.lane = F.CameraLane(0.2, 0.0, 0.0, F.LaneQuality.HIGH)
-        self.eps = F.EpsStatus(F.EpsState.READY, 0.0, 0.0)
-        self.imu = F.Imu(0.0, 0.0)
-        self.send = {"CAM_LANE", "IMU", "VEH_SPEED", "EPS_STATUS"}
-
-    @property
-    def t(self):
-        return self.k * 10 * MS
-
-    def feed(self, record):
-        self.ctl.on_frame(*self.codec.encode(record), self.t)
-
-    def step(self):
-        if "IMU" in self.send:
-            self.feed(self.imu)
-        if "VEH_SPEED" in self.send and self.k % 2 == 0:
-            self.feed(F.VehicleSpeed(30.0))
-        if "EPS_STATUS" in self.send:
-            self.feed(self.eps)
-        if "CAM_LANE" in self.send:
-            self.feed(self.lane)
-        result = self.ctl.tick(self.t)
-        decoded = self.codec.decode(*result.frame)
-        assert decoded.ok  # what goes on the bus is always a well-formed, protected frame
-        self.k += 1
-        return result
-
-    def run(self, n):
-        return [self.step() for _ in range(n)]
 
 
 def test_init_until_inputs_valid_then_ready_then_active():

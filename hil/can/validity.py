@@ -117,10 +117,12 @@ def _finite(record: frames.Record) -> bool:
 class MessageMonitor:
     """Validity of one message from the frames that arrive for it."""
 
-    def __init__(self, name: str, cycle_ns: int, config: ValidityConfig) -> None:
+    def __init__(self, name: str, cycle_ns: int, config: ValidityConfig, timeout_cycles: float | None = None) -> None:
+        """``timeout_cycles`` overrides the configuration's, for a receiver
+        other than the controller (the plant's EPS watchdog)."""
         self.name = name
         self.cycle_ns = cycle_ns
-        self.timeout_ns = int(config.timeout_cycles * cycle_ns)
+        self.timeout_ns = int((config.timeout_cycles if timeout_cycles is None else timeout_cycles) * cycle_ns)
         self._max_delta = config.max_delta_counter
         self._recover = config.recover_frames
         self.latest: frames.Record | None = None  #: the last accepted record
