@@ -168,8 +168,9 @@ class Controller:
 
     def _take_request(self, request: LatRequest, t_s: float) -> None:
         """Follow a new LAT_REQUEST, shaped to what the steer limits can do."""
-        if request == self._request:
-            return  # repeated every 100 ms
+        if request == self._request and not self._refused:
+            return  # repeated every 100 ms (a refused one is tried again: the bend may have ended)
+        again = request == self._request
         self._request = request
         speed = self.inputs.latest("VEH_SPEED")
         lane = self.inputs.latest("CAM_LANE")
@@ -182,11 +183,11 @@ class Controller:
             self.config.vehicle,
             self._steer_limits,
         )
-        self._refused = shaped.refused
-        if shaped.why:
+        if shaped.why and not (again and shaped.refused):  # a refusal is logged once
             log.warning(
                 "LAT_REQUEST %.3f m in %.2f s: %s", request.target_offset_m, request.duration_s, shaped.why
             )
+        self._refused = shaped.refused
         if shaped.refused:
             return
         self._shaped_until_s = t_s + shaped.duration_s if shaped.limited else -math.inf

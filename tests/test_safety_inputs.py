@@ -363,3 +363,37 @@ def test_a_flood_in_real_time_starts_no_extra_cycle_and_breaks_no_limit():
     (report,) = summary["faults"]
     assert report["limit_violations"] == []
     assert summary["frames"]["commands"] >= 240
+
+
+# -- item 1: a request the limits cannot follow ------------------------------------------
+
+
+def test_a_refused_request_is_flagged_and_followed_once_the_bend_allows_it():
+    rig = Rig()
+    rig.lane = F.CameraLane(0.0, 0.0, 1 / 600, F.LaneQuality.HIGH)  # the bend takes all of 0.007 rad
+    rig.imu = F.Imu(30.0 / 600, 30.0**2 / 600)  # and the car follows it
+    rig.run(30)
+    rig.feed(F.LatRequest(3.5, 5.0))
+    result = rig.step()
+    assert rig.ctl.target.target_m is None  # refused: the lane centre stays the target
+    status = rig.codec.decode(*rig.ctl.status(100, False)).record
+    assert status.limited and result.state is S.ACTIVE
+    rig.lane = F.CameraLane(0.0, 0.0, 0.0, F.LaneQuality.HIGH)  # the road straightens
+    rig.imu = F.Imu(0.0, 0.0)
+    rig.run(2)
+    rig.feed(F.LatRequest(3.5, 5.0))  # the planner repeats its request every 100 ms
+    rig.step()
+    assert rig.ctl.target.target_m == 3.5
+    assert not rig.codec.decode(*rig.ctl.status(100, False)).record.limited
+
+
+def test_a_shaped_request_is_flagged_while_its_manoeuvre_lasts():
+    rig = Rig()
+    rig.lane = F.CameraLane(0.0, 0.0, 0.0, F.LaneQuality.HIGH)
+    rig.run(30)
+    rig.feed(F.LatRequest(3.5, 2.0))  # stretched to about 3.5 s at 30 m/s
+    flags = []
+    for _ in range(400):
+        rig.step()
+        flags.append(rig.codec.decode(*rig.ctl.status(100, False)).record.limited)
+    assert all(flags[:340]) and not any(flags[360:])
