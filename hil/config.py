@@ -105,8 +105,9 @@ class TimingConfig:
             raise ConfigError("timing.speed_min_mps must be below timing.speed_max_mps")
         if self.speed_step_mps > 0.2 * self.speed_min_mps:
             raise ConfigError(
-                f"timing.speed_step_mps must be at most a fifth of timing.speed_min_mps ({0.2 * self.speed_min_mps:g}), "
-                f"so that the nearest grid point is never more than 10 % off the speed, got {self.speed_step_mps!r}"
+                "timing.speed_step_mps must be at most a fifth of timing.speed_min_mps "
+                f"({0.2 * self.speed_min_mps:g}), so that the nearest grid point is never more than 10 % off "
+                f"the speed, got {self.speed_step_mps!r}"
             )
         if (self.speed_max_mps - self.speed_min_mps) / self.speed_step_mps > 200:
             raise ConfigError("timing: the speed grid would have more than 200 points")

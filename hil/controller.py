@@ -184,9 +184,7 @@ class Controller:
             self._steer_limits,
         )
         if shaped.why and not (again and shaped.refused):  # a refusal is logged once
-            log.warning(
-                "LAT_REQUEST %.3f m in %.2f s: %s", request.target_offset_m, request.duration_s, shaped.why
-            )
+            log.warning("LAT_REQUEST %.3f m in %.2f s: %s", request.target_offset_m, request.duration_s, shaped.why)
         self._refused = shaped.refused
         if shaped.refused:
             return
@@ -446,7 +444,8 @@ def _check_against_matrix(config: ControllerConfig, matrix: CanMatrix) -> None:
     camera_ms = matrix["CAM_LANE"].cycle_ns / 1e6
     if abs(config.timing.period_ms - camera_ms) > 1e-9:
         raise ConfigError(
-            f"timing.period_ms = {config.timing.period_ms:g} but CAM_LANE's cycle time in {matrix.path} is {camera_ms:g} ms"
+            f"timing.period_ms = {config.timing.period_ms:g} but CAM_LANE's cycle time in {matrix.path} "
+            f"is {camera_ms:g} ms"
         )
     entry = matrix["EPS_CMD"]
     i = entry.spec.fields.index(next(f for f in entry.spec.fields if f.attr == "angle_rad"))

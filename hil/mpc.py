@@ -158,7 +158,6 @@ class CondensedQp:
         return N_STATES + 2 + N_OUTPUTS * self.n_vars
 
 
-
 @dataclass(frozen=True)
 class SoftQp:
     """The condensed QP with soft limits, in ``v = [z, s_y, s_u]``.

@@ -33,6 +33,7 @@ SWITCH_INTERVAL_S = 0.0005
 class BusLost(UserError):
     """The CAN interface failed while serving (unplugged, taken down)."""
 
+
 #: Tries per frame: a full transmit queue (ENOBUFS) usually clears within one
 #: frame time; python-can waits up to the send timeout for writability.
 SEND_ATTEMPTS = 3
@@ -126,7 +127,6 @@ class Service:
         self.deadline_ns = int(timing.deadline_ms * 1e6)
         self.stats = ServiceStats()
         self._sim_step_id = controller.matrix["SIM_STEP"].frame_id
-        self._camera_id = controller.matrix["CAM_LANE"].frame_id
         self._last_send_error_log = -1 << 62
 
     def run(self, stop: threading.Event, max_cycles: int | None = None) -> ServiceStats:
@@ -165,7 +165,8 @@ class Service:
             if msg is not None:
                 self.stats.frames_received += 1
                 if self.lockstep and msg.arbitration_id == self._sim_step_id and not msg.is_extended_id:
-                    step = None if msg.is_remote_frame or msg.is_error_frame else self.controller.on_sim_step(bytes(msg.data))
+                    data_frame = not (msg.is_remote_frame or msg.is_error_frame)
+                    step = self.controller.on_sim_step(bytes(msg.data)) if data_frame else None
                     if step is not None:
                         sim_next_ns = (step + 1) * self.period_ns
                         self._cycle(step * self.period_ns)

@@ -38,9 +38,7 @@ def check_bounds(obj, bounds: dict[str, Bound], table: str) -> None:
             if isinstance(v, bool) or not isinstance(v, int if bound.integer else (int, float)):
                 raise ConfigError(f"{table}.{name} must be {kind} in {bound.lo:g}..{bound.hi:g}, got {value!r}")
             if not bound.lo <= v <= bound.hi:  # also False for NaN
-                raise ConfigError(
-                    f"{table}.{name} must be in {bound.lo:g}..{bound.hi:g} ({bound.why}), got {value!r}"
-                )
+                raise ConfigError(f"{table}.{name} must be in {bound.lo:g}..{bound.hi:g} ({bound.why}), got {value!r}")
 
 
 T = TypeVar("T")

@@ -12,7 +12,6 @@ from hil.can.frames import EpsState, EpsStatus
 from hil.can.validity import MessageMonitor, Reason, ValidityConfig
 from plant import bounds
 
-
 # Bounds a reviewer can check against a real EPS: a steering actuator's lag is
 # tens of ms (1 s is ten times the slowest), its dead time a few periods, its
 # start-up well under 10 s; a watchdog must see at least one period's silence

@@ -40,7 +40,6 @@ from plant.faults import Fault
 from plant.road import STRAIGHT, Segment
 from plant.sensors import CameraParams, ImuParams
 
-
 MAX_DURATION_S = 7200.0
 MIN_SPEED_MPS, MAX_SPEED_MPS = 1.0, 60.0
 MAX_ROAD_M = MAX_DURATION_S * MAX_SPEED_MPS

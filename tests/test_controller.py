@@ -1,13 +1,11 @@
 import math
-from dataclasses import replace
 
 import numpy as np
 import pytest
+from rig import Rig
 
 from hil.can import frames as F
-from hil.can.codec import Codec
 from hil.controller import REASON_DRIVER_OVERRIDE, REASON_EPS_NOT_READY
-from rig import MS, Rig
 
 S = F.ControllerState
 

@@ -29,7 +29,9 @@ def test_nothing_asked_nothing_done():
     assert apply(RealtimeConfig()) == []
 
 
-@pytest.mark.parametrize("kwargs", [dict(priority=100), dict(priority=-1), dict(cpus=(1.5,)), dict(cpus=(math.inf,)), dict(cpus=(-1,))])
+@pytest.mark.parametrize(
+    "kwargs", [dict(priority=100), dict(priority=-1), dict(cpus=(1.5,)), dict(cpus=(math.inf,)), dict(cpus=(-1,))]
+)
 def test_bad_realtime_configuration(kwargs):
     with pytest.raises(ConfigError, match="realtime"):
         RealtimeConfig(**kwargs)

@@ -9,13 +9,13 @@ from dataclasses import replace
 import can
 import numpy as np
 import pytest
+from rig import MS, Rig
 
 from hil.can import frames as F
 from hil.can.validity import Reason
 from hil.config import ControllerConfig
 from hil.controller import REASON_INTERNAL_FAULT, Controller
 from hil.service import BusLost, Service
-from rig import MS, Rig
 
 S = F.ControllerState
 DU_MAX = 0.0007
@@ -333,7 +333,8 @@ def test_a_steer_limit_beyond_eps_cmd_is_refused(tmp_path):
 
     dbc = tmp_path / "narrow.dbc"
     text = DEFAULT_DBC.read_text().replace(
-        "SG_ EPS_CMD_SteerAngleReq : 16|20@1- (1E-006,0) [-0.5|0.5]", "SG_ EPS_CMD_SteerAngleReq : 16|20@1- (1E-006,0) [-0.1|0.1]"
+        "SG_ EPS_CMD_SteerAngleReq : 16|20@1- (1E-006,0) [-0.5|0.5]",
+        "SG_ EPS_CMD_SteerAngleReq : 16|20@1- (1E-006,0) [-0.1|0.1]",
     )
     dbc.write_text(text)
     config = replace(ControllerConfig(), dbc=dbc, mpc=replace(ControllerConfig().mpc, u_max_rad=0.2, du_max_rad=0.001))
