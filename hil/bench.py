@@ -120,6 +120,8 @@ class BenchResult:
     piqp_ns: np.ndarray  #: PIQP alone (Python calls of update + solve) on the same QPs
     piqp_own_ns: np.ndarray  #: PIQP's own run_time, as it reports it
     iterations: np.ndarray
+    deadline_misses: int  #: timed cycles whose command was not ready by the deadline
+    deadline_ms: float  #: from the camera frame's arrival, as the service's deadline guard counts it
     cpu_ns_per_cycle: float
     peak_rss_kib: int  #: of the whole process (controller, plant, the recorded timings)
     rss_growth_kib: int  #: peak during the timed loop minus peak before it
@@ -147,6 +149,8 @@ class BenchResult:
             "cpu_us_per_cycle": round(self.cpu_ns_per_cycle / 1e3, 2),
             "peak_rss_mib": round(self.peak_rss_kib / 1024, 1),
             "rss_growth_during_run_mib": round(self.rss_growth_kib / 1024, 1),
+            "deadline_ms": self.deadline_ms,
+            "deadline_misses": self.deadline_misses,
             "cycles_over_10ms": int((self.cycle_ns > 10_000_000).sum()),
             "targets": {
                 "cycle_p99_under_500us": bool(np.percentile(self.cycle_ns, 99) < 500_000),
@@ -186,8 +190,11 @@ def run_bench(
     critical_ns = np.zeros(total, dtype=np.int64)
     stage_ns = {s: np.full(total, -1, dtype=np.int64) for s in STAGES}
     iterations = np.zeros(total, dtype=np.int64)
+    missed = np.zeros(total, dtype=bool)
     recorded = []  # (mpc, vectors) of every solved tick, for PIQP alone
-    guard = DeadlineGuard(lambda frame: None, clock_ns)
+    deadline_ns = int(config.timing.deadline_ms * 1e6)
+    fallbacks: list[tuple[int, bytes]] = []  # what the guard sent instead of a late cycle's command
+    guard = DeadlineGuard(fallbacks.append, clock_ns)
     collector = QuietCollector(every_cycles=100)
     collector.__enter__()
     cpu_start = cpu_ns()
@@ -202,13 +209,19 @@ def run_bench(
             marks.append(("decode", camera_in))
             controller.on_frame(*frames[-1], t_ns)  # the camera's frame comes last
             marks.append(("camera", clock_ns()))
-            guard.arm(camera_in + 8_000_000, controller.fallback())  # as the service does
+            guard.arm(camera_in + deadline_ns, controller.fallback())  # as the service does
             result = controller.tick(t_ns)
-            if guard.finish() is not None:
-                raise RuntimeError("a cycle of the benchmark missed its deadline")
+            fallback = guard.finish()
             command_out = clock_ns()
             marks.append(("command", command_out))
-            status = controller.status(cycle_time_us=int(cycle_ns[k - 1] // 1000) if k else 0, deadline_missed=False)
+            # A late cycle is counted, as the service counts it, and the run goes on:
+            # a benchmark reports its misses instead of stopping at the first one.
+            missed[k] = fallback is not None or command_out - camera_in > deadline_ns
+            if fallback is not None:
+                controller.fallback_sent(fallback)
+            command_frame = fallbacks.pop() if fallback is not None else result.frame
+            previous_us = int(cycle_ns[k - 1] // 1000) if k else 0
+            status = controller.status(cycle_time_us=previous_us, deadline_missed=bool(missed[k]))
             end = clock_ns()
             marks.append(("status", end))
             cycle_ns[k] = end - start
@@ -220,7 +233,7 @@ def run_bench(
             iterations[k] = controller.iterations
             if result.solved and k % PIQP_SAMPLE == 0:
                 recorded.append(controller.last_mpc.last_vectors())
-            stream.answer(result.frame, status)
+            stream.answer(command_frame, status)
             collector.slack()  # untimed, as in the service: after the command is out
             if progress is not None and k % 1000 == 999:
                 progress(k + 1, total)
@@ -239,6 +252,8 @@ def run_bench(
         piqp_ns=piqp_ns,
         piqp_own_ns=piqp_own,
         iterations=iterations[keep],
+        deadline_misses=int(missed[keep].sum()),
+        deadline_ms=config.timing.deadline_ms,
         cpu_ns_per_cycle=cpu,
         peak_rss_kib=peak_rss_kib,
         rss_growth_kib=peak_rss_kib - rss_start_kib,

@@ -69,7 +69,8 @@ def format_summary(s: dict) -> str:
         f"CPU {s['cpu_us_per_cycle']:.1f} us per cycle (with the stream's source); "
         f"peak RSS {s['peak_rss_mib']:.0f} MiB "
         f"(+{s['rss_growth_during_run_mib']:.1f} MiB during the run)",
-        f"cycles over 10 ms: {s['cycles_over_10ms']}",
+        f"deadline misses (EPS_CMD later than {s['deadline_ms']:g} ms after the camera frame): "
+        f"{s['deadline_misses']}; cycles over 10 ms: {s['cycles_over_10ms']}",
         "targets: " + ", ".join(f"{name} {'met' if ok else 'MISSED'}" for name, ok in t.items()),
     ]
     return "\n".join(rows)
