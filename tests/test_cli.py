@@ -1,11 +1,14 @@
 import json
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
 from hil.cli.main import main
 
+ROOT = Path(__file__).resolve().parents[1]
 EXPECTED_CASE_KEYS = {
     "np1", "np2", "nn", "n_vars", "n_constraints", "horizon_s", "rms_eyL_error_m", "max_eyL_error_m",
     "rms_epsi_error_rad", "max_abs_steer_rad", "steer_saturated_s", "solve_us", "qp_failures",
@@ -70,3 +73,57 @@ def test_unknown_case_is_rejected_by_the_parser(capsys):
         main(["paper", "--case", "Z"])
     assert exc.value.code == 2
     assert "invalid choice: 'Z'" in capsys.readouterr().err
+
+
+# --- output paths are checked before the run, in the order they are made ---------------------------
+
+RUN_ARGS = {"bench": ["bench", "-n", "100"], "demo": ["demo", "--in-process"], "paper": ["paper", "--case", "A"]}
+
+
+@pytest.fixture
+def no_run(monkeypatch):
+    """Each command's run fails the test: the mistake must be found before it."""
+
+    def started(*args, **kwargs):
+        raise AssertionError("the run started before the paths were checked")
+
+    for target in ("hil.cli.bench.run_bench", "hil.cli.demo.run_in_process", "hil.cli.demo.run_two_processes"):
+        monkeypatch.setattr(target, started)
+    monkeypatch.setattr("hil.cli.paper.simulate", started)
+
+
+@pytest.fixture
+def unwritable_dir(tmp_path):
+    """A directory nobody may create files in; root ignores permission bits, but not procfs."""
+    if os.geteuid() == 0:
+        return Path("/proc")
+    locked = tmp_path / "locked"
+    locked.mkdir(mode=0o500)
+    return locked
+
+
+@pytest.mark.parametrize("command", RUN_ARGS)
+def test_json_that_is_a_directory_is_refused_before_the_run(no_run, tmp_path, capsys, command):
+    assert main([*RUN_ARGS[command], "--json", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err == f"error: cannot write {tmp_path} (--json): it is a directory\n"
+
+
+@pytest.mark.parametrize("command", RUN_ARGS)
+def test_json_in_an_unwritable_directory_is_refused_before_the_run(no_run, unwritable_dir, capsys, command):
+    assert main([*RUN_ARGS[command], "--json", str(unwritable_dir / "hil-test.json")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: cannot write {unwritable_dir / 'hil-test.json'} (--json): ")
+
+
+@pytest.mark.parametrize("command", ["demo", "paper"])
+def test_out_directory_that_cannot_be_written_into_is_refused_before_the_run(no_run, unwritable_dir, capsys, command):
+    assert main([*RUN_ARGS[command], "--out", str(unwritable_dir)]) == 2
+    assert capsys.readouterr().err.startswith(f"error: cannot write into output directory {unwritable_dir} (--out)")
+
+
+def test_paper_json_inside_the_out_directory_that_it_creates(tmp_path):
+    pytest.importorskip("matplotlib")
+    out = tmp_path / "new"
+    assert main(["paper", "--case", "A", "--out", str(out), "--json", str(out / "paper.json")]) == 0
+    assert set(json.loads((out / "paper.json").read_text())["cases"]) == {"A"}

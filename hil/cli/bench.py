@@ -8,6 +8,7 @@ from pathlib import Path
 
 from hil.bench import PERCENTILES, STAGES, print_progress, run_bench
 from hil.errors import UserError
+from hil.paths import check_writable
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
@@ -32,8 +33,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.cycles < 100:
         raise UserError("--cycles must be at least 100")
-    if args.json is not None and not args.json.parent.is_dir():
-        raise UserError(f"cannot write {args.json}: directory {args.json.parent} does not exist")
+    if args.json is not None:
+        check_writable(args.json, "--json")
     if args.log is not None and not args.log.is_file():
         raise UserError(f"{args.log}: no such file")
     result = run_bench(args.cycles, model=args.plant, progress=print_progress, log=args.log)

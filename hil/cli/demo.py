@@ -21,6 +21,7 @@ from hil.bus import host_has_vcan, open_bus
 from hil.config import ControllerConfig, EstimatorConfig
 from hil.controller import Controller, warm_up
 from hil.errors import UserError
+from hil.paths import check_writable, make_output_dir
 from hil.service import Service
 from hil.vehicle import PRESETS
 from plant.emulator import Emulator
@@ -81,13 +82,11 @@ def run(args: argparse.Namespace) -> int:
     if args.fault:
         scenario = replace(scenario, faults=scenario.faults + tuple(parse_fault(f) for f in args.fault))
     out = args.out
+    # In the order they are made: --json may lie inside the --out directory.
     if out is not None:
-        try:
-            out.mkdir(parents=True, exist_ok=True)
-        except OSError as err:
-            raise UserError(f"cannot create output directory {out}: {err.strerror}") from err
-    if args.json is not None and not args.json.parent.is_dir():
-        raise UserError(f"cannot write {args.json}: directory {args.json.parent} does not exist")
+        make_output_dir(out, "--out")
+    if args.json is not None:
+        check_writable(args.json, "--json")
     if not args.in_process and host_has_vcan(args.channel):
         print(f"{args.channel} found: plant and controller run as two processes on SocketCAN")
         faults = [arg for f in args.fault for arg in ("--fault", f)]

@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 
 from hil.closed_loop import case_summary, simulate
-from hil.errors import UserError
+from hil.paths import check_writable, make_output_dir
 from hil.presets import PAPER_CASES, PAPER_EXPERIMENT, Experiment
 
 
@@ -34,10 +34,11 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     names = args.case or list(PAPER_CASES)
-    if args.json is not None and not args.json.parent.is_dir():
-        raise UserError(f"cannot write {args.json}: directory {args.json.parent} does not exist")
+    # In the order they are made: --json may lie inside the --out directory.
     if args.out is not None:
-        _make_dir(args.out)
+        make_output_dir(args.out, "--out")
+    if args.json is not None:
+        check_writable(args.json, "--json")
 
     experiment = PAPER_EXPERIMENT
     trajectories, summaries = {}, {}
@@ -57,13 +58,6 @@ def run(args: argparse.Namespace) -> int:
         for path in plot_paper(experiment, {n: (PAPER_CASES[n], t) for n, t in trajectories.items()}, args.out):
             print(f"wrote {path}")
     return 0
-
-
-def _make_dir(path: Path) -> None:
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise UserError(f"cannot create output directory {path}: {err.strerror}") from err
 
 
 def describe(experiment: Experiment) -> dict:
