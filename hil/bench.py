@@ -43,6 +43,12 @@ from plant.scenario import BUILTIN, Request
 STAGES = ("decode", "camera", "validity", "estimator", "reference", "mpc", "command", "status")
 PERCENTILES = (50, 90, 99, 99.9)
 WARM_UP_CYCLES = 200  # not counted: READY cycles and first touches
+MIN_CYCLES = 100  # fewer give no percentile worth the name
+# The plant's stream is a scenario of at most 7200 s (plant.scenario), 720 000
+# periods with the warm-up; the per-cycle arrays and the QPs kept for PIQP alone
+# take about 0.4 KiB a cycle, so the bound needs about 300 MiB (10**23 would
+# have asked numpy for zettabytes).
+MAX_CYCLES = 700_000
 PIQP_SAMPLE = 5  # every 5th QP is kept to time PIQP alone (all of them would dominate the memory figure)
 
 
@@ -95,8 +101,11 @@ class LogStream:
                 if msg.arbitration_id == camera:
                     self.periods.append((int(round((msg.timestamp - t0) * 1e9)), pending))
                     pending = []
-        except (OSError, ValueError) as err:
-            raise UserError(f"cannot read the CAN log {path}: {err}") from err
+        except Exception as err:
+            # python-can's readers raise whatever their parser meets in a random, empty or
+            # truncated file (struct.error, zlib.error, EOFError, IndexError, BLFParseError,
+            # UnicodeDecodeError, ...): any of them means this file is not a log we can replay.
+            raise UserError(f"cannot read the CAN log {path} (--log): {type(err).__name__}: {err}") from err
         if len(self.periods) <= WARM_UP_CYCLES + 100:
             raise UserError(f"{path}: {len(self.periods)} camera frames; at least {WARM_UP_CYCLES + 101} are needed")
         self._i = 0

@@ -1,5 +1,6 @@
 import json
 import os
+import random
 import subprocess
 import sys
 from pathlib import Path
@@ -127,3 +128,71 @@ def test_paper_json_inside_the_out_directory_that_it_creates(tmp_path):
     out = tmp_path / "new"
     assert main(["paper", "--case", "A", "--out", str(out), "--json", str(out / "paper.json")]) == 0
     assert set(json.loads((out / "paper.json").read_text())["cases"]) == {"A"}
+
+
+# --- hil bench: its options and its output -----------------------------------------------------------
+
+
+@pytest.mark.parametrize("text, cycles", [("2000", 2000), ("100_000", 100_000), ("1e5", 100_000), ("2.5e3", 2500)])
+def test_cycles_are_read_as_a_user_types_them(text, cycles):
+    from hil.cli.bench import cycle_count
+
+    assert cycle_count(text) == cycles
+
+
+@pytest.mark.parametrize("text", ["1.5", "nan", "inf", "1e400", "ten", ""])
+def test_cycles_that_are_no_whole_number_are_refused_by_the_parser(capsys, text):
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", "-n", text])
+    assert exc.value.code == 2
+    assert "argument -n/--cycles: not a" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("text", ["1e7", "100000000000000000000000", "1e23", "99", "-5"])
+def test_cycles_out_of_bounds_are_a_user_error_that_names_the_option(no_run, capsys, text):
+    assert main(["bench", "-n", text]) == 2
+    assert capsys.readouterr().err.startswith("error: --cycles must be between 100 and 700000")
+
+
+def _blf_of_camera_frames(path: Path, count: int) -> bytes:
+    import can
+
+    with can.Logger(str(path)) as log:
+        for i in range(count):
+            log.on_message_received(can.Message(timestamp=i * 0.01, arbitration_id=0x120, data=bytes(8)))
+    return path.read_bytes()
+
+
+def _bad_logs(tmp_path: Path) -> dict[str, bytes]:
+    noise = random.Random(9).randbytes(5000)
+    blf = _blf_of_camera_frames(tmp_path / "good.blf", 400)
+    corrupt = bytearray(blf)
+    corrupt[len(blf) // 2] ^= 0xFF  # inside the zlib stream of a container
+    return {
+        "empty.blf": b"",
+        "random.blf": noise,
+        "text.blf": b"hello\n",
+        "truncated_header.blf": blf[:50],
+        "truncated.blf": blf[: len(blf) // 2],
+        "corrupt.blf": bytes(corrupt),
+        "empty.log": b"",
+        "random.log": noise,
+        "garbage.log": b"garbage line\n",
+        "empty.asc": b"",
+        "random.asc": noise,
+    }
+
+
+BAD_LOGS = [
+    "empty.blf", "random.blf", "text.blf", "truncated_header.blf", "truncated.blf", "corrupt.blf",
+    "empty.log", "random.log", "garbage.log", "empty.asc", "random.asc",
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("name", BAD_LOGS)
+def test_a_log_that_is_not_a_usable_can_log_is_a_user_error(tmp_path, capsys, name):
+    path = tmp_path / name
+    path.write_bytes(_bad_logs(tmp_path)[name])
+    assert main(["bench", "--log", str(path), "-n", "1000"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and f"{path}" in err and "Traceback" not in err

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
-from hil.bench import PERCENTILES, STAGES, print_progress, run_bench
+from hil.bench import MAX_CYCLES, MIN_CYCLES, PERCENTILES, STAGES, print_progress, run_bench
 from hil.errors import UserError
 from hil.paths import check_writable
 
@@ -21,7 +22,13 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
             "cycle and of each stage, PIQP alone on the same QPs, CPU time per cycle and peak memory."
         ),
     )
-    p.add_argument("-n", "--cycles", type=int, default=100_000, help="cycles to time (default 100000)")
+    p.add_argument(
+        "-n",
+        "--cycles",
+        type=cycle_count,
+        default=100_000,
+        help=f"cycles to time, {MIN_CYCLES} to {MAX_CYCLES}; 1e5 and 100_000 are read too (default 100000)",
+    )
     p.add_argument("--plant", choices=("linear", "nonlinear"), default="linear", help="plant model of the stream")
     p.add_argument(
         "--log", type=Path, metavar="PATH", help="replay the frames of a CAN log (.log/.asc/.blf) instead, open loop"
@@ -30,13 +37,32 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def cycle_count(text: str) -> int:
+    """``--cycles`` as a user types it: ``100000``, ``100_000`` or ``1e5``
+    (a float is taken when it is a whole number)."""
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of cycles: {text!r}") from None
+    if not (math.isfinite(value) and value == int(value)):
+        raise argparse.ArgumentTypeError(f"not a whole number of cycles: {text!r}")
+    return int(value)
+
+
 def run(args: argparse.Namespace) -> int:
-    if args.cycles < 100:
-        raise UserError("--cycles must be at least 100")
+    if not MIN_CYCLES <= args.cycles <= MAX_CYCLES:
+        raise UserError(
+            f"--cycles must be between {MIN_CYCLES} and {MAX_CYCLES} (the plant's stream is at most a "
+            f"2-hour scenario, and every cycle keeps its timings in memory), got {args.cycles}"
+        )
     if args.json is not None:
         check_writable(args.json, "--json")
     if args.log is not None and not args.log.is_file():
-        raise UserError(f"{args.log}: no such file")
+        raise UserError(f"cannot read the CAN log {args.log} (--log): no such file")
     result = run_bench(args.cycles, model=args.plant, progress=print_progress, log=args.log)
     summary = result.summary()
     print(format_summary(summary))
