@@ -21,10 +21,12 @@ passed in.
 
 from __future__ import annotations
 
+import logging
 import resource
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -208,44 +210,45 @@ def run_bench(
     collector.__enter__()
     cpu_start = cpu_ns()
     try:
-        for k in range(total):
-            t_ns, frames = stream.period()
-            marks.clear()
-            start = clock_ns()
-            for frame_id, data in frames[:-1]:
-                controller.on_frame(frame_id, data, t_ns)
-            camera_in = clock_ns()
-            marks.append(("decode", camera_in))
-            controller.on_frame(*frames[-1], t_ns)  # the camera's frame comes last
-            marks.append(("camera", clock_ns()))
-            guard.arm(camera_in + deadline_ns, controller.fallback())  # as the service does
-            result = controller.tick(t_ns)
-            fallback = guard.finish()
-            command_out = clock_ns()
-            marks.append(("command", command_out))
-            # A late cycle is counted, as the service counts it, and the run goes on:
-            # a benchmark reports its misses instead of stopping at the first one.
-            missed[k] = fallback is not None or command_out - camera_in > deadline_ns
-            if fallback is not None:
-                controller.fallback_sent(fallback)
-            command_frame = fallbacks.pop() if fallback is not None else result.frame
-            previous_us = int(cycle_ns[k - 1] // 1000) if k else 0
-            status = controller.status(cycle_time_us=previous_us, deadline_missed=bool(missed[k]))
-            end = clock_ns()
-            marks.append(("status", end))
-            cycle_ns[k] = end - start
-            critical_ns[k] = command_out - camera_in
-            previous = start
-            for stage, t in marks:
-                stage_ns[stage][k] = t - previous
-                previous = t
-            iterations[k] = controller.iterations
-            if result.solved and k % PIQP_SAMPLE == 0:
-                recorded.append(controller.last_mpc.last_vectors())
-            stream.answer(command_frame, status)
-            collector.slack()  # untimed, as in the service: after the command is out
-            if progress is not None and k % 1000 == 999:
-                progress(k + 1, total)
+        with quiet_info("hil.controller"):  # a line per lane change and state would mix into the report
+            for k in range(total):
+                t_ns, frames = stream.period()
+                marks.clear()
+                start = clock_ns()
+                for frame_id, data in frames[:-1]:
+                    controller.on_frame(frame_id, data, t_ns)
+                camera_in = clock_ns()
+                marks.append(("decode", camera_in))
+                controller.on_frame(*frames[-1], t_ns)  # the camera's frame comes last
+                marks.append(("camera", clock_ns()))
+                guard.arm(camera_in + deadline_ns, controller.fallback())  # as the service does
+                result = controller.tick(t_ns)
+                fallback = guard.finish()
+                command_out = clock_ns()
+                marks.append(("command", command_out))
+                # A late cycle is counted, as the service counts it, and the run goes on:
+                # a benchmark reports its misses instead of stopping at the first one.
+                missed[k] = fallback is not None or command_out - camera_in > deadline_ns
+                if fallback is not None:
+                    controller.fallback_sent(fallback)
+                command_frame = fallbacks.pop() if fallback is not None else result.frame
+                previous_us = int(cycle_ns[k - 1] // 1000) if k else 0
+                status = controller.status(cycle_time_us=previous_us, deadline_missed=bool(missed[k]))
+                end = clock_ns()
+                marks.append(("status", end))
+                cycle_ns[k] = end - start
+                critical_ns[k] = command_out - camera_in
+                previous = start
+                for stage, t in marks:
+                    stage_ns[stage][k] = t - previous
+                    previous = t
+                iterations[k] = controller.iterations
+                if result.solved and k % PIQP_SAMPLE == 0:
+                    recorded.append(controller.last_mpc.last_vectors())
+                stream.answer(command_frame, status)
+                collector.slack()  # untimed, as in the service: after the command is out
+                if progress is not None and k % 1000 == 999:
+                    progress(k + 1, total)
     finally:
         collector.__exit__()
         guard.stop()
@@ -267,6 +270,19 @@ def run_bench(
         peak_rss_kib=peak_rss_kib,
         rss_growth_kib=peak_rss_kib - rss_start_kib,
     )
+
+
+@contextmanager
+def quiet_info(name: str) -> Iterator[None]:
+    """Raise logger ``name`` to WARNING for a while, then restore its level:
+    a benchmark's output is its figures; warnings still get through."""
+    logger = logging.getLogger(name)
+    level = logger.level
+    logger.setLevel(max(logging.WARNING, logger.getEffectiveLevel()))
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
 
 
 def time_piqp_alone(recorded, clock_ns) -> tuple[np.ndarray, np.ndarray]:

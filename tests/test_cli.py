@@ -1,4 +1,5 @@
 import json
+import logging
 import os
 import random
 import subprocess
@@ -196,3 +197,14 @@ def test_a_log_that_is_not_a_usable_can_log_is_a_user_error(tmp_path, capsys, na
     assert main(["bench", "--log", str(path), "-n", "1000"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and f"{path}" in err and "Traceback" not in err
+
+
+def test_bench_prints_its_figures_and_no_log_lines(capsys, caplog):
+    caplog.set_level(logging.INFO)
+    controller_log = logging.getLogger("hil.controller")
+    level = controller_log.level
+    assert main(["bench", "-n", "1000"]) == 0  # 12 s of the stream: one lane change, READY and ACTIVE
+    out = capsys.readouterr().out
+    assert "1000 cycles" in out and "deadline misses (EPS_CMD later than 8 ms" in out
+    assert not [r for r in caplog.records if r.name == "hil.controller" and r.levelno < logging.WARNING]
+    assert controller_log.level == level  # restored after the run

@@ -53,6 +53,14 @@ def test_the_can_log_is_readable_by_python_can(lane_change_run, tmp_path):
     assert {f.arbitration_id for f in frames} >= {0x100, 0x120, 0x130, 0x140, 0x150, 0x180, 0x200, 0x7F0}
 
 
+def test_the_can_log_names_one_channel_for_the_one_bus(lane_change_run):
+    import can
+
+    _, series = lane_change_run
+    channels = {f.channel for f in can.LogReader(str(series.parent / "demo.log"))}
+    assert channels == {"test-loop-1"}  # the controller's frames and the plant's alike
+
+
 def test_lockstep_is_deterministic():
     scenario = replace(load_scenario("lane_change"), duration_s=12.0)
     a, sa = run_in_process(scenario, None, channel="test-loop-2")

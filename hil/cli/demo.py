@@ -127,9 +127,7 @@ def run_pair(
     service = Service(controller, ctrl_bus, lockstep=lockstep)
     thread = threading.Thread(target=service.run, args=(stop,), name="controller", daemon=True)
     thread.start()
-    import can
-
-    logger = can.Logger(str(log_path)) if log_path is not None else None
+    logger = open_can_log(log_path, channel) if log_path is not None else None
     emulator = Emulator(scenario, controller.matrix, keep_series=keep_series)
     try:
         summary = PlantNode(emulator, plant_bus, lockstep=lockstep, logger=logger).run()
@@ -141,6 +139,19 @@ def run_pair(
         ctrl_bus.shutdown()
         plant_bus.shutdown()
     return summary, emulator, service
+
+
+def open_can_log(path: Path, channel: str):
+    """A python-can logger for the demo's one bus, all frames under one channel name.
+
+    The received frames carry the virtual bus's ``channel``; the plant's own
+    have none, and the candump writer would name them ``vcan0``: its default
+    channel is set to the bus's instead."""
+    import can
+
+    if path.suffix == ".log":
+        return can.Logger(str(path), channel=channel)
+    return can.Logger(str(path))
 
 
 def run_in_process(scenario, out: Path | None, channel: str = "hil-demo") -> tuple[dict, Path]:
