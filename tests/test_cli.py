@@ -2,8 +2,10 @@ import json
 import logging
 import os
 import random
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -208,3 +210,46 @@ def test_bench_prints_its_figures_and_no_log_lines(capsys, caplog):
     assert "1000 cycles" in out and "deadline misses (EPS_CMD later than 8 ms" in out
     assert not [r for r in caplog.records if r.name == "hil.controller" and r.levelno < logging.WARNING]
     assert controller_log.level == level  # restored after the run
+
+
+# --- Ctrl-C ------------------------------------------------------------------------------------------
+
+
+def test_ctrl_c_while_the_parser_is_built_is_an_interrupt_not_a_traceback(monkeypatch, capsys):
+    # Building the parser imports numpy, PIQP, cantools: a second in which Ctrl-C is likely.
+    def interrupted(sub):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("hil.cli.bench.add_subparser", interrupted)
+    try:
+        status = main(["bench"])
+    except KeyboardInterrupt:  # caught here, or pytest would take it for the user's and stop the session
+        pytest.fail("KeyboardInterrupt escaped hil's main()")
+    assert status == 130
+    assert capsys.readouterr().err == "error: interrupted\n"
+
+
+@pytest.mark.parametrize("delay_s", [0.3, 1.5])
+@pytest.mark.parametrize("command", [["bench", "-n", "100000"], ["demo", "--in-process"], ["paper"]])
+def test_ctrl_c_during_start_up_ends_in_error_interrupted(tmp_path, command, delay_s):
+    # SIGINT's default action is restored in the child: a shell without job control
+    # (CI, `make test &`) starts it ignored, and Python then never raises KeyboardInterrupt.
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    child = subprocess.Popen(
+        [sys.executable, "-m", "hil", *command],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+    time.sleep(delay_s)  # start-up takes seconds (imports, speed schedule, PIQP warm-up), longer under load
+    child.send_signal(signal.SIGINT)
+    _, err = child.communicate(timeout=120)
+    assert "Traceback" not in err and err.splitlines()[-1] == "error: interrupted"
+    # 130, or killed by SIGINT after that message, which a shell reports as 130 too: CPython 3.11
+    # remembers a KeyboardInterrupt that passed through exec() of a string (dataclasses and
+    # namedtuple do that while modules import) as unhandled, even when it was caught, and then
+    # ends the process with SIGINT, as it does for a real unhandled one.
+    assert child.returncode in (130, -signal.SIGINT)
