@@ -1,7 +1,8 @@
 import math
+from collections import Counter
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import event, given, settings
 from hypothesis import strategies as st
 from wire import P01_CRC, pack, protect
 
@@ -179,34 +180,86 @@ def test_values_round_to_the_nearest_step(codec):
 
 
 KNOWN_IDS = [0x100, 0x120, 0x130, 0x140, 0x150, 0x180, 0x200, 0x7F0]
+_ENTRIES = {e.frame_id: e for e in CanMatrix().by_name.values()}
+NAMES = {frame_id: _ENTRIES[frame_id].name for frame_id in KNOWN_IDS}
+NO_FLAGS = {"is_extended": False, "is_error": False, "is_remote": False}
 
 
-@settings(max_examples=3000, deadline=None)
-@given(
-    frame_id=st.one_of(st.sampled_from(KNOWN_IDS), st.integers(0, 0x1FFFFFFF)),
-    data=st.binary(min_size=0, max_size=64),
-    is_extended=st.booleans(),
-    is_error=st.booleans(),
-    is_remote=st.booleans(),
-)
-def test_random_frames_never_raise_and_are_valid_only_with_the_right_crc(
-    matrix, frame_id, data, is_extended, is_error, is_remote
-):
+def junk_frames():
+    """Anything a bus can carry, on our IDs or any other: nearly never valid."""
+    return st.tuples(
+        st.one_of(st.sampled_from(KNOWN_IDS), st.integers(0, 0x1FFFFFFF)),
+        st.binary(min_size=0, max_size=64),
+        st.fixed_dictionaries({flag: st.booleans() for flag in NO_FLAGS}),
+    )
+
+
+@st.composite
+def right_frames_kept_or_broken(draw):
+    """A frame with the right CRC by construction (a golden record with any
+    counter, or any payload, protected by tests/wire.py), then kept as it is or
+    broken in one way: a flipped bit, a wrong length, or a flag."""
+    frame_id = draw(st.sampled_from(KNOWN_IDS))
+    name = NAMES[frame_id]
+    if name in GOLDEN and draw(st.booleans()):
+        data = bytearray.fromhex(GOLDEN[name][5])  # in range: decodes OK with its CRC
+        data[1] = (data[1] & 0xF0) | draw(st.integers(0, 15))
+    else:
+        data = bytearray(draw(st.binary(min_size=8, max_size=8)))  # about half of these are in range
+    data = bytearray(protect(data, _ENTRIES[frame_id].data_id))
+    flags = dict(NO_FLAGS)
+    damage = draw(st.sampled_from(["none", "none", "none", "bit", "length", *NO_FLAGS]))
+    if damage == "bit":
+        bit = draw(st.integers(0, 63))
+        data[bit // 8] ^= 1 << (bit % 8)
+    elif damage == "length":
+        data = data[: draw(st.integers(0, 7))] if draw(st.booleans()) else data + bytes(draw(st.integers(1, 56)))
+    elif damage != "none":
+        flags[damage] = True
+    return frame_id, bytes(data), flags
+
+
+def test_random_frames_never_raise_and_are_valid_only_with_the_right_crc(matrix):
     codec = Codec(matrix)
-    decoded = codec.decode(frame_id, data, is_extended=is_extended, is_error=is_error, is_remote=is_remote)
-    if decoded.ok:
-        entry = matrix.by_frame_id[frame_id]
-        assert not (is_extended or is_error or is_remote) and len(data) == 8
-        assert data[0] == P01_CRC.calc(bytes([entry.data_id & 0xFF, entry.data_id >> 8]) + data[1:])
-        assert all(math.isfinite(v) for v in decoded.record)
+    reached = Counter()
+
+    @settings(max_examples=3000, deadline=None)
+    @given(frame=st.one_of(junk_frames(), right_frames_kept_or_broken()))
+    def check(frame):
+        frame_id, data, flags = frame
+        decoded = codec.decode(frame_id, data, **flags)
+        if decoded.ok:
+            reached[decoded.name] += 1
+            event(f"decoded OK: {decoded.name}")
+            entry = matrix.by_frame_id[frame_id]
+            assert not any(flags.values()) and len(data) == 8
+            assert data[0] == P01_CRC.calc(bytes([entry.data_id & 0xFF, entry.data_id >> 8]) + data[1:])
+            assert all(math.isfinite(v) for v in decoded.record)
+        else:
+            reached["refused"] += 1
+            event("refused")
+
+    check()
+    # The assertions above ran, for every message, and so did the refusals.
+    assert all(reached[name] >= 5 for name in NAMES.values()), reached
+    assert reached["refused"] >= 300, reached
 
 
-@settings(max_examples=1000, deadline=None)
-@given(frame_id=st.sampled_from(KNOWN_IDS), payload=st.binary(min_size=8, max_size=8))
-def test_random_payloads_with_a_right_crc_decode_or_are_out_of_range(matrix, frame_id, payload):
+def test_random_payloads_with_a_right_crc_decode_or_are_out_of_range(matrix):
     # The CRC is right, so what is left to go wrong is the content.
-    entry = matrix.by_frame_id[frame_id]
-    data = protect(bytearray(payload), entry.data_id)
-    decoded = Codec(matrix).decode(frame_id, data)
-    assert decoded.status in (DecodeStatus.OK, DecodeStatus.OUT_OF_RANGE)
-    assert decoded.counter == data[1] & 0x0F
+    codec = Codec(matrix)
+    reached = Counter()
+
+    @settings(max_examples=1000, deadline=None)
+    @given(frame_id=st.sampled_from(KNOWN_IDS), payload=st.binary(min_size=8, max_size=8))
+    def check(frame_id, payload):
+        entry = matrix.by_frame_id[frame_id]
+        data = protect(bytearray(payload), entry.data_id)
+        decoded = codec.decode(frame_id, data)
+        assert decoded.status in (DecodeStatus.OK, DecodeStatus.OUT_OF_RANGE)
+        assert decoded.counter == data[1] & 0x0F
+        reached[decoded.status] += 1
+        event(decoded.status.name)
+
+    check()
+    assert reached[DecodeStatus.OK] >= 100 and reached[DecodeStatus.OUT_OF_RANGE] >= 100, reached

@@ -200,34 +200,55 @@ def test_bad_validity_configuration_is_rejected(kwargs, match):
         ValidityConfig(**kwargs)
 
 
+from collections import Counter  # noqa: E402
+
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 from wire import P01_CRC, protect  # noqa: E402
 
 
-@settings(max_examples=300, deadline=None)
-@given(
-    st.lists(
-        st.tuples(st.binary(min_size=0, max_size=9), st.booleans(), st.integers(0, 15)),
-        min_size=1,
-        max_size=40,
-    )
-)
-def test_random_frame_streams_are_accepted_only_with_right_crc_and_counter(matrix, stream):
+def test_random_frame_streams_are_accepted_only_with_right_crc_and_counter(matrix):
     entry = matrix["IMU"]
     codec = Codec(matrix)
-    m = MessageMonitor("IMU", entry.cycle_ns, ValidityConfig(max_delta_counter=3))
-    accepted_counter = None
-    for k, (payload, with_crc, counter) in enumerate(stream):
-        data = bytearray(payload)
-        if with_crc and len(data) == 8:
-            data[1] = (data[1] & 0xF0) | counter
-            data = bytearray(protect(data, entry.data_id))
-        verdict = m.on_frame(codec.decode(entry.frame_id, bytes(data)), k * CYCLE)
-        if verdict is Reason.OK:
-            assert len(data) == 8
-            assert data[0] == P01_CRC.calc(bytes([entry.data_id & 0xFF, entry.data_id >> 8]) + bytes(data[1:]))
-            c = data[1] & 0x0F
-            assert accepted_counter is None or 1 <= (c - accepted_counter) % 16 <= 3
-        if verdict in (Reason.OK, Reason.WRONG_SEQUENCE, Reason.NOT_FINITE, Reason.IMPLAUSIBLE):
-            accepted_counter = data[1] & 0x0F  # the monitor re-synchronises on these
+    reached = Counter()
+
+    # Mostly 8-byte frames, half of them protected, with counter steps that are
+    # in sequence half the time: enough accepted frames for the assertions to run.
+    @settings(max_examples=300, deadline=None)
+    @given(
+        st.lists(
+            st.tuples(
+                st.one_of(st.binary(min_size=8, max_size=8), st.binary(min_size=0, max_size=9)),
+                st.booleans(),
+                st.one_of(st.integers(1, 3), st.integers(0, 15)),
+            ),
+            min_size=1,
+            max_size=40,
+        )
+    )
+    def check(stream):
+        m = MessageMonitor("IMU", entry.cycle_ns, ValidityConfig(max_delta_counter=3))
+        accepted_counter = None
+        counter = 0
+        for k, (payload, with_crc, step) in enumerate(stream):
+            counter = (counter + step) % 16
+            data = bytearray(payload)
+            if with_crc and len(data) == 8:
+                data[1] = (data[1] & 0xF0) | counter
+                data = bytearray(protect(data, entry.data_id))
+            verdict = m.on_frame(codec.decode(entry.frame_id, bytes(data)), k * CYCLE)
+            reached[verdict] += 1
+            if verdict is Reason.OK:
+                assert len(data) == 8
+                assert data[0] == P01_CRC.calc(bytes([entry.data_id & 0xFF, entry.data_id >> 8]) + bytes(data[1:]))
+                c = data[1] & 0x0F
+                if accepted_counter is not None:
+                    reached["in sequence"] += 1
+                    assert 1 <= (c - accepted_counter) % 16 <= 3
+            if verdict in (Reason.OK, Reason.WRONG_SEQUENCE, Reason.NOT_FINITE, Reason.IMPLAUSIBLE):
+                accepted_counter = data[1] & 0x0F  # the monitor re-synchronises on these
+
+    check()
+    # The assertions ran (accepted frames, and accepted after an accepted one), and so did the refusals.
+    assert reached[Reason.OK] >= 50 and reached["in sequence"] >= 10, reached
+    assert reached[Reason.WRONG_CRC] >= 50 and reached[Reason.WRONG_SEQUENCE] >= 10, reached
