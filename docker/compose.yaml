@@ -25,6 +25,8 @@ services:
     network_mode: host
     cap_add:
       - NET_RAW
-    command: ["--interface", "socketcan", "--channel", "vcan0", "--realtime", "--scenario", "lane_change"]
+    # --dbc: the installed package does not carry the DBC; the image has it in /app/dbc.
+    command: ["--interface", "socketcan", "--channel", "vcan0", "--realtime", "--scenario", "lane_change",
+              "--dbc", "/app/dbc/hil.dbc"]
     depends_on:
       - controller
