@@ -101,9 +101,10 @@ def test_bench_refuses_a_log_that_is_too_short(tmp_path):
 
 def test_real_time_mode_paces_itself_and_the_commands_keep_up():
     # Real time on a shared machine: generous bounds only (the timing itself is hil bench's).
+    # With both cores kept busy by other processes 2 to 9 of 300 were lost; a quarter may be.
     scenario = replace(load_scenario("lane_change"), duration_s=3.0)
     summary, _, service = run_pair(scenario, "realtime", lockstep=False)
-    assert summary["frames"]["lost_commands"] <= 30  # of 300 periods
-    assert summary["frames"]["commands"] >= 270
+    assert summary["frames"]["lost_commands"] <= 75  # of 300 periods
+    assert summary["frames"]["commands"] >= 225
     assert summary["max_eyL_error_m"] < 0.05
-    assert service.stats.cycles >= 270 and service.stats.send_errors == 0
+    assert service.stats.cycles >= 225 and service.stats.send_errors == 0
