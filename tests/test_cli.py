@@ -201,6 +201,13 @@ def test_a_log_that_is_not_a_usable_can_log_is_a_user_error(tmp_path, capsys, na
     assert err.startswith("error: ") and f"{path}" in err and "Traceback" not in err
 
 
+@pytest.mark.parametrize("name, reason", [("missing.blf", "no such file"), (".", "not a file")])
+def test_a_log_that_is_no_file_is_named_with_the_reason(tmp_path, capsys, name, reason):
+    path = tmp_path / name
+    assert main(["bench", "--log", str(path), "-n", "1000"]) == 2
+    assert capsys.readouterr().err == f"error: cannot read the CAN log {path} (--log): {reason}\n"
+
+
 def test_bench_prints_its_figures_and_no_log_lines(capsys, caplog):
     caplog.set_level(logging.INFO)
     controller_log = logging.getLogger("hil.controller")

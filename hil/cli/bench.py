@@ -62,7 +62,8 @@ def run(args: argparse.Namespace) -> int:
     if args.json is not None:
         check_writable(args.json, "--json")
     if args.log is not None and not args.log.is_file():
-        raise UserError(f"cannot read the CAN log {args.log} (--log): no such file")
+        what = "not a file" if args.log.exists() else "no such file"
+        raise UserError(f"cannot read the CAN log {args.log} (--log): {what}")
     result = run_bench(args.cycles, model=args.plant, progress=print_progress, log=args.log)
     summary = result.summary()
     print(format_summary(summary))
