@@ -21,10 +21,12 @@ passed in.
 
 from __future__ import annotations
 
+import logging
 import resource
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -43,6 +45,12 @@ from plant.scenario import BUILTIN, Request
 STAGES = ("decode", "camera", "validity", "estimator", "reference", "mpc", "command", "status")
 PERCENTILES = (50, 90, 99, 99.9)
 WARM_UP_CYCLES = 200  # not counted: READY cycles and first touches
+MIN_CYCLES = 100  # fewer give no percentile worth the name
+# The plant's stream is a scenario of at most 7200 s (plant.scenario), 720 000
+# periods with the warm-up; the per-cycle arrays and the QPs kept for PIQP alone
+# take about 0.4 KiB a cycle, so the bound needs about 300 MiB (10**23 would
+# have asked numpy for zettabytes).
+MAX_CYCLES = 700_000
 PIQP_SAMPLE = 5  # every 5th QP is kept to time PIQP alone (all of them would dominate the memory figure)
 
 
@@ -95,8 +103,11 @@ class LogStream:
                 if msg.arbitration_id == camera:
                     self.periods.append((int(round((msg.timestamp - t0) * 1e9)), pending))
                     pending = []
-        except (OSError, ValueError) as err:
-            raise UserError(f"cannot read the CAN log {path}: {err}") from err
+        except Exception as err:
+            # python-can's readers raise whatever their parser meets in a random, empty or
+            # truncated file (struct.error, zlib.error, EOFError, IndexError, BLFParseError,
+            # UnicodeDecodeError, ...): any of them means this file is not a log we can replay.
+            raise UserError(f"cannot read the CAN log {path} (--log): {type(err).__name__}: {err}") from err
         if len(self.periods) <= WARM_UP_CYCLES + 100:
             raise UserError(f"{path}: {len(self.periods)} camera frames; at least {WARM_UP_CYCLES + 101} are needed")
         self._i = 0
@@ -120,6 +131,8 @@ class BenchResult:
     piqp_ns: np.ndarray  #: PIQP alone (Python calls of update + solve) on the same QPs
     piqp_own_ns: np.ndarray  #: PIQP's own run_time, as it reports it
     iterations: np.ndarray
+    deadline_misses: int  #: timed cycles whose command was not ready by the deadline
+    deadline_ms: float  #: from the camera frame's arrival, as the service's deadline guard counts it
     cpu_ns_per_cycle: float
     peak_rss_kib: int  #: of the whole process (controller, plant, the recorded timings)
     rss_growth_kib: int  #: peak during the timed loop minus peak before it
@@ -147,6 +160,8 @@ class BenchResult:
             "cpu_us_per_cycle": round(self.cpu_ns_per_cycle / 1e3, 2),
             "peak_rss_mib": round(self.peak_rss_kib / 1024, 1),
             "rss_growth_during_run_mib": round(self.rss_growth_kib / 1024, 1),
+            "deadline_ms": self.deadline_ms,
+            "deadline_misses": self.deadline_misses,
             "cycles_over_10ms": int((self.cycle_ns > 10_000_000).sum()),
             "targets": {
                 "cycle_p99_under_500us": bool(np.percentile(self.cycle_ns, 99) < 500_000),
@@ -186,44 +201,54 @@ def run_bench(
     critical_ns = np.zeros(total, dtype=np.int64)
     stage_ns = {s: np.full(total, -1, dtype=np.int64) for s in STAGES}
     iterations = np.zeros(total, dtype=np.int64)
+    missed = np.zeros(total, dtype=bool)
     recorded = []  # (mpc, vectors) of every solved tick, for PIQP alone
-    guard = DeadlineGuard(lambda frame: None, clock_ns)
+    deadline_ns = int(config.timing.deadline_ms * 1e6)
+    fallbacks: list[tuple[int, bytes]] = []  # what the guard sent instead of a late cycle's command
+    guard = DeadlineGuard(fallbacks.append, clock_ns)
     collector = QuietCollector(every_cycles=100)
     collector.__enter__()
     cpu_start = cpu_ns()
     try:
-        for k in range(total):
-            t_ns, frames = stream.period()
-            marks.clear()
-            start = clock_ns()
-            for frame_id, data in frames[:-1]:
-                controller.on_frame(frame_id, data, t_ns)
-            camera_in = clock_ns()
-            marks.append(("decode", camera_in))
-            controller.on_frame(*frames[-1], t_ns)  # the camera's frame comes last
-            marks.append(("camera", clock_ns()))
-            guard.arm(camera_in + 8_000_000, controller.fallback(t_ns))  # as the service does
-            result = controller.tick(t_ns)
-            if guard.finish() is not None:
-                raise RuntimeError("a cycle of the benchmark missed its deadline")
-            command_out = clock_ns()
-            marks.append(("command", command_out))
-            status = controller.status(cycle_time_us=int(cycle_ns[k - 1] // 1000) if k else 0, deadline_missed=False)
-            end = clock_ns()
-            marks.append(("status", end))
-            cycle_ns[k] = end - start
-            critical_ns[k] = command_out - camera_in
-            previous = start
-            for stage, t in marks:
-                stage_ns[stage][k] = t - previous
-                previous = t
-            iterations[k] = controller.iterations
-            if result.solved and k % PIQP_SAMPLE == 0:
-                recorded.append(controller.last_mpc.last_vectors())
-            stream.answer(result.frame, status)
-            collector.slack()  # untimed, as in the service: after the command is out
-            if progress is not None and k % 1000 == 999:
-                progress(k + 1, total)
+        with quiet_info("hil.controller"):  # a line per lane change and state would mix into the report
+            for k in range(total):
+                t_ns, frames = stream.period()
+                marks.clear()
+                start = clock_ns()
+                for frame_id, data in frames[:-1]:
+                    controller.on_frame(frame_id, data, t_ns)
+                camera_in = clock_ns()
+                marks.append(("decode", camera_in))
+                controller.on_frame(*frames[-1], t_ns)  # the camera's frame comes last
+                marks.append(("camera", clock_ns()))
+                guard.arm(camera_in + deadline_ns, controller.fallback(t_ns))  # as the service does
+                result = controller.tick(t_ns)
+                fallback = guard.finish()
+                command_out = clock_ns()
+                marks.append(("command", command_out))
+                # A late cycle is counted, as the service counts it, and the run goes on:
+                # a benchmark reports its misses instead of stopping at the first one.
+                missed[k] = fallback is not None or command_out - camera_in > deadline_ns
+                if fallback is not None:
+                    controller.fallback_sent(fallback)
+                command_frame = fallbacks.pop() if fallback is not None else result.frame
+                previous_us = int(cycle_ns[k - 1] // 1000) if k else 0
+                status = controller.status(cycle_time_us=previous_us, deadline_missed=bool(missed[k]))
+                end = clock_ns()
+                marks.append(("status", end))
+                cycle_ns[k] = end - start
+                critical_ns[k] = command_out - camera_in
+                previous = start
+                for stage, t in marks:
+                    stage_ns[stage][k] = t - previous
+                    previous = t
+                iterations[k] = controller.iterations
+                if result.solved and k % PIQP_SAMPLE == 0:
+                    recorded.append(controller.last_mpc.last_vectors())
+                stream.answer(command_frame, status)
+                collector.slack()  # untimed, as in the service: after the command is out
+                if progress is not None and k % 1000 == 999:
+                    progress(k + 1, total)
     finally:
         collector.__exit__()
         guard.stop()
@@ -239,10 +264,25 @@ def run_bench(
         piqp_ns=piqp_ns,
         piqp_own_ns=piqp_own,
         iterations=iterations[keep],
+        deadline_misses=int(missed[keep].sum()),
+        deadline_ms=config.timing.deadline_ms,
         cpu_ns_per_cycle=cpu,
         peak_rss_kib=peak_rss_kib,
         rss_growth_kib=peak_rss_kib - rss_start_kib,
     )
+
+
+@contextmanager
+def quiet_info(name: str) -> Iterator[None]:
+    """Raise logger ``name`` to WARNING for a while, then restore its level:
+    a benchmark's output is its figures; warnings still get through."""
+    logger = logging.getLogger(name)
+    level = logger.level
+    logger.setLevel(max(logging.WARNING, logger.getEffectiveLevel()))
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
 
 
 def time_piqp_alone(recorded, clock_ns) -> tuple[np.ndarray, np.ndarray]:

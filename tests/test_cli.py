@@ -1,11 +1,18 @@
 import json
+import logging
+import os
+import random
+import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import pytest
 
 from hil.cli.main import main
 
+ROOT = Path(__file__).resolve().parents[1]
 EXPECTED_CASE_KEYS = {
     "np1", "np2", "nn", "n_vars", "n_constraints", "horizon_s", "rms_eyL_error_m", "max_eyL_error_m",
     "rms_epsi_error_rad", "max_abs_steer_rad", "steer_saturated_s", "solve_us", "qp_failures",
@@ -70,3 +77,186 @@ def test_unknown_case_is_rejected_by_the_parser(capsys):
         main(["paper", "--case", "Z"])
     assert exc.value.code == 2
     assert "invalid choice: 'Z'" in capsys.readouterr().err
+
+
+# --- output paths are checked before the run, in the order they are made ---------------------------
+
+RUN_ARGS = {"bench": ["bench", "-n", "100"], "demo": ["demo", "--in-process"], "paper": ["paper", "--case", "A"]}
+
+
+@pytest.fixture
+def no_run(monkeypatch):
+    """Each command's run fails the test: the mistake must be found before it."""
+
+    def started(*args, **kwargs):
+        raise AssertionError("the run started before the paths were checked")
+
+    for target in ("hil.cli.bench.run_bench", "hil.cli.demo.run_in_process", "hil.cli.demo.run_two_processes"):
+        monkeypatch.setattr(target, started)
+    monkeypatch.setattr("hil.cli.paper.simulate", started)
+
+
+@pytest.fixture
+def unwritable_dir(tmp_path):
+    """A directory nobody may create files in; root ignores permission bits, but not procfs."""
+    if os.geteuid() == 0:
+        return Path("/proc")
+    locked = tmp_path / "locked"
+    locked.mkdir(mode=0o500)
+    return locked
+
+
+@pytest.mark.parametrize("command", RUN_ARGS)
+def test_json_that_is_a_directory_is_refused_before_the_run(no_run, tmp_path, capsys, command):
+    assert main([*RUN_ARGS[command], "--json", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err == f"error: cannot write {tmp_path} (--json): it is a directory\n"
+
+
+@pytest.mark.parametrize("command", RUN_ARGS)
+def test_json_in_an_unwritable_directory_is_refused_before_the_run(no_run, unwritable_dir, capsys, command):
+    assert main([*RUN_ARGS[command], "--json", str(unwritable_dir / "hil-test.json")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: cannot write {unwritable_dir / 'hil-test.json'} (--json): ")
+
+
+@pytest.mark.parametrize("command", ["demo", "paper"])
+def test_out_directory_that_cannot_be_written_into_is_refused_before_the_run(no_run, unwritable_dir, capsys, command):
+    assert main([*RUN_ARGS[command], "--out", str(unwritable_dir)]) == 2
+    assert capsys.readouterr().err.startswith(f"error: cannot write into output directory {unwritable_dir} (--out)")
+
+
+def test_paper_json_inside_the_out_directory_that_it_creates(tmp_path):
+    pytest.importorskip("matplotlib")
+    out = tmp_path / "new"
+    assert main(["paper", "--case", "A", "--out", str(out), "--json", str(out / "paper.json")]) == 0
+    assert set(json.loads((out / "paper.json").read_text())["cases"]) == {"A"}
+
+
+# --- hil bench: its options and its output -----------------------------------------------------------
+
+
+@pytest.mark.parametrize("text, cycles", [("2000", 2000), ("100_000", 100_000), ("1e5", 100_000), ("2.5e3", 2500)])
+def test_cycles_are_read_as_a_user_types_them(text, cycles):
+    from hil.cli.bench import cycle_count
+
+    assert cycle_count(text) == cycles
+
+
+@pytest.mark.parametrize("text", ["1.5", "nan", "inf", "1e400", "ten", ""])
+def test_cycles_that_are_no_whole_number_are_refused_by_the_parser(capsys, text):
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", "-n", text])
+    assert exc.value.code == 2
+    assert "argument -n/--cycles: not a" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("text", ["1e7", "100000000000000000000000", "1e23", "99", "-5"])
+def test_cycles_out_of_bounds_are_a_user_error_that_names_the_option(no_run, capsys, text):
+    assert main(["bench", "-n", text]) == 2
+    assert capsys.readouterr().err.startswith("error: --cycles must be between 100 and 700000")
+
+
+def _blf_of_camera_frames(path: Path, count: int) -> bytes:
+    import can
+
+    with can.Logger(str(path)) as log:
+        for i in range(count):
+            log.on_message_received(can.Message(timestamp=i * 0.01, arbitration_id=0x120, data=bytes(8)))
+    return path.read_bytes()
+
+
+def _bad_logs(tmp_path: Path) -> dict[str, bytes]:
+    noise = random.Random(9).randbytes(5000)
+    blf = _blf_of_camera_frames(tmp_path / "good.blf", 400)
+    corrupt = bytearray(blf)
+    corrupt[len(blf) // 2] ^= 0xFF  # inside the zlib stream of a container
+    return {
+        "empty.blf": b"",
+        "random.blf": noise,
+        "text.blf": b"hello\n",
+        "truncated_header.blf": blf[:50],
+        "truncated.blf": blf[: len(blf) // 2],
+        "corrupt.blf": bytes(corrupt),
+        "empty.log": b"",
+        "random.log": noise,
+        "garbage.log": b"garbage line\n",
+        "empty.asc": b"",
+        "random.asc": noise,
+    }
+
+
+BAD_LOGS = [
+    "empty.blf", "random.blf", "text.blf", "truncated_header.blf", "truncated.blf", "corrupt.blf",
+    "empty.log", "random.log", "garbage.log", "empty.asc", "random.asc",
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("name", BAD_LOGS)
+def test_a_log_that_is_not_a_usable_can_log_is_a_user_error(tmp_path, capsys, name):
+    path = tmp_path / name
+    path.write_bytes(_bad_logs(tmp_path)[name])
+    assert main(["bench", "--log", str(path), "-n", "1000"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and f"{path}" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("name, reason", [("missing.blf", "no such file"), (".", "not a file")])
+def test_a_log_that_is_no_file_is_named_with_the_reason(tmp_path, capsys, name, reason):
+    path = tmp_path / name
+    assert main(["bench", "--log", str(path), "-n", "1000"]) == 2
+    assert capsys.readouterr().err == f"error: cannot read the CAN log {path} (--log): {reason}\n"
+
+
+def test_bench_prints_its_figures_and_no_log_lines(capsys, caplog):
+    caplog.set_level(logging.INFO)
+    controller_log = logging.getLogger("hil.controller")
+    level = controller_log.level
+    assert main(["bench", "-n", "1000"]) == 0  # 12 s of the stream: one lane change, READY and ACTIVE
+    out = capsys.readouterr().out
+    assert "1000 cycles" in out and "deadline misses (EPS_CMD later than 8 ms" in out
+    assert not [r for r in caplog.records if r.name == "hil.controller" and r.levelno < logging.WARNING]
+    assert controller_log.level == level  # restored after the run
+
+
+# --- Ctrl-C ------------------------------------------------------------------------------------------
+
+
+def test_ctrl_c_while_the_parser_is_built_is_an_interrupt_not_a_traceback(monkeypatch, capsys):
+    # Building the parser imports numpy, PIQP, cantools: a second in which Ctrl-C is likely.
+    def interrupted(sub):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("hil.cli.bench.add_subparser", interrupted)
+    try:
+        status = main(["bench"])
+    except KeyboardInterrupt:  # caught here, or pytest would take it for the user's and stop the session
+        pytest.fail("KeyboardInterrupt escaped hil's main()")
+    assert status == 130
+    assert capsys.readouterr().err == "error: interrupted\n"
+
+
+@pytest.mark.parametrize("delay_s", [0.3, 1.5])
+@pytest.mark.parametrize("command", [["bench", "-n", "100000"], ["demo", "--in-process"], ["paper"]])
+def test_ctrl_c_during_start_up_ends_in_error_interrupted(tmp_path, command, delay_s):
+    # SIGINT's default action is restored in the child: a shell without job control
+    # (CI, `make test &`) starts it ignored, and Python then never raises KeyboardInterrupt.
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    child = subprocess.Popen(
+        [sys.executable, "-m", "hil", *command],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+    time.sleep(delay_s)  # start-up takes seconds (imports, speed schedule, PIQP warm-up), longer under load
+    child.send_signal(signal.SIGINT)
+    _, err = child.communicate(timeout=120)
+    assert "Traceback" not in err and err.splitlines()[-1] == "error: interrupted"
+    # 130, or killed by SIGINT after that message, which a shell reports as 130 too: CPython 3.11
+    # remembers a KeyboardInterrupt that passed through exec() of a string (dataclasses and
+    # namedtuple do that while modules import) as unhandled, even when it was caught, and then
+    # ends the process with SIGINT, as it does for a real unhandled one.
+    assert child.returncode in (130, -signal.SIGINT)

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
-from hil.bench import PERCENTILES, STAGES, print_progress, run_bench
+from hil.bench import MAX_CYCLES, MIN_CYCLES, PERCENTILES, STAGES, print_progress, run_bench
 from hil.errors import UserError
+from hil.paths import check_writable
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
@@ -20,7 +22,13 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
             "cycle and of each stage, PIQP alone on the same QPs, CPU time per cycle and peak memory."
         ),
     )
-    p.add_argument("-n", "--cycles", type=int, default=100_000, help="cycles to time (default 100000)")
+    p.add_argument(
+        "-n",
+        "--cycles",
+        type=cycle_count,
+        default=100_000,
+        help=f"cycles to time, {MIN_CYCLES} to {MAX_CYCLES}; 1e5 and 100_000 are read too (default 100000)",
+    )
     p.add_argument("--plant", choices=("linear", "nonlinear"), default="linear", help="plant model of the stream")
     p.add_argument(
         "--log", type=Path, metavar="PATH", help="replay the frames of a CAN log (.log/.asc/.blf) instead, open loop"
@@ -29,13 +37,33 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def cycle_count(text: str) -> int:
+    """``--cycles`` as a user types it: ``100000``, ``100_000`` or ``1e5``
+    (a float is taken when it is a whole number)."""
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of cycles: {text!r}") from None
+    if not (math.isfinite(value) and value == int(value)):
+        raise argparse.ArgumentTypeError(f"not a whole number of cycles: {text!r}")
+    return int(value)
+
+
 def run(args: argparse.Namespace) -> int:
-    if args.cycles < 100:
-        raise UserError("--cycles must be at least 100")
-    if args.json is not None and not args.json.parent.is_dir():
-        raise UserError(f"cannot write {args.json}: directory {args.json.parent} does not exist")
+    if not MIN_CYCLES <= args.cycles <= MAX_CYCLES:
+        raise UserError(
+            f"--cycles must be between {MIN_CYCLES} and {MAX_CYCLES} (the plant's stream is at most a "
+            f"2-hour scenario, and every cycle keeps its timings in memory), got {args.cycles}"
+        )
+    if args.json is not None:
+        check_writable(args.json, "--json")
     if args.log is not None and not args.log.is_file():
-        raise UserError(f"{args.log}: no such file")
+        what = "not a file" if args.log.exists() else "no such file"
+        raise UserError(f"cannot read the CAN log {args.log} (--log): {what}")
     result = run_bench(args.cycles, model=args.plant, progress=print_progress, log=args.log)
     summary = result.summary()
     print(format_summary(summary))
@@ -69,7 +97,8 @@ def format_summary(s: dict) -> str:
         f"CPU {s['cpu_us_per_cycle']:.1f} us per cycle (with the stream's source); "
         f"peak RSS {s['peak_rss_mib']:.0f} MiB "
         f"(+{s['rss_growth_during_run_mib']:.1f} MiB during the run)",
-        f"cycles over 10 ms: {s['cycles_over_10ms']}",
+        f"deadline misses (EPS_CMD later than {s['deadline_ms']:g} ms after the camera frame): "
+        f"{s['deadline_misses']}; cycles over 10 ms: {s['cycles_over_10ms']}",
         "targets: " + ", ".join(f"{name} {'met' if ok else 'MISSED'}" for name, ok in t.items()),
     ]
     return "\n".join(rows)

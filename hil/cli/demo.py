@@ -21,6 +21,7 @@ from hil.bus import host_has_vcan, open_bus
 from hil.config import ControllerConfig, EstimatorConfig
 from hil.controller import Controller, warm_up
 from hil.errors import UserError
+from hil.paths import check_writable, make_output_dir
 from hil.service import Service
 from hil.vehicle import PRESETS
 from plant.emulator import Emulator
@@ -81,13 +82,11 @@ def run(args: argparse.Namespace) -> int:
     if args.fault:
         scenario = replace(scenario, faults=scenario.faults + tuple(parse_fault(f) for f in args.fault))
     out = args.out
+    # In the order they are made: --json may lie inside the --out directory.
     if out is not None:
-        try:
-            out.mkdir(parents=True, exist_ok=True)
-        except OSError as err:
-            raise UserError(f"cannot create output directory {out}: {err.strerror}") from err
-    if args.json is not None and not args.json.parent.is_dir():
-        raise UserError(f"cannot write {args.json}: directory {args.json.parent} does not exist")
+        make_output_dir(out, "--out")
+    if args.json is not None:
+        check_writable(args.json, "--json")
     if not args.in_process and host_has_vcan(args.channel):
         print(f"{args.channel} found: plant and controller run as two processes on SocketCAN")
         faults = [arg for f in args.fault for arg in ("--fault", f)]
@@ -128,9 +127,7 @@ def run_pair(
     service = Service(controller, ctrl_bus, lockstep=lockstep)
     thread = threading.Thread(target=service.run, args=(stop,), name="controller", daemon=True)
     thread.start()
-    import can
-
-    logger = can.Logger(str(log_path)) if log_path is not None else None
+    logger = open_can_log(log_path, channel) if log_path is not None else None
     emulator = Emulator(scenario, controller.matrix, keep_series=keep_series)
     try:
         summary = PlantNode(emulator, plant_bus, lockstep=lockstep, logger=logger).run()
@@ -142,6 +139,19 @@ def run_pair(
         ctrl_bus.shutdown()
         plant_bus.shutdown()
     return summary, emulator, service
+
+
+def open_can_log(path: Path, channel: str):
+    """A python-can logger for the demo's one bus, all frames under one channel name.
+
+    The received frames carry the virtual bus's ``channel``; the plant's own
+    have none, and the candump writer would name them ``vcan0``: its default
+    channel is set to the bus's instead."""
+    import can
+
+    if path.suffix == ".log":
+        return can.Logger(str(path), channel=channel)
+    return can.Logger(str(path))
 
 
 def run_in_process(scenario, out: Path | None, channel: str = "hil-demo") -> tuple[dict, Path]:
