@@ -31,7 +31,13 @@ def check_writable(path: Path, what: str) -> None:
     existed = path.exists()
     try:
         # O_NONBLOCK: a FIFO without a reader is an error now, not a hang.
-        os.close(os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NONBLOCK, 0o666))
+        fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NONBLOCK, 0o666)
+        try:
+            # Writing nothing changes no file, but is refused where a write would
+            # be: /proc's files open for writing even for root, then fail (EIO).
+            os.write(fd, b"")
+        finally:
+            os.close(fd)
     except OSError as err:
         raise UserError(f"cannot write {path} ({what}): {err.strerror}") from err
     if not existed:

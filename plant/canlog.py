@@ -13,9 +13,15 @@ from hil.errors import UserError
 FLUSH_INTERVAL_S = 1.0  #: wall time between flushes of the CAN log
 
 
-def open_log(path: Path) -> can.Listener:
-    """A python-can writer for ``path``, by its suffix (``.log``, ``.asc``, ``.blf``)."""
+def open_log(path: Path, channel: str | None = None) -> can.Listener:
+    """A python-can writer for ``path``, by its suffix (``.log``, ``.asc``, ``.blf``).
+
+    The frames received carry the bus's channel; the plant's own have none, and
+    the candump writer would name them ``vcan0``: with ``channel`` it names
+    them as the bus is named, so one bus has one channel in the log."""
     try:
+        if channel is not None and path.suffix == ".log":
+            return can.Logger(str(path), channel=channel)
         return can.Logger(str(path))
     except OSError as err:
         raise UserError(f"cannot write {path}: {err.strerror or err}") from None

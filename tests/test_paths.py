@@ -2,6 +2,7 @@
 
 import os
 import threading
+from pathlib import Path
 
 import pytest
 
@@ -65,3 +66,12 @@ def test_an_output_directory_under_a_file_is_refused(tmp_path):
     (tmp_path / "file").write_text("")
     with pytest.raises(UserError, match=r"cannot create output directory .*\(--out\)"):
         make_output_dir(tmp_path / "file" / "figs", "--out")
+
+
+def test_a_file_that_opens_for_writing_but_cannot_be_written_is_refused():
+    # /proc's files open for writing even for root, then refuse the write.
+    proc = Path("/proc/version")
+    if not proc.exists():
+        pytest.skip("needs Linux's /proc")
+    with pytest.raises(UserError, match=r"cannot write /proc/version \(--json\)"):
+        check_writable(proc, "--json")

@@ -64,7 +64,7 @@ def test_an_output_that_is_a_directory_is_refused_before_the_run(tmp_path, capsy
     folder.mkdir()
     assert plant_main([*RUN, option, str(folder)]) == 2
     captured = capsys.readouterr()
-    assert captured.err == f"error: cannot write {folder}: it is a directory\n"
+    assert captured.err == f"error: cannot write {folder} ({option}): it is a directory\n"
     assert captured.out == ""  # refused before the run, not after it
 
 
@@ -75,7 +75,7 @@ def test_an_output_that_cannot_be_written_is_refused_before_the_run(capsys, opti
         pytest.skip("needs Linux's /proc")
     assert plant_main([*RUN, option, str(unwritable)]) == 2
     captured = capsys.readouterr()
-    assert captured.err.startswith(f"error: cannot write {unwritable}: ") and captured.out == ""
+    assert captured.err.startswith(f"error: cannot write {unwritable} ({option}): ") and captured.out == ""
     assert unwritable.read_text()  # untouched
 
 

@@ -263,11 +263,12 @@ def test_plant_run_on_a_lost_bus_writes_its_summary_and_says_error(tmp_path, cap
     import functools
 
     import plant.cli
+    import plant.run
     from plant.node import PlantNode
 
     bus = FailingBus(FakeClock(), fail_at=0.5, error=OSError(100, "Network is down"))
-    monkeypatch.setattr(plant.cli, "open_bus", lambda kwargs: bus)
-    monkeypatch.setattr(plant.cli, "PlantNode", functools.partial(PlantNode, clock=bus.clock))
+    monkeypatch.setattr(plant.run, "open_bus", lambda kwargs: bus)
+    monkeypatch.setattr(plant.run, "PlantNode", functools.partial(PlantNode, clock=bus.clock))
     summary = tmp_path / "s.json"
     code = plant.cli.main(["run", "--json", str(summary), "--series", str(tmp_path / "s.csv")])
     captured = capsys.readouterr()
@@ -282,6 +283,7 @@ def test_a_lost_bus_and_a_failed_output_are_both_reported(tmp_path, capsys, monk
     import functools
 
     import plant.cli
+    import plant.run
     from plant.emulator import Emulator
     from plant.node import PlantNode
 
@@ -289,8 +291,8 @@ def test_a_lost_bus_and_a_failed_output_are_both_reported(tmp_path, capsys, monk
         raise OSError(28, "No space left on device")
 
     bus = FailingBus(FakeClock(), fail_at=0.5, error=OSError(100, "Network is down"))
-    monkeypatch.setattr(plant.cli, "open_bus", lambda kwargs: bus)
-    monkeypatch.setattr(plant.cli, "PlantNode", functools.partial(PlantNode, clock=bus.clock))
+    monkeypatch.setattr(plant.run, "open_bus", lambda kwargs: bus)
+    monkeypatch.setattr(plant.run, "PlantNode", functools.partial(PlantNode, clock=bus.clock))
     monkeypatch.setattr(Emulator, "write_series", disk_full)
     assert plant.cli.main(["run", "--json", str(tmp_path / "s.json"), "--series", str(tmp_path / "s.csv")]) == 2
     last = capsys.readouterr().err.splitlines()[-1]

@@ -24,6 +24,7 @@ from hil.errors import UserError
 from hil.paths import check_writable, make_output_dir
 from hil.service import Service
 from hil.vehicle import PRESETS
+from plant.canlog import open_log
 from plant.emulator import Emulator
 from plant.faults import parse_fault
 from plant.node import PlantNode
@@ -94,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         print("no vcan0 on this host: plant and controller run in this process on python-can's virtual bus")
         summary, series = run_in_process(scenario, out)
-    from plant.cli import format_summary
+    from plant.run import format_summary
 
     print(format_summary(summary))
     if args.json is not None:
@@ -127,7 +128,7 @@ def run_pair(
     service = Service(controller, ctrl_bus, lockstep=lockstep)
     thread = threading.Thread(target=service.run, args=(stop,), name="controller", daemon=True)
     thread.start()
-    logger = open_can_log(log_path, channel) if log_path is not None else None
+    logger = open_log(log_path, channel) if log_path is not None else None
     emulator = Emulator(scenario, controller.matrix, keep_series=keep_series)
     try:
         summary = PlantNode(emulator, plant_bus, lockstep=lockstep, logger=logger).run()
@@ -139,19 +140,6 @@ def run_pair(
         ctrl_bus.shutdown()
         plant_bus.shutdown()
     return summary, emulator, service
-
-
-def open_can_log(path: Path, channel: str):
-    """A python-can logger for the demo's one bus, all frames under one channel name.
-
-    The received frames carry the virtual bus's ``channel``; the plant's own
-    have none, and the candump writer would name them ``vcan0``: its default
-    channel is set to the bus's instead."""
-    import can
-
-    if path.suffix == ".log":
-        return can.Logger(str(path), channel=channel)
-    return can.Logger(str(path))
 
 
 def run_in_process(scenario, out: Path | None, channel: str = "hil-demo") -> tuple[dict, Path]:
