@@ -35,4 +35,8 @@ def test_the_papers_figures_are_as_recorded():
     assert now.keys() == RECORDED["paper"].keys()
     for case, figures in now.items():
         for key, value in figures.items():
-            assert value == pytest.approx(RECORDED["paper"][case][key], rel=1e-9, abs=1e-12), (case, key)
+            then = RECORDED["paper"][case][key]
+            if isinstance(value, float):
+                assert value == pytest.approx(then, rel=1e-9, abs=1e-12), (case, key)
+            else:  # the saturation intervals (to 0.01 s) and counts
+                assert value == then, (case, key)
