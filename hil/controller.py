@@ -1,20 +1,11 @@
 """The controller's pure core: frames in, commands out, time as an argument.
 
 ``on_frame`` takes every received frame; ``tick`` runs one control cycle
-(validity verdict, state machine, estimator, reference preview, MPC, limits)
-and returns the ``EPS_CMD`` frame; ``status`` returns ``CTRL_STATUS`` once the
-shell knows how long the cycle took. No bus, no clock, no sleeping here.
-
-States (published in CTRL_STATUS):
-
-- INIT: waiting for valid inputs and a ready EPS; no request.
-- READY: inputs valid; the MPC runs (warm-up) but no request is made until
-  ``ready_cycles`` valid cycles in a row have passed.
-- ACTIVE: the MPC's command is requested.
-- DEGRADED: inputs became invalid while ACTIVE: the last request is held for
-  ``hold_cycles``, then ramped to zero within the rate limit, then the request
-  flag goes off and the state is INIT.
-- FAULT: an internal error; no request until restart.
+(validity verdict, estimator, reference preview, MPC, the state machine's one
+update, limits) and returns the ``EPS_CMD`` frame; ``status`` returns
+``CTRL_STATUS`` once the shell knows how long the cycle took. No bus, no clock,
+no sleeping here. The states and their transitions are in
+:mod:`hil.supervisor`.
 
 The steer angle and rate limits are applied to every command whatever its
 source, and a command is never NaN or Inf (:func:`hil.limits.limit_steer`).
@@ -41,6 +32,7 @@ from hil.mpc import Plan
 from hil.reference import TargetFollower
 from hil.schedule import SpeedSchedule
 from hil.shaping import SteerLimits, shape
+from hil.supervisor import Mode, Supervisor, Tick
 from hil.tables import ConfigError
 
 log = logging.getLogger(__name__)
@@ -106,10 +98,7 @@ class Controller:
             min(-config.mpc.y_min[0], config.mpc.y_max[0]),
         )
 
-        self.state = ControllerState.INIT
-        self.reason = 0
-        self._valid_run = 0
-        self._degraded_for = 0
+        self.supervisor = Supervisor(config.timing.ready_cycles, config.timing.hold_cycles)
         self._command = SteerCommand(0.0, False)
         self._command_ns: int | None = None  #: when the last command was made
         self._tick_ns: int | None = None  #: time of the last tick
@@ -242,28 +231,24 @@ class Controller:
 
     def _fault(self) -> TickResult:
         """FAULT until restart: no request, the safe command now."""
-        self.state = ControllerState.FAULT
-        self.reason = REASON_INTERNAL_FAULT
+        self.supervisor.fault(REASON_INTERNAL_FAULT)
         self._command = SteerCommand(0.0, False)
         return TickResult(self.codec.encode(self._command), self._command, self.state, self.reason, False)
 
     def _tick(self, t_ns: int) -> TickResult:
-        if self.state is ControllerState.FAULT:
+        if self.supervisor.state is ControllerState.FAULT:
             return self._send(SteerCommand(0.0, False), False, t_ns)
         verdict = self.inputs.verdict(t_ns)
         eps = self.inputs.latest("EPS_STATUS")
         cam = self.inputs.latest("CAM_LANE")
         imu = self.inputs.latest("IMU")
         speed = self.inputs.latest("VEH_SPEED")
-
         reason = self._input_reason(verdict, eps, speed)
-        inputs_ok = reason == 0
-        self._advance_state(inputs_ok, reason)
         mark = self._mark
         if mark is not None:
             mark("validity")
 
-        solved = cannot_follow = False
+        solved = cannot_follow = qp_failed = plan_exhausted = False
         u_req = self._command.angle_rad
         if cam is not None and imu is not None and speed is not None:
             op = self.schedule.at(speed.speed_mps)
@@ -271,15 +256,15 @@ class Controller:
             camera = (cam.lat_offset_m, cam.heading_err_rad) if self._camera_new else None
             x0 = self.estimator.update(op.model, op.gain, camera, imu.yaw_rate_rps, psi_dot_d)
             self._camera_new = False
-            if self.estimator.implausible and inputs_ok:
+            if self.estimator.implausible and reason == 0:
                 # A stuck or drifting sensor passes every frame check: only the
                 # model can tell. Blame it, and do not steer on it this cycle.
                 name = "CAM_LANE" if self.estimator.suspect == 0 else "IMU"
                 self.inputs.monitors[name].mark_implausible()
-                self._advance_state(False, 16 * REQUIRED.index(name) + int(Reason.IMPLAUSIBLE))
+                reason = 16 * REQUIRED.index(name) + int(Reason.IMPLAUSIBLE)
             if mark is not None:
                 mark("estimator")
-            if self.state in (ControllerState.READY, ControllerState.ACTIVE):
+            if self.supervisor.solves(reason == 0):
                 t_s = t_ns * 1e-9
                 preview = self.target.outputs(t_s + self._offsets_s, op.speed_mps, self.config.lookahead_m)
                 u_prev = self.estimator.last_command
@@ -296,23 +281,37 @@ class Controller:
                     self._plan, self._plan_age = Plan(op.mpc.horizon, u_prev, sol.du), 0
                     u_req = sol.u0
                 else:
+                    qp_failed = True
                     self.fallbacks += 1
                     self._plan_age += 1
+                    plan_exhausted = self._plan_age > op.mpc.horizon.span_steps
                     u_req = self._plan.input_at(self._plan_age) if self._plan is not None else u_prev
-                    if self.state is ControllerState.ACTIVE:
-                        self.reason = REASON_QP_FALLBACK
-                        if self._plan_age > op.mpc.horizon.span_steps:  # the plan has run out
-                            self._advance_state(False, REASON_QP_FALLBACK)
 
         self._report_limited(t_ns * 1e-9, cannot_follow)
-        if self.state is ControllerState.ACTIVE:
-            command = SteerCommand(u_req, True)
-        elif self.state is ControllerState.DEGRADED:
-            command = self._degrade()
-        else:
+        mode = self.supervisor.update(
+            Tick(reason, qp_failed, plan_exhausted, REASON_QP_FALLBACK, self._command.angle_rad)
+        )
+        return self._send(self._command_for(mode, u_req, eps), solved, t_ns)
+
+    def _command_for(self, mode: Mode, u_req: float, eps) -> SteerCommand:
+        if mode is Mode.STEER:
+            return SteerCommand(u_req, True)
+        if mode is Mode.HOLD:
+            return SteerCommand(self._command.angle_rad, True)
+        if mode is Mode.RAMP:
+            return SteerCommand(0.0, True)  # limit_steer turns this into one rate-limited step
+        if mode is Mode.PASSIVE:
             # Not steering: the EPS follows the driver, so the MPC's u(k-1) is the wheel angle.
-            command = SteerCommand(eps.steer_angle_rad if eps is not None else 0.0, False)
-        return self._send(command, solved, t_ns)
+            return SteerCommand(eps.steer_angle_rad if eps is not None else 0.0, False)
+        return SteerCommand(0.0, False)  # RELEASE, FAULT
+
+    @property
+    def state(self) -> ControllerState:
+        return self.supervisor.state
+
+    @property
+    def reason(self) -> int:
+        return self.supervisor.reason
 
     def _report_limited(self, t_s: float, cannot_follow: bool) -> None:
         """CTRL_STATUS.Limited: a request refused or shaped to the limits (while
@@ -338,39 +337,6 @@ class Controller:
         if abs(eps.driver_torque_nm) > DRIVER_OVERRIDE_NM:
             return REASON_DRIVER_OVERRIDE
         return 0
-
-    def _advance_state(self, inputs_ok: bool, reason: int) -> None:
-        previous = self.state
-        if inputs_ok:
-            self._valid_run += 1
-            # DEGRADED finishes its ramp-out first (see _degrade), then INIT -> READY.
-            if self.state is ControllerState.INIT:
-                self.state = ControllerState.READY
-                self._valid_run = 1
-            if self.state is ControllerState.READY and self._valid_run > self.config.timing.ready_cycles:
-                self.state = ControllerState.ACTIVE
-        else:
-            self._valid_run = 0
-            if self.state is ControllerState.ACTIVE:
-                self.state = ControllerState.DEGRADED
-                self._degraded_for = 0
-            elif self.state is ControllerState.READY:
-                self.state = ControllerState.INIT
-        self.reason = reason
-        if self.state is not previous:
-            log.info("state %s -> %s (reason %d)", previous.name, self.state.name, reason)
-
-    def _degrade(self) -> SteerCommand:
-        """Hold the last request, then ramp it out at the rate limit, then release."""
-        self._degraded_for += 1
-        last = self._command.angle_rad
-        if self._degraded_for <= self.config.timing.hold_cycles:
-            return SteerCommand(last, True)
-        if abs(last) > 1e-12:
-            return SteerCommand(0.0, True)  # limit_steer turns this into one rate-limited step
-        self.state = ControllerState.INIT
-        log.info("state DEGRADED -> INIT (request ramped out)")
-        return SteerCommand(0.0, False)
 
     def _rate_step(self, t_ns: int) -> float:
         """The largest steer change allowed at ``t_ns``: the rate limit holds
