@@ -149,7 +149,7 @@ class Controller:
                 self.early_camera_frames += 1
                 return False
             return True
-        if decoded.name == "LAT_REQUEST" and self.inputs.monitors["LAT_REQUEST"].status(t_ns) is Reason.OK:
+        if decoded.name == "LAT_REQUEST" and self.inputs.status("LAT_REQUEST", t_ns) is Reason.OK:
             # Only a valid message is acted on: a frame inside the message's
             # recovery (after a fault, before recover_frames good ones) is not.
             self._take_request(decoded.record, t_ns * 1e-9)
@@ -260,7 +260,7 @@ class Controller:
                 # A stuck or drifting sensor passes every frame check: only the
                 # model can tell. Blame it, and do not steer on it this cycle.
                 name = "CAM_LANE" if self.estimator.suspect == 0 else "IMU"
-                self.inputs.monitors[name].mark_implausible()
+                self.inputs.blame(name)
                 reason = 16 * REQUIRED.index(name) + int(Reason.IMPLAUSIBLE)
             if mark is not None:
                 mark("estimator")

@@ -53,11 +53,6 @@ class LateralEstimator:
         #: Which measurement left the gate last: 0 camera (e_yL, e_psi), 1 IMU (psi_dot), or None.
         self.suspect: int | None = None
 
-    def reset(self) -> None:
-        self.x = np.zeros(N_STATES)
-        self.initialised = False
-        self._commands.extend([0.0] * self._commands.maxlen)
-
     @property
     def implausible(self) -> bool:
         """Several measurements in a row were far from the prediction."""

@@ -20,7 +20,6 @@ N_STATES = 4
 N_OUTPUTS = 3
 #: Rows of the identity that the camera (e_yL, e_psi) and the IMU (psi_dot) see.
 OUTPUT_ROWS = (0, 2, 3)
-OUTPUT_NAMES = ("e_yL", "e_psi", "psi_dot")
 
 MIN_SPEED_MPS = 1.0  # below this the 1/Vx terms of the tyre model blow up
 

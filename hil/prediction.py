@@ -71,17 +71,13 @@ class Horizon:
 
 @dataclass(frozen=True)
 class LiftedPrediction:
-    """Lifted prediction matrices of eq. 5, for outputs (``Y``) and states (``X``)."""
+    """Lifted prediction matrices of eq. 5 for the outputs ``Y``."""
 
     horizon: Horizon
     Psi: np.ndarray  #: (3 NP, 4)
     Theta: np.ndarray  #: (3 NP, NP)
     Gamma: np.ndarray  #: (3 NP,)
     Xi: np.ndarray  #: (3 NP,)
-    Psi_x: np.ndarray  #: (4 NP, 4), the same for the full state
-    Theta_x: np.ndarray  #: (4 NP, NP)
-    Gamma_x: np.ndarray  #: (4 NP,)
-    Xi_x: np.ndarray  #: (4 NP,)
 
     def predict(self, x: np.ndarray, du: np.ndarray, u_prev: float, psi_dot_d: float = 0.0) -> np.ndarray:
         """Outputs at the predicted points, shape ``(NP, 3)``."""
@@ -115,19 +111,11 @@ def lift(fine: DiscreteModel, horizon: Horizon) -> LiftedPrediction:
         rows_g.append(pg)
         rows_q.append(pq)
 
-    Psi_x = np.vstack(rows_x)
-    Theta_x = np.vstack(rows_u)
-    Gamma_x = np.concatenate(rows_g)
-    Xi_x = np.concatenate(rows_q)
     C_lift = np.kron(np.eye(npts), fine.C)
     return LiftedPrediction(
         horizon=horizon,
-        Psi=C_lift @ Psi_x,
-        Theta=C_lift @ Theta_x,
-        Gamma=C_lift @ Gamma_x,
-        Xi=C_lift @ Xi_x,
-        Psi_x=Psi_x,
-        Theta_x=Theta_x,
-        Gamma_x=Gamma_x,
-        Xi_x=Xi_x,
+        Psi=C_lift @ np.vstack(rows_x),
+        Theta=C_lift @ np.vstack(rows_u),
+        Gamma=C_lift @ np.concatenate(rows_g),
+        Xi=C_lift @ np.concatenate(rows_q),
     )

@@ -105,7 +105,6 @@ class ServiceStats:
     timer_ticks: int = 0  #: cycles started by the timer, not by a camera frame
     frames_received: int = 0
     send_errors: int = 0
-    deadline_misses: int = 0
 
 
 class Service:
@@ -208,9 +207,7 @@ class Service:
         else:
             self.controller.fallback_sent(fallback)
         elapsed = self.clock_ns() - start
-        missed = fallback is not None or elapsed > self.deadline_ns
-        if missed:
-            self.stats.deadline_misses += 1
+        missed = fallback is not None or elapsed > self.deadline_ns  # counted where it is published
         self._send(self.controller.status(elapsed // 1000, missed))
         self.stats.cycles += 1
         self._collector.slack()

@@ -221,6 +221,18 @@ class InputMonitor:
                 self._check_stuck(decoded.record)
         return reason
 
+    @property
+    def dropped(self) -> int:
+        """Frames on our IDs that were not their sender's (wrong CRC or length)."""
+        return sum(m.dropped for m in self.monitors.values())
+
+    def status(self, name: str, t_ns: int) -> Reason:
+        return self.monitors[name].status(t_ns)
+
+    def blame(self, name: str) -> None:
+        """A check beyond the message's own (the estimator's model) found its latest record implausible."""
+        self.monitors[name].mark_implausible()
+
     def latest(self, name: str):
         return self.monitors[name].latest
 

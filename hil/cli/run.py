@@ -60,7 +60,9 @@ def run(args: argparse.Namespace) -> int:
     finally:
         bus.shutdown()
     log.info(
-        "stopped after %d cycles (%d timer ticks, %d deadline misses, %d send errors, %d QP fallbacks)",
-        stats.cycles, stats.timer_ticks, stats.deadline_misses, stats.send_errors, controller.fallbacks,
+        "stopped after %d cycles (%d timer ticks, %d deadline misses, %d send errors, %d QP fallbacks); "
+        "frames dropped for a wrong CRC or length: %d; camera frames too early to tick: %d; SIM_STEP refused: %d",
+        stats.cycles, stats.timer_ticks, controller.deadline_misses, stats.send_errors, controller.fallbacks,
+        controller.inputs.dropped, controller.early_camera_frames, controller.rejected_steps,
     )  # fmt: skip
     return 0
