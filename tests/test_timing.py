@@ -52,7 +52,7 @@ def test_a_stuck_solve_gets_the_fallback_out_by_the_deadline_and_counts_it():
         return real_solve(*args, **kwargs)
 
     point.mpc.solve = slow_solve
-    stats = service.run(stop)
+    service.run(stop)
     commands = [(t, codec.decode(m.arbitration_id, bytes(m.data))) for t, m in bus.sent if m.arbitration_id == 0x100]
     start = state["slow_cycle_start"]
     in_slow_cycle = [(t, d) for t, d in commands if start <= t <= start + 20 * MS]
