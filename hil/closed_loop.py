@@ -10,7 +10,7 @@ import numpy as np
 
 from hil.limits import limit_steer
 from hil.model import DiscreteModel, discretise, lateral_error_model
-from hil.mpc import Mpc, MpcConfig, Plan, condense
+from hil.mpc import Mpc, MpcConfig, Receding, condense
 from hil.prediction import lift
 from hil.presets import Experiment
 from hil.qp import QpStatus
@@ -74,22 +74,14 @@ def simulate(
     relaxed = np.zeros(n_steps, dtype=bool)
     x = np.zeros(4)
     u_prev = 0.0
-    plan: Plan | None = None
-    plan_k = 0
+    policy = Receding(horizon)  # the controller's own
     for k in range(n_steps):
         preview = experiment.profile.outputs(t[k] + preview_offsets, experiment.vx_mps, experiment.lookahead_m)
         t0 = clock_ns() if clock_ns is not None else 0
         sol = mpc.solve(x, u_prev, preview)
         if cycle_s is not None:
             cycle_s[k] = (clock_ns() - t0) * 1e-9
-        if sol.ok:
-            plan, plan_k = Plan(horizon, u_prev, sol.du), k
-            u_req = sol.u0
-        elif plan is not None:
-            u_req = plan.input_at(k - plan_k)
-        else:
-            u_req = u_prev
-        u = limit_steer(u_req, u_prev, config.u_max_rad, config.du_max_rad)
+        u = limit_steer(policy.input(sol, u_prev), u_prev, config.u_max_rad, config.du_max_rad)
         xs[k], us[k] = x, u
         status.append(sol.status)
         relaxed[k] = sol.relaxed

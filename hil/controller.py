@@ -24,11 +24,11 @@ from hil.can import e2e
 from hil.can.codec import Codec
 from hil.can.frames import ControllerState, ControllerStatus, EpsState, LatRequest, SteerCommand
 from hil.can.matrix import CanMatrix
-from hil.can.validity import REQUIRED, InputMonitor, Reason
+from hil.can.validity import REQUIRED, InputMonitor, Reason, input_code
 from hil.config import ControllerConfig
 from hil.estimator import LateralEstimator
 from hil.limits import limit_steer
-from hil.mpc import Plan
+from hil.mpc import Receding
 from hil.reference import TargetFollower
 from hil.schedule import SpeedSchedule
 from hil.shaping import SteerLimits, shape
@@ -40,7 +40,7 @@ log = logging.getLogger(__name__)
 #: Driver torque above which the driver has taken over, Nm.
 DRIVER_OVERRIDE_NM = 3.0
 
-# CTRL_STATUS reason codes: an input fault is 16 * (index in REQUIRED) + Reason;
+# CTRL_STATUS reason codes: an input fault is validity.input_code(name, Reason);
 # the rest are these.
 REASON_EPS_NOT_READY = 60
 REASON_DRIVER_OVERRIDE = 61
@@ -102,8 +102,7 @@ class Controller:
         self._command = SteerCommand(0.0, False)
         self._command_ns: int | None = None  #: when the last command was made
         self._tick_ns: int | None = None  #: time of the last tick
-        self._plan: Plan | None = None
-        self._plan_age = 0
+        self.receding = Receding(config.mpc.horizon)
         self._camera_new = False
         # LAT_REQUEST: the last one acted on, as received, and what shaping made of it.
         self._request: LatRequest | None = None
@@ -261,7 +260,7 @@ class Controller:
                 # model can tell. Blame it, and do not steer on it this cycle.
                 name = "CAM_LANE" if self.estimator.suspect == 0 else "IMU"
                 self.inputs.blame(name)
-                reason = 16 * REQUIRED.index(name) + int(Reason.IMPLAUSIBLE)
+                reason = input_code(name, Reason.IMPLAUSIBLE)
             if mark is not None:
                 mark("estimator")
             if self.supervisor.solves(reason == 0):
@@ -275,17 +274,11 @@ class Controller:
                 if mark is not None:
                     mark("mpc")
                 self.solve_time_s, self.iterations = sol.solve_time_s, sol.iterations
-                if sol.ok:
-                    solved = True
-                    cannot_follow = sol.output_slack > SLACK_REPORTED
-                    self._plan, self._plan_age = Plan(op.mpc.horizon, u_prev, sol.du), 0
-                    u_req = sol.u0
-                else:
-                    qp_failed = True
-                    self.fallbacks += 1
-                    self._plan_age += 1
-                    plan_exhausted = self._plan_age > op.mpc.horizon.span_steps
-                    u_req = self._plan.input_at(self._plan_age) if self._plan is not None else u_prev
+                u_req = self.receding.input(sol, u_prev)
+                solved, qp_failed = sol.ok, not sol.ok
+                cannot_follow = sol.ok and sol.output_slack > SLACK_REPORTED
+                plan_exhausted = qp_failed and self.receding.exhausted
+                self.fallbacks += qp_failed
 
         self._report_limited(t_ns * 1e-9, cannot_follow)
         mode = self.supervisor.update(
@@ -328,10 +321,10 @@ class Controller:
     def _input_reason(self, verdict, eps, speed) -> int:
         for name, reason in verdict.reasons:
             if name in REQUIRED:
-                return 16 * REQUIRED.index(name) + int(reason)
+                return input_code(name, reason)
         if not self._speed_range[0] <= speed.speed_mps <= self._speed_range[1]:
             # No model for this speed (below the schedule: not a speed to steer at).
-            return 16 * REQUIRED.index("VEH_SPEED") + int(Reason.OUTSIDE_ENVELOPE)
+            return input_code("VEH_SPEED", Reason.OUTSIDE_ENVELOPE)
         if eps.state not in (EpsState.READY, EpsState.ACTIVE):
             return REASON_EPS_NOT_READY
         if abs(eps.driver_torque_nm) > DRIVER_OVERRIDE_NM:
@@ -366,7 +359,7 @@ class Controller:
 
         Active: the next step of the last plan, within the limits; otherwise
         the last command again."""
-        last, plan, age = self._command, self._plan, self._plan_age + 1
+        last, plan, age = self._command, self.receding.plan, self.receding.age + 1
         counter = self.codec.next_counter("EPS_CMD")
         codec, u_max, du_max = self.codec, self._u_max, self._rate_step(t_ns)
         steering = self.state is ControllerState.ACTIVE and last.active and plan is not None

@@ -414,3 +414,27 @@ class Plan(NamedTuple):
     def input_at(self, offset: int) -> float:
         idx = self.horizon.input_index_at(offset)
         return float(self.u_prev + self.du[: idx + 1].sum())
+
+
+class Receding:
+    """The receding-horizon policy, the one the controller and ``hil paper``
+    share: apply the first input of a new plan; when a tick has none, read the
+    last plan on, shifted by the ticks since it was made. The plan has run
+    out once that is more than its span."""
+
+    def __init__(self, horizon: Horizon) -> None:
+        self.horizon = horizon
+        self.plan: Plan | None = None
+        self.age = 0  #: ticks since the plan was made
+
+    def input(self, sol: MpcSolution, u_prev: float) -> float:
+        """The input to request this tick, given its solution and ``u(k-1)``."""
+        if sol.ok:
+            self.plan, self.age = Plan(self.horizon, u_prev, sol.du), 0
+            return sol.u0
+        self.age += 1
+        return self.plan.input_at(self.age) if self.plan is not None else u_prev
+
+    @property
+    def exhausted(self) -> bool:
+        return self.age > self.horizon.span_steps

@@ -63,13 +63,12 @@ class LateralProfile:
         dy = np.zeros(t.shape)
         ddy = np.zeros(t.shape)
         for m in self.manoeuvres:
-            tau = np.clip((t - m.t_start_s) / m.duration_s, 0.0, 1.0)
-            span = m.end_m - m.start_m
-            T = m.duration_s
             # Offsets add: before a manoeuvre its term is 0, after it is `span`.
-            y += span * tau**3 * (10.0 - 15.0 * tau + 6.0 * tau**2)
-            dy += span * 30.0 * tau**2 * (1.0 - tau) ** 2 / T
-            ddy += span * 60.0 * tau * (1.0 - tau) * (1.0 - 2.0 * tau) / T**2
+            s, ds, dds = quintic(np.clip((t - m.t_start_s) / m.duration_s, 0.0, 1.0))
+            span, T = m.end_m - m.start_m, m.duration_s
+            y += span * s
+            dy += span * ds / T
+            ddy += span * dds / T**2
         return y, dy, ddy
 
     def outputs(self, t_s: np.ndarray, vx_mps: float, lookahead_m: float) -> np.ndarray:
@@ -84,6 +83,24 @@ class LateralProfile:
 
 
 _POWERS = np.arange(6)
+#: The minimum-jerk move from 0 to 1 over ``tau`` in [0, 1],
+#: ``s = 10 tau^3 - 15 tau^4 + 6 tau^5``, and its first and second derivatives
+#: by ``tau``: coefficients of ``tau^0 .. tau^5``, one row each. The one
+#: definition of the manoeuvre's shape.
+QUINTIC = np.array(
+    [
+        [0.0, 0.0, 0.0, 10.0, -15.0, 6.0],
+        [0.0, 0.0, 30.0, -60.0, 30.0, 0.0],
+        [0.0, 60.0, -180.0, 120.0, 0.0, 0.0],
+    ]
+)
+
+
+def quintic(tau) -> np.ndarray:
+    """``(s, ds/dtau, d^2s/dtau^2)`` at ``tau`` (clipped to [0, 1] by the caller)."""
+    powers = np.asarray(tau, dtype=float)[..., None] ** _POWERS
+    return np.moveaxis(powers @ QUINTIC.T, -1, 0)
+
 
 LANE_WIDTH_M = 3.5
 
@@ -124,8 +141,9 @@ class TargetFollower:
         self._coeffs = np.zeros((6, N_OUTPUTS))
 
     def lateral_at(self, t_s: float) -> float:
+        """``e_y^d`` at ``t_s``."""
         tau = min(max((t_s - self._start_s) / self._duration_s, 0.0), 1.0)
-        return self._from_m + self._span_m * tau**3 * (10.0 - 15.0 * tau + 6.0 * tau**2)
+        return self._from_m + self._span_m * float(quintic(tau)[0])
 
     def request(self, target_offset_m: float, duration_s: float, t_s: float) -> bool:
         """Take a request received at ``t_s``; True if it starts a new manoeuvre."""
@@ -149,9 +167,10 @@ class TargetFollower:
         key = (vx_mps, lookahead_m)
         if key != self._coeffs_key:
             S, T = self._span_m, self._duration_s
-            y = np.array([self._from_m, 0.0, 0.0, 10.0 * S, -15.0 * S, 6.0 * S])
-            dy = np.array([0.0, 0.0, 30.0, -60.0, 30.0, 0.0]) * (S / T)
-            ddy = np.array([0.0, 60.0, -180.0, 120.0, 0.0, 0.0]) * (S / T**2)
+            y = S * QUINTIC[0]
+            y[0] += self._from_m
+            dy = QUINTIC[1] * (S / T)
+            ddy = QUINTIC[2] * (S / T**2)
             self._coeffs = np.column_stack([y + lookahead_m * dy / vx_mps, dy / vx_mps, -ddy / vx_mps])
             self._coeffs_key = key
         return self._coeffs

@@ -55,6 +55,12 @@ class Reason(enum.IntEnum):
     OUTSIDE_ENVELOPE = 12
 
 
+def input_code(name: str, reason: Reason) -> int:
+    """``CTRL_STATUS.Reason`` for a required input that is not valid:
+    ``16 * (its index in REQUIRED) + reason`` (0-59; the controller's own codes are 60-63)."""
+    return 16 * REQUIRED.index(name) + int(reason)
+
+
 _FROM_DECODE = {DecodeStatus.OUT_OF_RANGE: Reason.OUT_OF_RANGE}
 #: Frames that are not the sender's: dropped without a fault (see above).
 _DROPPED = {
