@@ -37,6 +37,8 @@ from hil.can.matrix import CanMatrix
 from hil.config import ControllerConfig
 from hil.controller import Controller, warm_up
 from hil.errors import UserError
+from hil.probe import Probe
+from hil.qp import QpSnapshot
 from hil.realtime import QuietCollector
 from hil.service import DeadlineGuard
 from plant.emulator import Emulator
@@ -191,8 +193,9 @@ def run_bench(
     else:
         stream = PlantStream(cycles, model, matrix)
         config = replace(config, lookahead_m=stream.scenario.lookahead_m)
-    marks: list[tuple[str, int]] = []
-    controller = Controller(config, matrix, mark=lambda stage: marks.append((stage, clock_ns())))
+    probe = Stopwatch(clock_ns)
+    marks = probe.marks
+    controller = Controller(config, matrix, probe=probe)
     warm_up(controller)
     rss_start_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
@@ -202,7 +205,7 @@ def run_bench(
     stage_ns = {s: np.full(total, -1, dtype=np.int64) for s in STAGES}
     iterations = np.zeros(total, dtype=np.int64)
     missed = np.zeros(total, dtype=bool)
-    recorded = []  # (mpc, vectors) of every solved tick, for PIQP alone
+    recorded = probe.solved_qps  # every PIQP_SAMPLE-th solved QP, for PIQP alone
     deadline_ns = int(config.timing.deadline_ms * 1e6)
     fallbacks: list[tuple[int, bytes]] = []  # what the guard sent instead of a late cycle's command
     guard = DeadlineGuard(fallbacks.append, clock_ns)
@@ -210,7 +213,7 @@ def run_bench(
     collector.__enter__()
     cpu_start = cpu_ns()
     try:
-        with quiet_info("hil.controller"):  # a line per lane change and state would mix into the report
+        with quiet_info("hil"):  # a line per lane change and state would mix into the report
             for k in range(total):
                 t_ns, frames = stream.period()
                 marks.clear()
@@ -243,8 +246,7 @@ def run_bench(
                     stage_ns[stage][k] = t - previous
                     previous = t
                 iterations[k] = controller.iterations
-                if result.solved and k % PIQP_SAMPLE == 0:
-                    recorded.append(controller.last_mpc.last_vectors())
+                probe.keep_next = (k + 1) % PIQP_SAMPLE == 0
                 stream.answer(command_frame, status)
                 collector.slack()  # untimed, as in the service: after the command is out
                 if progress is not None and k % 1000 == 999:
@@ -285,19 +287,33 @@ def quiet_info(name: str) -> Iterator[None]:
         logger.setLevel(level)
 
 
-def time_piqp_alone(recorded, clock_ns) -> tuple[np.ndarray, np.ndarray]:
+class Stopwatch(Probe):
+    """The benchmark's probe: the time each stage of the controller's cycle
+    ends, and a copy of the QP of every cycle it is told to keep."""
+
+    def __init__(self, clock_ns: Callable[[], int]) -> None:
+        self.clock_ns = clock_ns
+        self.marks: list[tuple[str, int]] = []
+        self.solved_qps: list[QpSnapshot] = []
+        self.keep_next = True
+
+    def stage(self, name: str) -> None:
+        self.marks.append((name, self.clock_ns()))
+
+    def solved(self, mpc) -> None:
+        if self.keep_next:
+            self.solved_qps.append(mpc.last_qp())
+
+
+def time_piqp_alone(recorded: list[QpSnapshot], clock_ns) -> tuple[np.ndarray, np.ndarray]:
     """Re-solve recorded QPs with PIQP's own Python calls and nothing else."""
     wall = np.zeros(len(recorded), dtype=np.int64)
     own = np.zeros(len(recorded), dtype=np.int64)
-    for i, (solver, c, h_l, h_u, b) in enumerate(recorded):
+    for i, qp in enumerate(recorded):
         t0 = clock_ns()
-        if b is None:
-            solver.update(c=c, h_l=h_l, h_u=h_u)
-        else:
-            solver.update(c=c, h_l=h_l, h_u=h_u, b=b)
-        solver.solve()
+        run_time = qp.solve_again()
         wall[i] = clock_ns() - t0
-        own[i] = int(solver.result.info.run_time * 1e9)
+        own[i] = int(run_time * 1e9)
     return wall, own
 
 

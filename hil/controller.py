@@ -29,6 +29,7 @@ from hil.config import ControllerConfig
 from hil.estimator import LateralEstimator
 from hil.limits import limit_steer
 from hil.mpc import Receding
+from hil.probe import NO_PROBE, Probe
 from hil.reference import TargetFollower
 from hil.schedule import SpeedSchedule
 from hil.shaping import SteerLimits, shape
@@ -69,13 +70,12 @@ class Controller:
         self,
         config: ControllerConfig,
         matrix: CanMatrix | None = None,
-        mark: Callable[[str], None] | None = None,
+        probe: Probe = NO_PROBE,
     ) -> None:
-        """``mark``, if given, is called with a stage name as each stage of a
-        cycle ends ("validity", "estimator", "reference", "mpc"; the shell marks
-        the rest): the benchmark's stopwatch. The core itself reads no clock."""
+        """``probe`` sees the stages of each cycle end and the MPC solved in it
+        (the benchmark's stopwatch; :mod:`hil.probe`). The core reads no clock."""
         self.config = config
-        self._mark = mark
+        self._probe = probe
         self.matrix = matrix if matrix is not None else CanMatrix(config.dbc)
         _check_against_matrix(config, self.matrix)
         self.codec = Codec(self.matrix)
@@ -121,7 +121,6 @@ class Controller:
         self.ticks = 0
         self.early_camera_frames = 0  #: camera frames too soon after a tick to start one
         self.rejected_steps = 0  #: SIM_STEP frames that were not the next step
-        self.last_mpc = None  #: the solver of the last MPC solve (for the benchmark)
 
     # -- receive -----------------------------------------------------------
 
@@ -243,9 +242,8 @@ class Controller:
         imu = self.inputs.latest("IMU")
         speed = self.inputs.latest("VEH_SPEED")
         reason = self._input_reason(verdict, eps, speed)
-        mark = self._mark
-        if mark is not None:
-            mark("validity")
+        probe = self._probe
+        probe.stage("validity")
 
         solved = cannot_follow = qp_failed = plan_exhausted = False
         u_req = self._command.angle_rad
@@ -261,18 +259,16 @@ class Controller:
                 name = "CAM_LANE" if self.estimator.suspect == 0 else "IMU"
                 self.inputs.blame(name)
                 reason = input_code(name, Reason.IMPLAUSIBLE)
-            if mark is not None:
-                mark("estimator")
+            probe.stage("estimator")
             if self.supervisor.solves(reason == 0):
                 t_s = t_ns * 1e-9
                 preview = self.target.outputs(t_s + self._offsets_s, op.speed_mps, self.config.lookahead_m)
                 u_prev = self.estimator.last_command
-                if mark is not None:
-                    mark("reference")
+                probe.stage("reference")
                 sol = op.mpc.solve(x0, u_prev, preview, psi_dot_d)
-                self.last_mpc = op.mpc
-                if mark is not None:
-                    mark("mpc")
+                probe.stage("mpc")
+                if sol.ok:
+                    probe.solved(op.mpc)
                 self.solve_time_s, self.iterations = sol.solve_time_s, sol.iterations
                 u_req = self.receding.input(sol, u_prev)
                 solved, qp_failed = sol.ok, not sol.ok

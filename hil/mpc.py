@@ -26,7 +26,7 @@ import numpy as np
 
 from hil.model import N_OUTPUTS, N_STATES
 from hil.prediction import Horizon, LiftedPrediction
-from hil.qp import DenseQp, QpResult, QpStatus, SolverSettings
+from hil.qp import DenseQp, QpResult, QpSnapshot, QpStatus, SolverSettings
 from hil.tables import Bound, ConfigError, check_bounds
 
 
@@ -347,12 +347,11 @@ class Mpc:
     def horizon(self) -> Horizon:
         return self.qp.lifted.horizon
 
-    def last_vectors(self):
-        """``(piqp solver, c, h_l, h_u, b)`` of the last solve, copied: for timing
-        PIQP alone on the very same QP (``hil bench``)."""
+    def last_qp(self) -> QpSnapshot:
+        """The QP of the last solve, copied, to solve again (``hil bench``)."""
         n, ng = self._n, self._ng
         b = self._w[n + ng :].copy() if self.qp.A is not None else None
-        return self._solver.raw, self._w[:n].copy(), self._h_l.copy(), self._h_u.copy(), b
+        return QpSnapshot(self._solver, self._w[:n].copy(), self._h_l.copy(), self._h_u.copy(), b)
 
     def solve(self, x: np.ndarray, u_prev: float, reference: np.ndarray, psi_dot_d: float = 0.0) -> MpcSolution:
         """Solve one tick.

@@ -128,11 +128,6 @@ class DenseQp:
             np.asarray(x_u, dtype=float),
         )
 
-    @property
-    def raw(self) -> piqp.DenseSolver:
-        """The PIQP solver itself, for measurements."""
-        return self._solver
-
     def solve(
         self,
         c: np.ndarray,
@@ -153,12 +148,31 @@ class DenseQp:
             finite = math.isfinite(c.sum()) and (b is None or math.isfinite(b.sum()))
             if not finite or math.isnan(h_u.sum() - h_l.sum()):
                 return QpResult(QpStatus.INVALID_INPUT, np.zeros(self.n_vars), 0, 0.0)
+        status = _FROM_PIQP.get(self._update_and_solve(c, h_l, h_u, b), QpStatus.UNSOLVED)
+        result = self._solver.result
+        info = result.info
+        return QpResult(status, result.x.copy(), int(info.iter), float(info.run_time))
+
+    def _update_and_solve(self, c, h_l, h_u, b) -> int:
+        """PIQP's own calls and nothing else: new vectors, solve; PIQP's status."""
         solver = self._solver
         if b is None:
             solver.update(c=c, h_l=h_l, h_u=h_u)
         else:
             solver.update(c=c, h_l=h_l, h_u=h_u, b=b)
-        status = _FROM_PIQP.get(solver.solve(), QpStatus.UNSOLVED)
-        result = solver.result
-        info = result.info
-        return QpResult(status, result.x.copy(), int(info.iter), float(info.run_time))
+        return solver.solve()
+
+
+class QpSnapshot(NamedTuple):
+    """One solved QP, copied: to solve it again, as PIQP alone (``hil bench``)."""
+
+    qp: DenseQp
+    c: np.ndarray
+    h_l: np.ndarray
+    h_u: np.ndarray
+    b: np.ndarray | None
+
+    def solve_again(self) -> float:
+        """Solve it again with PIQP's own calls only; PIQP's own run time, s."""
+        self.qp._update_and_solve(self.c, self.h_l, self.h_u, self.b)
+        return float(self.qp._solver.result.info.run_time)
