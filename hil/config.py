@@ -23,7 +23,7 @@ from hil.prediction import Horizon
 from hil.presets import PAPER_CASES, PAPER_LOOKAHEAD_M
 from hil.qp import SolverSettings
 from hil.realtime import RealtimeConfig
-from hil.tables import Bound, ConfigError, check_bounds, load_toml
+from hil.tables import Bound, ConfigError, changed_keys, check_bounds, kinds_of, load_toml, toml_value
 from hil.tables import build as _build
 from hil.tables import check_keys as _check_keys
 from hil.tables import typed as _typed
@@ -147,35 +147,31 @@ class ControllerConfig:
             raise ConfigError(f"log_level must be debug, info, warning or error, got {self.log_level!r}")
 
 
-_VEHICLE_KINDS = {f.name: float for f in dataclasses.fields(VehicleParams)}
-_VALIDITY_KINDS = {f.name: (int if f.type in ("int", int) else float) for f in dataclasses.fields(ValidityConfig)}
-_ESTIMATOR_KINDS = {
-    "camera_latency_steps": int,
-    "actuator_latency_steps": int,
-    "process_std": "floats",
-    "measurement_std": "floats",
-    "innovation_gate": "floats",
-    "gate_frames": int,
-    "reinit_after": int,
-}
-_TIMING_KINDS = {f.name: (int if f.type in ("int", int) else float) for f in dataclasses.fields(TimingConfig)}
-_SOLVER_KINDS = {"eps_abs": float, "eps_rel": float, "max_iter": int, "preconditioner_iter": int}
+# Each table's keys come from its dataclass's fields: declared once.
+_VEHICLE_KINDS = kinds_of(VehicleParams)
+_VALIDITY_KINDS = kinds_of(ValidityConfig)
+_ESTIMATOR_KINDS = kinds_of(EstimatorConfig)
+_TIMING_KINDS = kinds_of(TimingConfig)
+_SOLVER_KINDS = kinds_of(SolverSettings, skip=("compute_timings",))  # CTRL_STATUS needs the timings
+_HORIZON_KINDS = kinds_of(Horizon)
 _MPC_KINDS = {
     "preset": str,
-    "np1": int,
-    "np2": int,
-    "nn": int,
-    "q_diag": "floats",
-    "r": float,
-    "y_min": "floats",
-    "y_max": "floats",
-    "u_max_rad": float,
-    "du_max_rad": float,
-    "terminal": bool,
+    **_HORIZON_KINDS,
+    **kinds_of(MpcConfig, skip=("horizon", "dt_s", "solver")),  # dt_s is timing.period_ms
     "solver": dict,
 }
-_REALTIME_KINDS = {"priority": int, "cpus": "ints", "lock_memory": bool}
-_TOP_KEYS = {"bus", "dbc", "vehicle", "lookahead_m", "mpc", "validity", "estimator", "timing", "realtime", "log_level"}
+_REALTIME_KINDS = kinds_of(RealtimeConfig)
+_TABLES = {
+    "vehicle": _VEHICLE_KINDS,
+    "mpc": _MPC_KINDS,
+    "mpc.solver": _SOLVER_KINDS,
+    "validity": _VALIDITY_KINDS,
+    "estimator": _ESTIMATOR_KINDS,
+    "timing": _TIMING_KINDS,
+    "realtime": _REALTIME_KINDS,
+}
+_TOP_KINDS = {"dbc": str, "lookahead_m": float, "log_level": str}
+_TOP_KEYS = {*_TOP_KINDS, "bus", *(t for t in _TABLES if "." not in t)}
 _BUS_VALUE_TYPES = (str, int, float, bool)
 
 
@@ -251,3 +247,37 @@ def config_from_dict(doc: dict, base_dir: Path = Path(".")) -> ControllerConfig:
 def load_config(path: str | Path) -> ControllerConfig:
     path = Path(path)
     return load_toml(path, lambda doc: config_from_dict(doc, base_dir=path.parent))
+
+
+def config_keys() -> dict[str, set[str]]:
+    """Every key of the configuration file, by table ("" for the top level;
+    ``bus`` takes python-can's own keys)."""
+    return {"": set(_TOP_KINDS), **{table: set(kinds) - {"solver"} for table, kinds in _TABLES.items()}}
+
+
+def dump_config(config: ControllerConfig) -> str:
+    """``config`` as a file for ``hil run --config``: every key that differs
+    from the defaults (the mpc table: from its preset A), so that loading it
+    gives ``config`` again."""
+    default = ControllerConfig()
+    lines = [f"{k} = {toml_value(v)}" for k, v in changed_keys(config, default, ("lookahead_m", "log_level")).items()]
+    if config.dbc != default.dbc:
+        lines.append(f"dbc = {toml_value(str(config.dbc))}")
+    if config.bus is not None:
+        lines += ["", "[bus]", *(f"{k} = {toml_value(v)}" for k, v in config.bus.items())]
+    tables = {
+        "vehicle": changed_keys(config.vehicle, default.vehicle, _VEHICLE_KINDS),
+        "mpc": {
+            **changed_keys(config.mpc.horizon, default.mpc.horizon, _HORIZON_KINDS),
+            **changed_keys(config.mpc, default.mpc, set(_MPC_KINDS) - {"preset", "solver", *_HORIZON_KINDS}),
+        },
+        "mpc.solver": changed_keys(config.mpc.solver, default.mpc.solver, _SOLVER_KINDS),
+        "validity": changed_keys(config.validity, default.validity, _VALIDITY_KINDS),
+        "estimator": changed_keys(config.estimator, default.estimator, _ESTIMATOR_KINDS),
+        "timing": changed_keys(config.timing, default.timing, _TIMING_KINDS),
+        "realtime": changed_keys(config.realtime, default.realtime, _REALTIME_KINDS),
+    }
+    for table, values in tables.items():
+        if values:
+            lines += ["", f"[{table}]", *(f"{k} = {toml_value(v)}" for k, v in values.items())]
+    return "\n".join(lines) + "\n"

@@ -114,3 +114,41 @@ def build(cls, table: dict, path: str, kinds: dict[str, Any], base=None):
         raise
     except (ValueError, UserError) as err:
         raise ConfigError(f"[{path}] {err}") from err
+
+
+_KIND_OF = {"float": float, "int": int, "bool": bool, "str": str}
+
+
+def kinds_of(cls, skip=()) -> dict[str, Any]:
+    """The TOML kind of every field of the dataclass ``cls`` (but ``skip``),
+    from its annotation: the one declaration of a table's keys."""
+    kinds = {}
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        annotation = f.type if isinstance(f.type, str) else f.type.__name__
+        if annotation in _KIND_OF:
+            kinds[f.name] = _KIND_OF[annotation]
+        elif annotation.startswith("tuple[float"):
+            kinds[f.name] = "floats"
+        elif annotation.startswith("tuple[int"):
+            kinds[f.name] = "ints"
+        else:
+            raise TypeError(f"{cls.__name__}.{f.name}: no TOML kind for {annotation}")
+    return kinds
+
+
+def toml_value(value) -> str:
+    """A number, flag, string or tuple as TOML writes it."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, (tuple, list)):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    return '"' + str(value).replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def changed_keys(obj, base, kinds) -> dict[str, Any]:
+    """The keys of ``kinds`` whose value in ``obj`` differs from ``base``'s."""
+    return {k: getattr(obj, k) for k in kinds if getattr(obj, k) != getattr(base, k)}

@@ -18,7 +18,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from hil.bus import host_has_vcan, open_bus
-from hil.config import ControllerConfig, EstimatorConfig
+from hil.config import ControllerConfig, EstimatorConfig, dump_config
 from hil.controller import Controller, warm_up
 from hil.errors import UserError
 from hil.paths import check_writable, make_output_dir
@@ -66,16 +66,6 @@ def controller_config_for(scenario) -> ControllerConfig:
     return replace(
         ControllerConfig(), vehicle=PRESETS[scenario.vehicle], lookahead_m=scenario.lookahead_m, estimator=estimator
     )
-
-
-def config_toml(config: ControllerConfig) -> str:
-    """The parts of ``config`` that the demo sets, as a file for ``hil run --config``."""
-    v, e = config.vehicle, config.estimator
-    lines = [f"lookahead_m = {config.lookahead_m!r}", "", "[vehicle]"]
-    lines += [f"{name} = {getattr(v, name)!r}" for name in v.__dataclass_fields__]
-    lines += ["", "[estimator]", f"camera_latency_steps = {e.camera_latency_steps}"]
-    lines += [f"actuator_latency_steps = {e.actuator_latency_steps}", ""]
-    return "\n".join(lines)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -157,7 +147,7 @@ def run_two_processes(
     work = out or Path(tempfile.mkdtemp())
     summary_path, series = work / "demo_summary.json", work / "demo_series.csv"
     config_path = work / "demo_controller.toml"
-    config_path.write_text(config_toml(config))
+    config_path.write_text(dump_config(config))
     bus = ["--interface", "socketcan", "--channel", channel]
     controller = subprocess.Popen(
         [sys.executable, "-m", "hil", "run", "--config", str(config_path), *bus, "--lockstep"]
