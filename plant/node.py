@@ -159,19 +159,19 @@ class PlantNode:
         for at most ``startup_timeout_s``. A stop while waiting leaves the step
         undone: the summary covers the steps that had their answer or timeout."""
         em = self.emulator
-        before = em.commands_received
+        before = em.record.commands_received
         if em.k == 0:
             self._wait_for_controller()
         else:
             self._send(em.frames(lockstep=True))
         sent = self.clock()
-        answered = self._receive_until(lambda: em.commands_received != before, sent + self.command_timeout_s)
+        answered = self._receive_until(lambda: em.record.commands_received != before, sent + self.command_timeout_s)
         if not answered and self._stop.is_set():
             return due
         if not answered:
-            em.lost_commands += 1
+            em.record.lost_command()
         elif em.k > 0:  # step 0 may have waited for the controller to start
-            em.response_us.append(int((self.clock() - sent) * 1e6))
+            em.record.response(int((self.clock() - sent) * 1e6))
         em.advance()
         return due
 
@@ -179,18 +179,18 @@ class PlantNode:
         em = self.emulator
         give_up = self.clock() + self.startup_timeout_s
         log.info("waiting up to %g s for a controller to answer SIM_STEP 0", self.startup_timeout_s)
-        while em.commands_received == 0 and self.clock() < give_up and not self._stop.is_set():
+        while em.record.commands_received == 0 and self.clock() < give_up and not self._stop.is_set():
             self._send(em.frames_again())
-            self._receive_until(lambda: em.commands_received > 0, min(self.clock() + RESEND_S, give_up))
+            self._receive_until(lambda: em.record.commands_received > 0, min(self.clock() + RESEND_S, give_up))
         if self._stop.is_set():
             log.info("stopped while waiting for a controller")
-        elif em.commands_received == 0:
+        elif em.record.commands_received == 0:
             log.warning("no controller answered within %.0f s; running without one", self.startup_timeout_s)
 
     def _step_realtime(self, due: float) -> float:
         """Send the step's frames, take what arrives until the next period, advance."""
         em = self.emulator
-        before = em.commands_received
+        before = em.record.commands_received
         self._send(em.frames(lockstep=False))
         due += em.dt
         while True:
@@ -198,8 +198,8 @@ class PlantNode:
             if remaining <= 0:
                 break
             self._receive(remaining)
-        if em.commands_received == before:
-            em.lost_commands += 1
+        if em.record.commands_received == before:
+            em.record.lost_command()
         em.advance()
         if self.clock() - due > 10 * em.dt:  # far behind (suspended?): do not try to catch up
             due = self.clock()

@@ -13,21 +13,21 @@ TOLERANCE_RAD = 1.5e-6  # one step of EPS_CMD's resolution, plus rounding
 TAIL_S = 2.0  # observed after the fault ends, for recovery
 
 
-def fault_report(fault, em) -> dict:
-    dt = em.dt
+def fault_report(fault, record, steps: int, dt: float) -> dict:
+    """The report of ``fault`` from the ``record`` of a run of ``steps`` steps of ``dt``."""
     start = int(round(fault.start_s / dt))
     end = int(round(fault.end_s / dt))
-    last = min(em.k, end + int(round(TAIL_S / dt)))
-    status = em.status_log
+    last = min(steps, end + int(round(TAIL_S / dt)))
+    status = record.status_log
     active_before = status.get(start - 1, (None, None))[0] == ControllerState.ACTIVE
 
     detected = next((k for k in range(start, last) if k in status and status[k][1] != 0), None)
     safe = next((k for k in range(start, last) if k in status and status[k][0] != ControllerState.ACTIVE), None)
-    commands = [(k, em.command_log[k]) for k in range(start, last) if k in em.command_log]
+    commands = [(k, record.command_log[k]) for k in range(start, last) if k in record.command_log]
     angles = [abs(c.angle_rad) for _, c in commands if c.active]
     rates = []
     violations = []
-    previous = em.command_log.get(start - 1)
+    previous = record.command_log.get(start - 1)
     prev_k = start - 1
     for k, c in commands:
         if c.active and abs(c.angle_rad) > U_MAX_RAD + TOLERANCE_RAD:

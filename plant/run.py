@@ -141,7 +141,7 @@ def _write_results(args: argparse.Namespace, summary: dict, emulator: Emulator) 
     if args.json is not None:
         writers.append((args.json, lambda: args.json.write_text(json.dumps(summary, indent=2) + "\n")))
     if args.series is not None:
-        writers.append((args.series, lambda: emulator.write_series(args.series)))
+        writers.append((args.series, lambda: emulator.record.write_series(args.series)))
     failed = []
     for path, write in writers:
         try:

@@ -171,15 +171,15 @@ def test_killed_controller_the_eps_times_out_and_a_restarted_one_returns_through
     for b in (bus, second[3], plant_bus):
         b.shutdown()
 
-    rows = np.array(emulator.rows)
+    rows = np.array(emulator.record.rows)
     eps_state, steer = rows[:, 11], rows[:, 10]
     dead = slice(killed_at + 5, restarted_at)
     # The EPS's watchdog saw the silence: it stopped following and released the wheel.
     assert np.all(eps_state[dead] == 1)  # READY, not ACTIVE
     assert np.all(steer[killed_at + 5 : restarted_at] == 0.0)
     # The restarted controller: INIT, then READY for its ready cycles, then ACTIVE.
-    states = [emulator.status_log[k][0] for k in sorted(emulator.status_log) if k >= restarted_at]
+    states = [emulator.record.status_log[k][0] for k in sorted(emulator.record.status_log) if k >= restarted_at]
     first_active = states.index(ControllerState.ACTIVE)
     assert ControllerState.READY in states[:first_active]
     assert states[:first_active].count(ControllerState.READY) >= config.timing.ready_cycles
-    assert math.isfinite(steer[-1]) and emulator.command_log[emulator.k - 1].active
+    assert math.isfinite(steer[-1]) and emulator.record.command_log[emulator.k - 1].active

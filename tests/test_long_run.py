@@ -15,7 +15,7 @@ HOUR_STEPS = int(__import__("os").environ.get("HIL_LONG_STEPS", 360_000))
 def test_an_hour_in_lockstep_every_command_counter_reaches_the_plant():
     scenario = replace(bench_scenario(HOUR_STEPS), duration_s=HOUR_STEPS * 0.01)
     summary, emulator, service = run_pair(scenario, "hour", keep_series=False)
-    counters = np.array(emulator.command_counters)
+    counters = np.array(emulator.record.command_counters)
     assert summary["frames"]["lost_commands"] == 0
     assert len(counters) == HOUR_STEPS
     assert np.all(np.diff(counters) % 16 == 1)  # every counter value, in order, none twice

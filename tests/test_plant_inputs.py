@@ -103,12 +103,12 @@ def test_an_output_over_an_input_is_refused(tmp_path, capsys):
 
 
 def test_an_output_that_fails_after_the_run_keeps_the_others(tmp_path, capsys, monkeypatch):
-    from plant.emulator import Emulator
+    from plant.record import RunRecord
 
     def disk_full(self, path):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(Emulator, "write_series", disk_full)
+    monkeypatch.setattr(RunRecord, "write_series", disk_full)
     summary = tmp_path / "s.json"
     err = plant_error(capsys, *RUN, "--json", str(summary), "--series", str(tmp_path / "s.csv"))
     assert "cannot write" in err and "No space left on device" in err

@@ -140,9 +140,9 @@ def test_the_can_log_is_flushed_once_a_second_of_wall_time(tmp_path):
     finally:
         writer.stop()
     assert len(frames) >= 6 * 10  # step 0's six frames, sent ten times in the first 2 s
-    assert len(frames) < node.emulator.frames_sent  # the last second's are still buffered
+    assert len(frames) < node.emulator.record.frames_sent  # the last second's are still buffered
     # Stopped as usual, the flushed log (a container per flush) has every frame.
-    assert len(list(can.BLFReader(str(path)))) == node.emulator.frames_sent
+    assert len(list(can.BLFReader(str(path)))) == node.emulator.record.frames_sent
 
 
 @pytest.mark.parametrize(
@@ -284,8 +284,8 @@ def test_a_lost_bus_and_a_failed_output_are_both_reported(tmp_path, capsys, monk
 
     import plant.cli
     import plant.run
-    from plant.emulator import Emulator
     from plant.node import PlantNode
+    from plant.record import RunRecord
 
     def disk_full(self, path):
         raise OSError(28, "No space left on device")
@@ -293,7 +293,7 @@ def test_a_lost_bus_and_a_failed_output_are_both_reported(tmp_path, capsys, monk
     bus = FailingBus(FakeClock(), fail_at=0.5, error=OSError(100, "Network is down"))
     monkeypatch.setattr(plant.run, "open_bus", lambda kwargs: bus)
     monkeypatch.setattr(plant.run, "PlantNode", functools.partial(PlantNode, clock=bus.clock))
-    monkeypatch.setattr(Emulator, "write_series", disk_full)
+    monkeypatch.setattr(RunRecord, "write_series", disk_full)
     assert plant.cli.main(["run", "--json", str(tmp_path / "s.json"), "--series", str(tmp_path / "s.csv")]) == 2
     last = capsys.readouterr().err.splitlines()[-1]
     assert "Network is down" in last and "No space left on device" in last

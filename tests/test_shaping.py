@@ -83,8 +83,8 @@ def test_no_move_is_no_change():
 def _run(requests, duration_s, channel):
     scenario = replace(BUILTIN["lane_change"], name=channel, duration_s=duration_s, requests=requests)
     summary, emulator, _ = run_pair(scenario, channel)
-    rows = np.array([r[:2] for r in emulator.rows])  # t, e_yL
-    states = [emulator.status_log[k] for k in sorted(emulator.status_log)]
+    rows = np.array([r[:2] for r in emulator.record.rows])  # t, e_yL
+    states = [emulator.record.status_log[k] for k in sorted(emulator.record.status_log)]
     return summary, rows, states
 
 

@@ -176,10 +176,10 @@ def test_killed_controller_the_eps_times_out_and_a_restart_returns_through_ready
         plant.join(timeout=1500)
         rc, out = stop(controller)
     assert not plant.is_alive()
-    rows = np.array(emulator.rows)
+    rows = np.array(emulator.record.rows)
     assert np.all(rows[killed_at + 5 : restarted_at, 11] == 1)  # the EPS's watchdog: READY, not following
     assert np.all(rows[killed_at + 5 : restarted_at, 10] == 0.0)  # the wheel released, not frozen
-    states = [emulator.status_log[k][0] for k in sorted(emulator.status_log) if k >= restarted_at]
+    states = [emulator.record.status_log[k][0] for k in sorted(emulator.record.status_log) if k >= restarted_at]
     assert ControllerState.ACTIVE in states, out
     first_active = states.index(ControllerState.ACTIVE)
     assert states[:first_active].count(ControllerState.READY) >= 10

@@ -136,7 +136,7 @@ def run_in_process(scenario, out: Path | None, channel: str = "hil-demo") -> tup
     """The demo in one process, lock-step: summary and the path of its time series."""
     summary, emulator, _ = run_pair(scenario, channel, log_path=out / "demo.log" if out is not None else None)
     series = (out or Path(tempfile.mkdtemp())) / "demo_series.csv"
-    emulator.write_series(series)
+    emulator.record.write_series(series)
     return summary, series
 
 

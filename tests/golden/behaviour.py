@@ -42,11 +42,11 @@ def record_run(name: str, scenario_name: str, duration: float | None, faults) ->
     if name == "request_shaped":
         scenario = replace(scenario, requests=tuple(Request(*r) for r in SHAPED_REQUESTS))
     summary, emulator, _ = run_pair(scenario, f"golden-{name}")
-    steps = sorted(emulator.command_log)
+    steps = sorted(emulator.record.command_log)
     return {
-        "commands_urad": [round(emulator.command_log[k].angle_rad * 1e6) for k in steps],
-        "active": "".join("1" if emulator.command_log[k].active else "0" for k in steps),
-        "status": [list(emulator.status_log[k]) for k in sorted(emulator.status_log)],
+        "commands_urad": [round(emulator.record.command_log[k].angle_rad * 1e6) for k in steps],
+        "active": "".join("1" if emulator.record.command_log[k].active else "0" for k in steps),
+        "status": [list(emulator.record.status_log[k]) for k in sorted(emulator.record.status_log)],
         "rms_eyL_error_m": round(summary["rms_eyL_error_m"], 9),
         "max_eyL_error_m": round(summary["max_eyL_error_m"], 9),
         "faults": [

@@ -1,0 +1,132 @@
+"""What a plant run saw and did, apart from the dynamics: the frame counts, the
+controller's commands and status per step, the lateral error, the time series,
+and the summary and fault reports made of them. The emulator (and its shell,
+the plant node) tell it what happened; nothing here changes the run."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+from hil.can.frames import ControllerStatus, SteerCommand
+
+SERIES_COLUMNS = (
+    "t_s", "e_yL_m", "e_yL_ref_m", "e_y_m", "e_psi_rad", "e_psi_ref_rad", "yaw_rate_rps",
+    "speed_mps", "steer_request_rad", "request_active", "steer_rad", "eps_state",
+)  # fmt: skip
+
+#: CTRL_STATUS.DeadlineMisses is sent modulo this.
+DEADLINE_MISSES_MODULO = 128
+
+
+class RunRecord:
+    def __init__(self, keep_series: bool, keep_log: bool) -> None:
+        self._keep_series = keep_series
+        self._keep_log = keep_log  #: the per-step logs the fault reports read
+        #: step -> (state, reason, limited) of the CTRL_STATUS that followed the step's EPS_CMD
+        self.status_log: dict[int, tuple[int, int, bool]] = {}
+        self.command_log: dict[int, SteerCommand] = {}  #: step -> the EPS_CMD received in it
+        self.command_counters: list[int] = []
+        self.rows: list[tuple] = []  #: the time series (SERIES_COLUMNS), when kept
+        self.frames_sent = 0
+        self.frames_received = 0
+        self.commands_received = 0
+        self.lost_commands = 0
+        self.max_abs_steer_rad = 0.0
+        self.cycle_us: list[int] = []  #: as the controller reports them in CTRL_STATUS
+        self.response_us: list[int] = []  #: lock-step: from SIM_STEP sent to EPS_CMD received, as seen here
+        self.deadline_misses = 0
+        self.limited_cycles = 0
+        self._misses_wire: int | None = None
+        self._command_step = 0
+        self._err_sq = 0.0  # running figures, so a run without a kept series still has its summary
+        self._err_max = 0.0
+
+    # -- what happened ----------------------------------------------------------
+
+    def sent(self, frames: int) -> None:
+        self.frames_sent += frames
+
+    def received(self) -> None:
+        self.frames_received += 1
+
+    def command(self, step: int, command: SteerCommand, counter: int) -> None:
+        """A valid EPS_CMD arrived in ``step``."""
+        self.commands_received += 1
+        if self._keep_log:
+            self.command_log[step] = command
+        self.command_counters.append(counter)
+        self._command_step = step
+        if command.active:
+            self.max_abs_steer_rad = max(self.max_abs_steer_rad, abs(command.angle_rad))
+
+    def status(self, status: ControllerStatus) -> None:
+        """A valid CTRL_STATUS arrived: it follows its cycle's EPS_CMD, possibly after the plant moved on."""
+        if self._keep_log:
+            self.status_log[self._command_step] = (int(status.state), status.reason, status.limited)
+        self.limited_cycles += status.limited
+        self.cycle_us.append(status.cycle_time_us)
+        if self._misses_wire is not None:
+            self.deadline_misses += (status.deadline_misses - self._misses_wire) % DEADLINE_MISSES_MODULO
+        self._misses_wire = status.deadline_misses
+
+    def lost_command(self) -> None:
+        """A step passed without its EPS_CMD."""
+        self.lost_commands += 1
+
+    def response(self, us: int) -> None:
+        """Lock-step: the EPS_CMD came ``us`` after the step's SIM_STEP went out."""
+        self.response_us.append(us)
+
+    def step(self, row: tuple) -> None:
+        """The state of one step, in SERIES_COLUMNS: its lateral error counts."""
+        err = row[2] - row[1]
+        self._err_sq += err * err
+        self._err_max = max(self._err_max, abs(err))
+        if self._keep_series:
+            self.rows.append(row)
+
+    # -- what it says -----------------------------------------------------------
+
+    def summary(self, name: str, model: str, steps: int, dt_s: float, fault_reports: list[dict]) -> dict:
+        cyc = np.array(self.cycle_us) if self.cycle_us else None
+        return {
+            "scenario": name,
+            "model": model,
+            "duration_s": round(steps * dt_s, 6),
+            "rms_eyL_error_m": float(np.sqrt(self._err_sq / max(steps, 1))),
+            "max_eyL_error_m": float(self._err_max),
+            "max_abs_steer_rad": self.max_abs_steer_rad,
+            "frames": {
+                "sent": self.frames_sent,
+                "received": self.frames_received,
+                "commands": self.commands_received,
+                "lost_commands": self.lost_commands,
+            },
+            "controller": {
+                "cycle_us": None if cyc is None else _percentiles(cyc),
+                "deadline_misses": self.deadline_misses,
+                #: cycles whose CTRL_STATUS said the limits could not follow (shaped or refused request)
+                "limited_cycles": self.limited_cycles,
+                "status_frames": len(self.cycle_us),
+                "response_us_seen_by_plant": _percentiles(np.array(self.response_us)) if self.response_us else None,
+            },
+            "faults": fault_reports,
+        }
+
+    def write_series(self, path: Path) -> None:
+        with open(path, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(SERIES_COLUMNS)
+            for row in self.rows:
+                w.writerow([f"{v:.9g}" if isinstance(v, float) else v for v in row])
+
+
+def _percentiles(values: np.ndarray) -> dict[str, float]:
+    return {
+        "p50": float(np.percentile(values, 50)),
+        "p99": float(np.percentile(values, 99)),
+        "max": float(values.max()),
+    }
