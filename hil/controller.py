@@ -295,6 +295,11 @@ class Controller:
         return SteerCommand(0.0, False)  # RELEASE, FAULT
 
     @property
+    def last_command(self) -> SteerCommand:
+        """The last command made (and sent, unless the deadline guard sent its own)."""
+        return self._command
+
+    @property
     def state(self) -> ControllerState:
         return self.supervisor.state
 

@@ -40,7 +40,7 @@ def test_active_request_steers_toward_the_lane_within_the_limits():
 def test_losing_the_camera_holds_then_ramps_out_then_releases():
     rig = Rig(hold_cycles=5)
     rig.run(40)
-    held = rig.ctl._command.angle_rad
+    held = rig.ctl.last_command.angle_rad
     assert abs(held) > 0.001
     rig.send.discard("CAM_LANE")
     results = rig.run(40)
@@ -138,10 +138,10 @@ def test_release_is_an_inactive_command():
 def test_garbage_on_the_bus_changes_nothing(rng):
     rig = Rig()
     rig.run(20)
-    before = rig.ctl._command
+    before = rig.ctl.last_command
     for _ in range(2000):
         rig.ctl.on_frame(int(rng.integers(0, 0x800)), rng.bytes(int(rng.integers(0, 9))), rig.t)
-    assert rig.ctl.state is S.ACTIVE and rig.ctl._command == before
+    assert rig.ctl.state is S.ACTIVE and rig.ctl.last_command == before
 
 
 def test_a_solver_that_keeps_failing_degrades_once_the_plan_runs_out(monkeypatch):

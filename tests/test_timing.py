@@ -16,6 +16,7 @@ from hil.can.codec import Codec
 from hil.cli.demo import run_in_process
 from hil.config import ControllerConfig, TimingConfig
 from hil.controller import Controller
+from hil.probe import Probe
 from hil.service import Service
 from plant.scenario import load_scenario
 
@@ -25,33 +26,34 @@ MS = 1_000_000
 def test_a_stuck_solve_gets_the_fallback_out_by_the_deadline_and_counts_it():
     clock = FakeClock()
     config = ControllerConfig()
-    controller = Controller(config)
+    state = {"cycles": 0, "slow_cycle_start": None}
+    deadline_ns = int(config.timing.deadline_ms * MS)
+
+    class SlowSolve(Probe):
+        """The MPC stage of one cycle "takes" 20 ms: the deadline comes while it runs."""
+
+        def stage(self, name):
+            if name != "reference":  # the MPC's solve comes next
+                return
+            state["cycles"] += 1
+            if state["cycles"] == 25:  # well into ACTIVE
+                start = clock.t
+                state["slow_cycle_start"] = start - 1  # the cycle began just before the solve
+                clock.t = start + deadline_ns  # the deadline arrives mid-solve...
+                for _ in range(500):  # ...the guard must act now, from its own thread
+                    service.guard.poke()
+                    if any(m.arbitration_id == 0x100 and t == clock.t for t, m in bus.sent):
+                        break
+                    threading.Event().wait(0.01)
+                clock.t = start + 20 * MS
+            if clock.t >= 390 * MS:
+                stop.set()
+
+    controller = Controller(config, probe=SlowSolve())
     codec = Codec(controller.matrix)
     bus = FakeBus(clock, frames_until(codec, t_end_ms=400, camera_until_ms=400))
     service = Service(controller, bus, clock_ns=clock)
     stop = threading.Event()
-    state = {"cycles": 0, "slow_cycle_start": None}
-    point = controller.schedule.at(30.0)
-    real_solve = point.mpc.solve
-    deadline_ns = int(config.timing.deadline_ms * MS)
-
-    def slow_solve(*args, **kwargs):
-        state["cycles"] += 1
-        if state["cycles"] == 25:  # well into ACTIVE: this solve "takes" 20 ms
-            start = clock.t
-            state["slow_cycle_start"] = start - 1  # the cycle began just before the solve
-            clock.t = start + deadline_ns  # the deadline arrives mid-solve...
-            for _ in range(500):  # ...the guard must act now, from its own thread
-                service.guard.poke()
-                if any(m.arbitration_id == 0x100 and t == clock.t for t, m in bus.sent):
-                    break
-                threading.Event().wait(0.01)
-            clock.t = start + 20 * MS
-        if clock.t >= 390 * MS:
-            stop.set()
-        return real_solve(*args, **kwargs)
-
-    point.mpc.solve = slow_solve
     service.run(stop)
     commands = [(t, codec.decode(m.arbitration_id, bytes(m.data))) for t, m in bus.sent if m.arbitration_id == 0x100]
     start = state["slow_cycle_start"]
