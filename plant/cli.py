@@ -18,7 +18,7 @@ def build_parser() -> argparse.ArgumentParser:
     import argparse
     from pathlib import Path
 
-    from hil.can.matrix import DEFAULT_DBC
+    from hil.wire.matrix import DEFAULT_DBC
     from plant.run import cmd_run
     from plant.scenario import BUILTIN
 

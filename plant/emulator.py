@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from hil.can.codec import Codec
-from hil.can.frames import LatRequest, SimStep, SteerCommand, VehicleSpeed
-from hil.can.matrix import CanMatrix
-from hil.reference import TargetFollower
-from hil.vehicle import PRESETS
+from hil.control.reference import TargetFollower
+from hil.control.vehicle import PRESETS
+from hil.wire.codec import Codec
+from hil.wire.frames import LatRequest, SimStep, SteerCommand, VehicleSpeed
+from hil.wire.matrix import CanMatrix
 from plant.eps import Eps
 from plant.faults import FaultInjector
 from plant.record import RunRecord

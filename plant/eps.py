@@ -7,9 +7,9 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
-from hil.can.codec import Decoded
-from hil.can.frames import EpsState, EpsStatus
-from hil.can.validity import MessageMonitor, Reason, ValidityConfig
+from hil.wire.codec import Decoded
+from hil.wire.frames import EpsState, EpsStatus
+from hil.wire.receive import MessageMonitor, Reason
 from plant import bounds
 
 # Bounds a reviewer can check against a real EPS: a steering actuator's lag is
@@ -49,7 +49,11 @@ class Eps:
         self.params = params
         self.dt = dt_s
         self.watchdog = MessageMonitor(
-            "EPS_CMD", cycle_ns, ValidityConfig(recover_frames=1), timeout_cycles=params.command_timeout_cycles
+            "EPS_CMD",
+            cycle_ns,
+            timeout_cycles=params.command_timeout_cycles,
+            max_delta_counter=3,  # two lost commands in a row are tolerated
+            recover_frames=1,
         )
         self.angle = 0.0
         self.state = EpsState.NOT_READY

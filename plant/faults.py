@@ -36,10 +36,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.can import e2e
-from hil.can.codec import Codec
-from hil.can.frames import EpsState
 from hil.errors import UserError
+from hil.wire import e2e
+from hil.wire.codec import Codec
+from hil.wire.frames import EpsState
 
 KINDS = (
     "loss", "delay", "repeat", "reorder", "corrupt_crc", "counter_stuck", "counter_skip", "sensor_stuck",

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.can.frames import ControllerStatus, SteerCommand
+from hil.wire.frames import ControllerStatus, SteerCommand
 
 SERIES_COLUMNS = (
     "t_s", "e_yL_m", "e_yL_ref_m", "e_y_m", "e_psi_rad", "e_psi_ref_rad", "yaw_rate_rps",

@@ -3,8 +3,8 @@ the safe command came, what was sent meanwhile, and how control came back."""
 
 from __future__ import annotations
 
-from hil.can.frames import ControllerState
-from hil.presets import PAPER_CASES
+from hil.control.presets import PAPER_CASES
+from hil.wire.frames import ControllerState
 
 #: The limits every command must respect (the paper's, as the controller's defaults).
 U_MAX_RAD = PAPER_CASES["A"].u_max_rad

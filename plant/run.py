@@ -13,10 +13,10 @@ from pathlib import Path
 
 import can
 
-from hil.bus import open_bus
-from hil.can.matrix import CanMatrix
 from hil.errors import UserError
 from hil.paths import check_writable
+from hil.wire.bus import open_bus
+from hil.wire.matrix import CanMatrix
 from plant.canlog import open_log
 from plant.emulator import Emulator
 from plant.faults import parse_fault

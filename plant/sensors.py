@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.can.frames import CameraLane, Imu, LaneQuality
+from hil.wire.frames import CameraLane, Imu, LaneQuality
 from plant import bounds
 from plant.vehicles import Pose
 

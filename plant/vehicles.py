@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.model import discretise, lateral_error_model
-from hil.vehicle import VehicleParams
+from hil.control.model import discretise, lateral_error_model
+from hil.control.vehicle import VehicleParams
 from plant.road import Road
 
 

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from hil.model import discretise, lateral_error_model
-from hil.vehicle import SEDAN
+from hil.control.model import discretise, lateral_error_model
+from hil.control.vehicle import SEDAN
 
 
 @pytest.fixture

@@ -3,10 +3,10 @@ rig of the controller's tests (a helper module, like wire.py)."""
 
 from dataclasses import replace
 
-from hil.can import frames as F
-from hil.can.codec import Codec
-from hil.config import ControllerConfig, EstimatorConfig, TimingConfig
-from hil.controller import Controller
+from hil.config.settings import ControllerConfig, EstimatorConfig, TimingConfig
+from hil.supervisor.controller import Controller
+from hil.wire import frames as F
+from hil.wire.codec import Codec
 
 MS = 1_000_000
 S = F.ControllerState

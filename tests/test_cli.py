@@ -210,12 +210,12 @@ def test_a_log_that_is_no_file_is_named_with_the_reason(tmp_path, capsys, name, 
 
 def test_bench_prints_its_figures_and_no_log_lines(capsys, caplog):
     caplog.set_level(logging.INFO)
-    controller_log = logging.getLogger("hil.controller")
+    controller_log = logging.getLogger("hil.supervisor.controller")
     level = controller_log.level
     assert main(["bench", "-n", "1000"]) == 0  # 12 s of the stream: one lane change, READY and ACTIVE
     out = capsys.readouterr().out
     assert "1000 cycles" in out and "deadline misses (EPS_CMD later than 8 ms" in out
-    assert not [r for r in caplog.records if r.name == "hil.controller" and r.levelno < logging.WARNING]
+    assert not [r for r in caplog.records if r.name == "hil.supervisor.controller" and r.levelno < logging.WARNING]
     assert controller_log.level == level  # restored after the run
 
 

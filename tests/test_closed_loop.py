@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from hil.closed_loop import case_summary, saturated_intervals, simulate
-from hil.presets import PAPER_CASES, PAPER_EXPERIMENT
-from hil.qp import QpStatus
+from hil.control.presets import PAPER_CASES
+from hil.control.qp import QpStatus
+from hil.tools.closed_loop import PAPER_EXPERIMENT, case_summary, saturated_intervals, simulate
 
 
 @pytest.fixture(scope="module")
@@ -48,20 +48,20 @@ def test_terminal_case_is_stable_and_reports_its_relaxations():
 def test_a_failing_solver_shifts_the_previous_plan(monkeypatch):
     # From 10 s on every QP fails: the controller reads the last plan as it
     # ages, then holds its last input, within the limits on every tick.
-    import hil.mpc
+    import hil.control.mpc
 
     cfg = PAPER_CASES["A"]
-    real_solve = hil.mpc.Mpc.solve
+    real_solve = hil.control.mpc.Mpc.solve
     calls = {"n": 0}
 
     def flaky(self, x, u_prev, reference, psi_dot_d=0.0):
         calls["n"] += 1
         sol = real_solve(self, x, u_prev, reference, psi_dot_d)
         if calls["n"] > 1005:
-            return hil.mpc.MpcSolution(QpStatus.NUMERICS, np.zeros(12), u_prev, 50, 0.0)
+            return hil.control.mpc.MpcSolution(QpStatus.NUMERICS, np.zeros(12), u_prev, 50, 0.0)
         return sol
 
-    monkeypatch.setattr(hil.mpc.Mpc, "solve", flaky)
+    monkeypatch.setattr(hil.control.mpc.Mpc, "solve", flaky)
     traj = simulate(PAPER_EXPERIMENT, cfg)
     s = case_summary(cfg, traj)
     assert s["qp_failures"] == len(traj.t) - 1005

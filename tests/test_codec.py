@@ -6,9 +6,9 @@ from hypothesis import event, given, settings
 from hypothesis import strategies as st
 from wire import P01_CRC, pack, protect
 
-from hil.can import frames
-from hil.can.codec import Codec, DecodeStatus, EncodeRangeError
-from hil.can.matrix import CanMatrix
+from hil.wire import frames
+from hil.wire.codec import Codec, DecodeStatus, EncodeRangeError
+from hil.wire.matrix import CanMatrix
 
 F = frames
 

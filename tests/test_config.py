@@ -3,9 +3,9 @@ from pathlib import Path
 
 import pytest
 
-from hil.config import ConfigError, ControllerConfig, config_from_dict, load_config
-from hil.prediction import Horizon
-from hil.presets import PAPER_CASES
+from hil.config.settings import ConfigError, ControllerConfig, config_from_dict, load_config
+from hil.control.prediction import Horizon
+from hil.control.presets import PAPER_CASES
 
 DOCKER_CONFIG = Path(__file__).resolve().parents[1] / "docker" / "hil.toml"
 

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from rig import Rig
 
-from hil.can import frames as F
-from hil.controller import REASON_DRIVER_OVERRIDE, REASON_EPS_NOT_READY
+from hil.supervisor.controller import REASON_DRIVER_OVERRIDE, REASON_EPS_NOT_READY
+from hil.wire import frames as F
 
 S = F.ControllerState
 
@@ -145,7 +145,7 @@ def test_garbage_on_the_bus_changes_nothing(rng):
 
 
 def test_a_solver_that_keeps_failing_degrades_once_the_plan_runs_out(monkeypatch):
-    from hil.qp import QpStatus
+    from hil.control.qp import QpStatus
 
     rig = Rig()
     rig.run(30)

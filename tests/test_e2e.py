@@ -3,7 +3,7 @@ from crccheck.crc import Crc8SaeJ1850
 from e2e.crc import calculate_crc8
 from wire import P01_CRC
 
-from hil.can import e2e
+from hil.wire import e2e
 
 
 def test_crc_library_is_sae_j1850():

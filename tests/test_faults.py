@@ -9,11 +9,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hil.bus import open_bus
-from hil.can.frames import ControllerState
-from hil.cli.demo import controller_config_for, run_in_process
-from hil.controller import Controller, warm_up
-from hil.service import Service
+from hil.runtime.service import Service
+from hil.supervisor.controller import Controller, warm_up
+from hil.tools.pairing import controller_config_for, run_in_process
+from hil.wire.bus import open_bus
+from hil.wire.frames import ControllerState
 from plant.emulator import Emulator
 from plant.faults import Fault, parse_fault
 from plant.node import PlantNode

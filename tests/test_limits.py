@@ -2,7 +2,7 @@ import math
 
 import pytest
 
-from hil.limits import limit_steer
+from hil.control.limits import limit_steer
 
 U_MAX, DU_MAX = 0.007, 0.0007
 

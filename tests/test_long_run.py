@@ -5,8 +5,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hil.bench import bench_scenario
-from hil.cli.demo import run_pair
+from hil.tools.bench import bench_scenario
+from hil.tools.pairing import run_pair
 
 pytestmark = pytest.mark.long
 HOUR_STEPS = int(__import__("os").environ.get("HIL_LONG_STEPS", 360_000))

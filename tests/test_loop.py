@@ -5,9 +5,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hil.cli.demo import controller_config_for, run_in_process, run_pair
-from hil.closed_loop import case_summary, simulate
-from hil.presets import PAPER_CASES, PAPER_EXPERIMENT
+from hil.control.presets import PAPER_CASES
+from hil.tools.closed_loop import PAPER_EXPERIMENT, case_summary, simulate
+from hil.tools.pairing import controller_config_for, run_in_process, run_pair
 from plant.scenario import load_scenario
 
 
@@ -78,7 +78,7 @@ def test_nonlinear_plant_with_latencies_tracks_the_curvy_road():
 
 
 def test_bench_replays_a_recorded_can_log(lane_change_run):
-    from hil.bench import WARM_UP_CYCLES, run_bench
+    from hil.tools.bench import WARM_UP_CYCLES, run_bench
 
     _, series = lane_change_run
     result = run_bench(100_000, log=series.parent / "demo.log")
@@ -90,8 +90,8 @@ def test_bench_replays_a_recorded_can_log(lane_change_run):
 
 
 def test_bench_refuses_a_log_that_is_too_short(tmp_path):
-    from hil.bench import run_bench
     from hil.errors import UserError
+    from hil.tools.bench import run_bench
 
     path = tmp_path / "short.log"
     path.write_text("(0.000000) vcan0 120#0000000000000000 R\n")

@@ -5,7 +5,7 @@ import sys
 import cantools
 import pytest
 
-from hil.can.matrix import DEFAULT_DBC, SPECS, CanMatrix, MatrixError
+from hil.wire.matrix import DEFAULT_DBC, SPECS, CanMatrix, MatrixError
 
 DBC_TEXT = DEFAULT_DBC.read_text(encoding="ascii")
 

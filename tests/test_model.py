@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 import scipy.integrate
 
-from hil.model import discretise, lateral_error_model
-from hil.vehicle import SEDAN, VehicleParams
+from hil.control.model import discretise, lateral_error_model
+from hil.control.vehicle import SEDAN, VehicleParams
 
 
 def rajamani_error_model(v: VehicleParams, vx: float):

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 import quadprog
 
-from hil.mpc import Mpc, MpcConfig, Plan, condense
-from hil.prediction import Horizon, lift
-from hil.presets import PAPER_CASES
-from hil.qp import DenseQp, QpStatus
+from hil.control.mpc import Mpc, MpcConfig, Plan, condense
+from hil.control.prediction import Horizon, lift
+from hil.control.presets import PAPER_CASES
+from hil.control.qp import DenseQp, QpStatus
 
 # The increments are up to 7e-4 rad. With constraints active the cost is very
 # flat along some directions: two exact answers may differ by ~4e-7 rad while

@@ -3,11 +3,11 @@ import math
 import numpy as np
 import pytest
 
-from hil.can import frames as F
-from hil.can.codec import Codec
-from hil.can.matrix import CanMatrix
+from hil.config.tables import ConfigError
 from hil.errors import UserError
-from hil.tables import ConfigError
+from hil.wire import frames as F
+from hil.wire.codec import Codec
+from hil.wire.matrix import CanMatrix
 from plant.cli import main as plant_main
 from plant.eps import ActuatorParams, Eps
 from plant.road import Road, Segment

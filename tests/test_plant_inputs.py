@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from hil.tables import ConfigError
+from hil.config.tables import ConfigError
 from plant.cli import main as plant_main
 from plant.scenario import load_scenario
 
@@ -250,7 +250,7 @@ def test_a_bad_scenario_key_ends_in_an_error_on_the_command_line(tmp_path, capsy
 
 
 def test_a_scenario_at_every_limit_runs(tmp_path):
-    from hil.can.matrix import CanMatrix
+    from hil.wire.matrix import CanMatrix
     from plant.emulator import Emulator
 
     path = scenario_file(

@@ -101,7 +101,7 @@ class SilentBus:
 def lone_node(stop_at: float, **kwargs):
     import threading
 
-    from hil.can.matrix import CanMatrix
+    from hil.wire.matrix import CanMatrix
     from plant.emulator import Emulator
     from plant.node import PlantNode
     from plant.scenario import load_scenario
@@ -197,7 +197,7 @@ class FailingBus(SilentBus):
 
 
 def realtime_node(bus: FailingBus, **kwargs):
-    from hil.can.matrix import CanMatrix
+    from hil.wire.matrix import CanMatrix
     from plant.emulator import Emulator
     from plant.node import PlantNode
     from plant.scenario import load_scenario

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from hil.prediction import Horizon, lift
+from hil.control.prediction import Horizon, lift
 
 HORIZONS = [Horizon(8, 4, 3), Horizon(12), Horizon(16), Horizon(1, 5, 4), Horizon(3, 2, 7), Horizon(5, 5, 5)]
 

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from hil.reference import PAPER_LANE_CHANGE, LateralProfile, Manoeuvre
+from hil.control.reference import PAPER_LANE_CHANGE, LateralProfile, Manoeuvre
 
 
 def test_paper_lane_change_levels():
@@ -61,7 +61,7 @@ def test_manoeuvre_needs_a_positive_duration(duration):
 
 
 def test_target_follower_equals_the_quintic_profile():
-    from hil.reference import TargetFollower
+    from hil.control.reference import TargetFollower
 
     f = TargetFollower()
     f.request(0.0, 1.0, 0.0)
@@ -73,7 +73,7 @@ def test_target_follower_equals_the_quintic_profile():
 
 
 def test_a_new_target_mid_manoeuvre_starts_from_where_the_reference_is():
-    from hil.reference import TargetFollower
+    from hil.control.reference import TargetFollower
 
     f = TargetFollower()
     f.request(-3.5, 5.0, 0.0)

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 from rig import MS, Rig
 
-from hil.can import frames as F
-from hil.can.validity import Reason
-from hil.config import ControllerConfig
-from hil.controller import REASON_INTERNAL_FAULT, Controller
-from hil.service import BusLost, Service
+from hil.config.settings import ControllerConfig
+from hil.inputs.validity import Reason
+from hil.runtime.service import BusLost, Service
+from hil.supervisor.controller import REASON_INTERNAL_FAULT, Controller
+from hil.wire import frames as F
 
 S = F.ControllerState
 DU_MAX = 0.0007
@@ -317,8 +317,8 @@ class _ShutdownableDyingBus(_DyingBus):
 
 
 def test_a_period_other_than_the_cameras_cycle_is_refused():
-    from hil.config import TimingConfig
-    from hil.tables import ConfigError
+    from hil.config.settings import TimingConfig
+    from hil.config.tables import ConfigError
 
     base = ControllerConfig()
     timing = replace(TimingConfig(), period_ms=20.0, camera_late_ms=24.0)
@@ -328,8 +328,8 @@ def test_a_period_other_than_the_cameras_cycle_is_refused():
 
 
 def test_a_steer_limit_beyond_eps_cmd_is_refused(tmp_path):
-    from hil.can.matrix import DEFAULT_DBC
-    from hil.tables import ConfigError
+    from hil.config.tables import ConfigError
+    from hil.wire.matrix import DEFAULT_DBC
 
     dbc = tmp_path / "narrow.dbc"
     text = DEFAULT_DBC.read_text().replace(
@@ -352,7 +352,7 @@ def test_a_flood_in_real_time_starts_no_extra_cycle_and_breaks_no_limit():
     # The same on python-can's virtual bus, plant and controller in real time
     # (threads; generous bounds on a shared machine): a flood of random frames,
     # among them our IDs with wrong CRCs, adds no cycle and moves no limit.
-    from hil.cli.demo import run_pair
+    from hil.tools.pairing import run_pair
     from plant.faults import Fault
     from plant.scenario import load_scenario
 

@@ -3,11 +3,11 @@ from collections import deque
 
 import can
 
-from hil.can import frames as F
-from hil.can.codec import Codec
-from hil.config import ControllerConfig
-from hil.controller import Controller
-from hil.service import Service
+from hil.config.settings import ControllerConfig
+from hil.runtime.service import Service
+from hil.supervisor.controller import Controller
+from hil.wire import frames as F
+from hil.wire.codec import Codec
 
 MS = 1_000_000
 

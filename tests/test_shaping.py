@@ -6,9 +6,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hil.can.frames import ControllerState
-from hil.cli.demo import run_pair
-from hil.shaping import (
+from hil.control.shaping import (
     ANGLE_MARGIN,
     OFFSET_MARGIN_M,
     PEAK_ACCEL_PER_M,
@@ -17,7 +15,9 @@ from hil.shaping import (
     shape,
     steer_per_accel,
 )
-from hil.vehicle import SEDAN
+from hil.control.vehicle import SEDAN
+from hil.tools.pairing import run_pair
+from hil.wire.frames import ControllerState
 from plant.scenario import BUILTIN, Request
 
 PAPER = SteerLimits(angle_rad=0.007, rate_rps=0.07, offset_m=4.0)

@@ -9,15 +9,15 @@ from dataclasses import replace
 import pytest
 from test_service import FakeBus, FakeClock, frames_until
 
-from hil import bench
-from hil.bench import WARM_UP_CYCLES, run_bench
-from hil.can import frames as F
-from hil.can.codec import Codec
-from hil.cli.demo import run_in_process
-from hil.config import ControllerConfig, TimingConfig
-from hil.controller import Controller
-from hil.probe import Probe
-from hil.service import Service
+from hil.config.settings import ControllerConfig, TimingConfig
+from hil.runtime.probe import Probe
+from hil.runtime.service import Service
+from hil.supervisor.controller import Controller
+from hil.tools import bench
+from hil.tools.bench import WARM_UP_CYCLES, run_bench
+from hil.tools.pairing import run_in_process
+from hil.wire import frames as F
+from hil.wire.codec import Codec
 from plant.scenario import load_scenario
 
 MS = 1_000_000
@@ -139,7 +139,7 @@ def test_reported_cycle_times_agree_with_what_the_plant_sees():
 
 @pytest.mark.parametrize("deadline_ms", [0.1, 11.0])
 def test_deadline_must_fit_in_the_period(deadline_ms):
-    from hil.tables import ConfigError
+    from hil.config.tables import ConfigError
 
     with pytest.raises(ConfigError, match="deadline_ms"):
         TimingConfig(deadline_ms=deadline_ms)

@@ -1,10 +1,10 @@
 import pytest
 
-from hil.can import frames
-from hil.can.codec import Codec, Decoded, DecodeStatus
-from hil.can.matrix import CanMatrix
-from hil.can.validity import InputMonitor, MessageMonitor, Reason, ValidityConfig
 from hil.errors import UserError
+from hil.inputs.validity import InputMonitor, MessageMonitor, Reason, ValidityConfig
+from hil.wire import frames
+from hil.wire.codec import Codec, Decoded, DecodeStatus
+from hil.wire.matrix import CanMatrix
 
 MS = 1_000_000
 CYCLE = 10 * MS
@@ -19,8 +19,16 @@ def good(counter, record=frames.Imu(0.01, 0.3)):
     return Decoded(DecodeStatus.OK, "IMU", record, counter)
 
 
-def monitor(**overrides):
-    return MessageMonitor("IMU", CYCLE, ValidityConfig(**overrides))
+def monitor(name="IMU", cycle_ns=CYCLE, **overrides):
+    """A receive monitor with the controller's default thresholds, or ``overrides``."""
+    config = ValidityConfig(**overrides)
+    return MessageMonitor(
+        name,
+        cycle_ns,
+        timeout_cycles=config.timeout_cycles,
+        max_delta_counter=config.max_delta_counter,
+        recover_frames=config.recover_frames,
+    )
 
 
 def test_never_received():
@@ -112,7 +120,7 @@ def test_a_stuck_counter_times_out_with_its_own_reason():
 
 
 def test_lane_lost():
-    m = MessageMonitor("CAM_LANE", CYCLE, ValidityConfig())
+    m = monitor("CAM_LANE")
     lane = frames.CameraLane(0.1, 0.0, 0.0, frames.LaneQuality.NONE)
     assert m.on_frame(Decoded(DecodeStatus.OK, "CAM_LANE", lane, 0), 0) is Reason.LANE_LOST
     assert m.status(0) is Reason.LANE_LOST
@@ -227,7 +235,7 @@ def test_random_frame_streams_are_accepted_only_with_right_crc_and_counter(matri
         )
     )
     def check(stream):
-        m = MessageMonitor("IMU", entry.cycle_ns, ValidityConfig(max_delta_counter=3))
+        m = monitor("IMU", entry.cycle_ns, max_delta_counter=3)
         accepted_counter = None
         counter = 0
         for k, (payload, with_crc, step) in enumerate(stream):

@@ -15,7 +15,7 @@ import time
 import can
 import pytest
 
-from hil.bus import host_has_vcan
+from hil.wire.bus import host_has_vcan
 
 pytestmark = pytest.mark.vcan
 CHANNEL = "vcan0"
@@ -88,8 +88,8 @@ def test_the_final_command_on_sigterm_is_inactive(vcan0):
         assert rc == 0, out
         msg = bus.recv(timeout=10)
     assert msg is not None, "no EPS_CMD after SIGTERM"
-    from hil.can.codec import Codec
-    from hil.can.matrix import CanMatrix
+    from hil.wire.codec import Codec
+    from hil.wire.matrix import CanMatrix
 
     record = Codec(CanMatrix()).decode(msg.arbitration_id, bytes(msg.data)).record
     assert record.active is False
@@ -151,8 +151,8 @@ def test_killed_controller_the_eps_times_out_and_a_restart_returns_through_ready
 
     import numpy as np
 
-    from hil.can.frames import ControllerState
-    from hil.can.matrix import CanMatrix
+    from hil.wire.frames import ControllerState
+    from hil.wire.matrix import CanMatrix
     from plant.emulator import Emulator
     from plant.node import PlantNode
     from plant.scenario import load_scenario

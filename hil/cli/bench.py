@@ -7,9 +7,9 @@ import json
 import math
 from pathlib import Path
 
-from hil.bench import MAX_CYCLES, MIN_CYCLES, PERCENTILES, STAGES, print_progress, run_bench
 from hil.errors import UserError
 from hil.paths import check_writable
+from hil.tools.bench import MAX_CYCLES, MIN_CYCLES, PERCENTILES, STAGES, print_progress, run_bench
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:

@@ -7,9 +7,9 @@ import json
 import time
 from pathlib import Path
 
-from hil.closed_loop import case_summary, simulate
+from hil.control.presets import PAPER_CASES
 from hil.paths import check_writable, make_output_dir
-from hil.presets import PAPER_CASES, PAPER_EXPERIMENT, Experiment
+from hil.tools.closed_loop import PAPER_EXPERIMENT, Experiment, case_summary, simulate
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
@@ -53,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
         args.json.write_text(json.dumps(document, indent=2) + "\n")
         print(f"wrote {args.json}")
     if args.out is not None:
-        from hil.plots import plot_paper  # matplotlib only when figures are asked for
+        from hil.tools.plots import plot_paper  # matplotlib only when figures are asked for
 
         for path in plot_paper(experiment, {n: (PAPER_CASES[n], t) for n, t in trajectories.items()}, args.out):
             print(f"wrote {path}")

@@ -9,11 +9,11 @@ import threading
 from dataclasses import replace
 from pathlib import Path
 
-from hil import realtime
-from hil.bus import open_bus
-from hil.config import ControllerConfig, load_config
-from hil.controller import Controller, warm_up
-from hil.service import Service
+from hil.config.settings import ControllerConfig, load_config
+from hil.runtime import realtime
+from hil.runtime.service import Service
+from hil.supervisor.controller import Controller, warm_up
+from hil.wire.bus import open_bus
 
 log = logging.getLogger(__name__)
 

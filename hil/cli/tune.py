@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import argparse
 
-from hil.presets import PAPER_CASES, PAPER_EXPERIMENT
-from hil.solver_tuning import default_grid, sweep
+from hil.control.presets import PAPER_CASES
+from hil.tools.closed_loop import PAPER_EXPERIMENT
+from hil.tools.solver_tuning import default_grid, sweep
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:

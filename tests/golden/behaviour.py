@@ -30,7 +30,7 @@ SHAPED_REQUESTS = ((2.0, -3.5, 2.0), (6.0, -4.5, 3.0))  # too fast, then beyond 
 
 
 def record_run(name: str, scenario_name: str, duration: float | None, faults) -> dict:
-    from hil.cli.demo import run_pair
+    from hil.tools.pairing import run_pair
     from plant.faults import parse_fault
     from plant.scenario import Request, load_scenario
 
@@ -57,8 +57,8 @@ def record_run(name: str, scenario_name: str, duration: float | None, faults) ->
 
 
 def record_paper() -> dict:
-    from hil.closed_loop import case_summary, simulate
-    from hil.presets import PAPER_CASES, PAPER_EXPERIMENT
+    from hil.control.presets import PAPER_CASES
+    from hil.tools.closed_loop import PAPER_EXPERIMENT, case_summary, simulate
 
     keep = ("rms_eyL_error_m", "max_eyL_error_m", "rms_epsi_error_rad", "max_abs_steer_rad", "steer_saturated_s")
     out = {}

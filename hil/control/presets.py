@@ -1,13 +1,11 @@
-"""The paper's experiment (sec. 4, Table 1): speed, look-ahead, weights, limits, cases."""
+"""The paper's MPC (sec. 4, Table 1): speed, look-ahead, weights, limits, and its cases A, B, C."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
-from hil.mpc import MpcConfig
-from hil.prediction import Horizon
-from hil.reference import PAPER_DURATION_S, PAPER_LANE_CHANGE, LateralProfile
-from hil.vehicle import SEDAN, VehicleParams
+from hil.control.mpc import MpcConfig
+from hil.control.prediction import Horizon
 
 PAPER_VX_MPS = 30.0
 PAPER_LOOKAHEAD_M = 10.0
@@ -32,16 +30,3 @@ PAPER_CASES: dict[str, MpcConfig] = {
     "C": replace(_PAPER_BASE, horizon=Horizon(16)),
     "A_terminal": replace(_PAPER_BASE, terminal=True),
 }
-
-
-@dataclass(frozen=True)
-class Experiment:
-    vehicle: VehicleParams = SEDAN
-    vx_mps: float = PAPER_VX_MPS
-    lookahead_m: float = PAPER_LOOKAHEAD_M
-    dt_s: float = PAPER_TC_S
-    duration_s: float = PAPER_DURATION_S
-    profile: LateralProfile = PAPER_LANE_CHANGE
-
-
-PAPER_EXPERIMENT = Experiment()

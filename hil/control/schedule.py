@@ -9,12 +9,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.config import EstimatorConfig, TimingConfig
-from hil.estimator import steady_state_gain
-from hil.model import DiscreteModel, discretise, lateral_error_model
-from hil.mpc import Mpc, MpcConfig, condense
-from hil.prediction import lift
-from hil.vehicle import VehicleParams
+from hil.config.settings import EstimatorConfig, TimingConfig
+from hil.control.estimator import steady_state_gain
+from hil.control.model import DiscreteModel, discretise, lateral_error_model
+from hil.control.mpc import Mpc, MpcConfig, condense
+from hil.control.prediction import lift
+from hil.control.vehicle import VehicleParams
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.model import N_OUTPUTS
+from hil.control.model import N_OUTPUTS
 
 
 @dataclass(frozen=True)

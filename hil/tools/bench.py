@@ -32,15 +32,15 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.can.frames import ControllerStatus, SteerCommand
-from hil.can.matrix import CanMatrix
-from hil.config import ControllerConfig
-from hil.controller import Controller, warm_up
+from hil.config.settings import ControllerConfig
+from hil.control.qp import QpSnapshot
 from hil.errors import UserError
-from hil.probe import Probe
-from hil.qp import QpSnapshot
-from hil.realtime import QuietCollector
-from hil.service import DeadlineGuard
+from hil.runtime.guard import DeadlineGuard
+from hil.runtime.probe import Probe
+from hil.runtime.realtime import QuietCollector
+from hil.supervisor.controller import Controller, warm_up
+from hil.wire.frames import ControllerStatus, SteerCommand
+from hil.wire.matrix import CanMatrix
 from plant.emulator import Emulator
 from plant.scenario import BUILTIN, Request
 

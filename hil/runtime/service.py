@@ -1,5 +1,5 @@
 """The controller's I/O shell: python-can in, python-can out, one clock read per
-event, passed down. Everything else happens in :class:`hil.controller.Controller`.
+event, passed down. Everything else happens in :class:`hil.supervisor.controller.Controller`.
 
 Two ways to keep time:
 
@@ -21,9 +21,10 @@ from dataclasses import dataclass
 
 import can
 
-from hil.controller import Controller
 from hil.errors import UserError
-from hil.realtime import QuietCollector
+from hil.runtime.guard import DeadlineGuard
+from hil.runtime.realtime import QuietCollector
+from hil.supervisor.controller import Controller
 
 log = logging.getLogger(__name__)
 
@@ -37,66 +38,6 @@ class BusLost(UserError):
 #: Tries per frame: a full transmit queue (ENOBUFS) usually clears within one
 #: frame time; python-can waits up to the send timeout for writability.
 SEND_ATTEMPTS = 3
-
-
-class DeadlineGuard:
-    """Sends a cycle's fallback command if the cycle is not done by its deadline.
-
-    A thread of its own waits for the deadline of the armed cycle; PIQP releases
-    the GIL while it solves, and the service shortens the interpreter's switch
-    interval, so the guard gets to run even while a solve is stuck. Exactly one
-    EPS_CMD goes out per cycle: whoever of the cycle and the guard comes first
-    (:meth:`finish` tells the cycle whether it still may send its own).
-    """
-
-    def __init__(self, send: Callable[[tuple[int, bytes]], None], clock_ns: Callable[[], int]) -> None:
-        self._send = send
-        self._clock_ns = clock_ns
-        self._cond = threading.Condition()
-        self._deadline_ns: int | None = None
-        self._make = None
-        self._fired = None  # the fallback command sent this cycle, if any
-        self._stopped = False
-        self._thread = threading.Thread(target=self._run, name="deadline-guard", daemon=True)
-        self._thread.start()
-
-    def arm(self, deadline_ns: int, make_fallback) -> None:
-        with self._cond:
-            self._deadline_ns, self._make, self._fired = deadline_ns, make_fallback, None
-            self._cond.notify()
-
-    def finish(self):
-        """End the cycle: None if the cycle may send its own command, else the
-        fallback command the guard sent."""
-        with self._cond:
-            self._deadline_ns = None
-            return self._fired
-
-    def poke(self) -> None:
-        """Re-check the deadline now (for a fake clock)."""
-        with self._cond:
-            self._cond.notify()
-
-    def stop(self) -> None:
-        with self._cond:
-            self._stopped = True
-            self._cond.notify()
-        self._thread.join(timeout=1.0)
-
-    def _run(self) -> None:
-        with self._cond:
-            while not self._stopped:
-                if self._deadline_ns is None:
-                    self._cond.wait()
-                    continue
-                remaining = self._deadline_ns - self._clock_ns()
-                if remaining > 0:
-                    self._cond.wait(remaining * 1e-9)
-                    continue
-                command, frame = self._make()
-                self._send(frame)
-                self._fired = command
-                self._deadline_ns = None
 
 
 @dataclass

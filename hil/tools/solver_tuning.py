@@ -13,10 +13,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 import piqp
 
-from hil.closed_loop import build_mpc, simulate
-from hil.mpc import MpcConfig
-from hil.presets import Experiment
-from hil.qp import SolverSettings
+from hil.control.mpc import MpcConfig
+from hil.control.qp import SolverSettings
+from hil.tools.closed_loop import Experiment, build_mpc, simulate
 
 REFERENCE_SETTINGS = SolverSettings(eps_abs=1e-11, eps_rel=1e-12, max_iter=200, preconditioner_iter=10)
 

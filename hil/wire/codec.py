@@ -4,7 +4,7 @@ Decoding never raises on bus input: every frame comes back as a
 :class:`Decoded` with a :class:`DecodeStatus`, and a record only when the
 status is ``OK`` (right ID, length and CRC, every signal inside its DBC range).
 Whether the counter is in sequence is for the receiver to judge
-(:mod:`hil.can.validity`), because it needs the history.
+(:mod:`hil.inputs.validity`), because it needs the history.
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ from typing import NamedTuple
 
 from cantools.database.errors import DecodeError, EncodeError
 
-from hil.can import e2e, frames
-from hil.can.matrix import CanMatrix, MessageEntry, Overflow
+from hil.wire import e2e, frames
+from hil.wire.matrix import CanMatrix, MessageEntry, Overflow
 
 
 class DecodeStatus(enum.Enum):

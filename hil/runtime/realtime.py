@@ -11,7 +11,7 @@ import logging
 import os
 from dataclasses import dataclass
 
-from hil.tables import Bound, check_bounds
+from hil.config.tables import Bound, check_bounds
 
 log = logging.getLogger(__name__)
 

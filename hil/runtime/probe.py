@@ -8,7 +8,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from hil.mpc import Mpc
+    from hil.control.mpc import Mpc
 
 #: The stages the controller reports, in the order they end.
 CONTROLLER_STAGES = ("validity", "estimator", "reference", "mpc")

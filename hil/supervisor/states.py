@@ -19,7 +19,7 @@ import enum
 import logging
 from typing import NamedTuple
 
-from hil.can.frames import ControllerState
+from hil.wire.frames import ControllerState
 
 log = logging.getLogger(__name__)
 

@@ -7,10 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.closed_loop import Trajectory
+from hil.control.mpc import MpcConfig
 from hil.errors import UserError
-from hil.mpc import MpcConfig
-from hil.presets import Experiment
+from hil.tools.closed_loop import Experiment, Trajectory
 
 
 def _pyplot():

@@ -16,18 +16,18 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from hil.can.matrix import DEFAULT_DBC
-from hil.can.validity import ValidityConfig
-from hil.mpc import MpcConfig
-from hil.prediction import Horizon
-from hil.presets import PAPER_CASES, PAPER_LOOKAHEAD_M
-from hil.qp import SolverSettings
-from hil.realtime import RealtimeConfig
-from hil.tables import Bound, ConfigError, changed_keys, check_bounds, kinds_of, load_toml, toml_value
-from hil.tables import build as _build
-from hil.tables import check_keys as _check_keys
-from hil.tables import typed as _typed
-from hil.vehicle import SEDAN, VehicleParams
+from hil.config.tables import Bound, ConfigError, changed_keys, check_bounds, kinds_of, load_toml, toml_value
+from hil.config.tables import build as _build
+from hil.config.tables import check_keys as _check_keys
+from hil.config.tables import typed as _typed
+from hil.control.mpc import MpcConfig
+from hil.control.prediction import Horizon
+from hil.control.presets import PAPER_CASES, PAPER_LOOKAHEAD_M
+from hil.control.qp import SolverSettings
+from hil.control.vehicle import SEDAN, VehicleParams
+from hil.inputs.validity import ValidityConfig
+from hil.runtime.realtime import RealtimeConfig
+from hil.wire.matrix import DEFAULT_DBC
 
 
 @dataclass(frozen=True)

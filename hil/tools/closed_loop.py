@@ -8,12 +8,28 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.limits import limit_steer
-from hil.model import DiscreteModel, discretise, lateral_error_model
-from hil.mpc import Mpc, MpcConfig, Receding, condense
-from hil.prediction import lift
-from hil.presets import Experiment
-from hil.qp import QpStatus
+from hil.control.limits import limit_steer
+from hil.control.model import DiscreteModel, discretise, lateral_error_model
+from hil.control.mpc import Mpc, MpcConfig, Receding, condense
+from hil.control.prediction import lift
+from hil.control.presets import PAPER_LOOKAHEAD_M, PAPER_TC_S, PAPER_VX_MPS
+from hil.control.qp import QpStatus
+from hil.control.reference import PAPER_DURATION_S, PAPER_LANE_CHANGE, LateralProfile
+from hil.control.vehicle import SEDAN, VehicleParams
+
+
+@dataclass(frozen=True)
+class Experiment:
+    vehicle: VehicleParams = SEDAN
+    vx_mps: float = PAPER_VX_MPS
+    lookahead_m: float = PAPER_LOOKAHEAD_M
+    dt_s: float = PAPER_TC_S
+    duration_s: float = PAPER_DURATION_S
+    profile: LateralProfile = PAPER_LANE_CHANGE
+
+
+PAPER_EXPERIMENT = Experiment()
+
 
 SATURATION_TOL_RAD = 1e-6  # |u| this close to its bound counts as saturated
 

@@ -17,8 +17,8 @@ from collections import deque
 import numpy as np
 import scipy.linalg
 
-from hil.config import EstimatorConfig
-from hil.model import N_STATES, DiscreteModel
+from hil.config.settings import EstimatorConfig
+from hil.control.model import N_STATES, DiscreteModel
 
 
 def steady_state_gain(model: DiscreteModel, config: EstimatorConfig) -> np.ndarray:

@@ -18,7 +18,7 @@ from functools import cached_property
 
 import numpy as np
 
-from hil.model import N_OUTPUTS, N_STATES, DiscreteModel
+from hil.control.model import N_OUTPUTS, N_STATES, DiscreteModel
 
 
 @dataclass(frozen=True)

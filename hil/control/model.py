@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from hil.vehicle import VehicleParams
+from hil.control.vehicle import VehicleParams
 
 N_STATES = 4
 N_OUTPUTS = 3

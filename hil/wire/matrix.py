@@ -10,8 +10,8 @@ from pathlib import Path
 import cantools
 from cantools.database.can import Message
 
-from hil.can import frames
 from hil.errors import UserError
+from hil.wire import frames
 
 DEFAULT_DBC = Path(__file__).resolve().parents[2] / "dbc" / "hil.dbc"
 FRAME_LENGTH = 8

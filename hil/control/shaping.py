@@ -1,7 +1,7 @@
 """Shaping a lateral request into one the steer limits can follow.
 
 A ``LAT_REQUEST`` asks for a quintic move of the lateral target by ``span``
-metres in ``duration`` seconds (:mod:`hil.reference`). At speed ``V`` a path
+metres in ``duration`` seconds (:mod:`hil.control.reference`). At speed ``V`` a path
 curvature ``kappa`` needs a road-wheel angle of about ``(l + K_us V^2) kappa``
 (steady state: wheelbase ``l``, understeer gradient ``K_us``; Rajamani 2006,
 eq. 3.15), and the path's curvature is its lateral acceleration over ``V^2``.
@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-from hil.vehicle import VehicleParams
+from hil.control.vehicle import VehicleParams
 
 #: The quintic's largest |d^2 tau^3 (10 - 15 tau + 6 tau^2) / d tau^2| and
 #: |d^3 ... / d tau^3|: peak lateral acceleration and jerk per metre of span

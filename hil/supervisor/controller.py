@@ -5,10 +5,10 @@
 update, limits) and returns the ``EPS_CMD`` frame; ``status`` returns
 ``CTRL_STATUS`` once the shell knows how long the cycle took. No bus, no clock,
 no sleeping here. The states and their transitions are in
-:mod:`hil.supervisor`.
+:mod:`hil.supervisor.states`.
 
 The steer angle and rate limits are applied to every command whatever its
-source, and a command is never NaN or Inf (:func:`hil.limits.limit_steer`).
+source, and a command is never NaN or Inf (:func:`hil.control.limits.limit_steer`).
 """
 
 from __future__ import annotations
@@ -20,21 +20,21 @@ from typing import NamedTuple
 
 import numpy as np
 
-from hil.can import e2e
-from hil.can.codec import Codec
-from hil.can.frames import ControllerState, ControllerStatus, EpsState, LatRequest, SteerCommand
-from hil.can.matrix import CanMatrix
-from hil.can.validity import REQUIRED, InputMonitor, Reason, input_code
-from hil.config import ControllerConfig
-from hil.estimator import LateralEstimator
-from hil.limits import limit_steer
-from hil.mpc import Receding
-from hil.probe import NO_PROBE, Probe
-from hil.reference import TargetFollower
-from hil.schedule import SpeedSchedule
-from hil.shaping import SteerLimits, shape
-from hil.supervisor import Mode, Supervisor, Tick
-from hil.tables import ConfigError
+from hil.config.settings import ControllerConfig
+from hil.config.tables import ConfigError
+from hil.control.estimator import LateralEstimator
+from hil.control.limits import limit_steer
+from hil.control.mpc import Receding
+from hil.control.reference import TargetFollower
+from hil.control.schedule import SpeedSchedule
+from hil.control.shaping import SteerLimits, shape
+from hil.inputs.validity import REQUIRED, InputMonitor, Reason, input_code
+from hil.runtime.probe import NO_PROBE, Probe
+from hil.supervisor.states import Mode, Supervisor, Tick
+from hil.wire import e2e
+from hil.wire.codec import Codec
+from hil.wire.frames import ControllerState, ControllerStatus, EpsState, LatRequest, SteerCommand
+from hil.wire.matrix import CanMatrix
 
 log = logging.getLogger(__name__)
 
@@ -73,7 +73,7 @@ class Controller:
         probe: Probe = NO_PROBE,
     ) -> None:
         """``probe`` sees the stages of each cycle end and the MPC solved in it
-        (the benchmark's stopwatch; :mod:`hil.probe`). The core reads no clock."""
+        (the benchmark's stopwatch; :mod:`hil.runtime.probe`). The core reads no clock."""
         self.config = config
         self._probe = probe
         self.matrix = matrix if matrix is not None else CanMatrix(config.dbc)

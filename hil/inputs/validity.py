@@ -1,30 +1,21 @@
-"""Receive-side validity: one monitor per message, and the verdict that gates steering.
-
-A message is valid when its last accepted frame is fresh (younger than
-``timeout_cycles`` cycle times), and no fault has been seen since the last
-``recover_frames`` consecutive good frames. Faults of the sender, in frames
-whose CRC is right: a counter out of sequence, a signal outside its range or
-not finite, an implausible value. A frame with a wrong CRC or length is not the
-sender's (noise, a babbling node, a forgery): it is dropped and counted, and if
-the sender's own frames stop getting through, the message times out within
-two missed periods. A repeated counter is not a fault by itself but brings no
-new data, so a stuck sender times out (with the reason ``COUNTER_STUCK``).
+"""The controller's input checks: a receive monitor per message
+(:mod:`hil.wire.receive`), the checks across messages that physics allows
+(yaw rate against lateral acceleration, a speed that cannot jump, a stuck
+sensor), and the verdict that gates steering.
 
 Time comes in as ``t_ns``; nothing here reads a clock.
 """
 
 from __future__ import annotations
 
-import enum
-import math
 from collections import deque
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from hil.can import e2e, frames
-from hil.can.codec import Decoded, DecodeStatus
-from hil.can.matrix import CanMatrix
-from hil.tables import Bound, check_bounds
+from hil.config.tables import Bound, check_bounds
+from hil.wire.codec import Decoded
+from hil.wire.matrix import CanMatrix
+from hil.wire.receive import MessageMonitor, Reason
 
 #: Two steps of VEH_SPEED's resolution (0.01 m/s): quantisation, not acceleration.
 SPEED_RESOLUTION_MPS = 0.02
@@ -33,41 +24,10 @@ SPEED_RESOLUTION_MPS = 0.02
 REQUIRED = ("CAM_LANE", "IMU", "VEH_SPEED", "EPS_STATUS")
 
 
-class Reason(enum.IntEnum):
-    """Why a message is not valid. Values are stable: they go into CTRL_STATUS."""
-
-    OK = 0
-    NEVER_RECEIVED = 1
-    TIMEOUT = 2
-    COUNTER_STUCK = 3
-    WRONG_SEQUENCE = 4
-    WRONG_CRC = 5
-    WRONG_LENGTH = 6
-    OUT_OF_RANGE = 7
-    NOT_FINITE = 8
-    IMPLAUSIBLE = 9
-    LANE_LOST = 10
-    MALFORMED = 11
-    #: Valid, but outside the controller's operating envelope (a speed below or
-    #: above its schedule): it does not steer there. Only for VEH_SPEED, whose
-    #: CTRL_STATUS code is then 44 (values of 12 and up would collide with the
-    #: controller's own codes 60-63 for EPS_STATUS, index 3).
-    OUTSIDE_ENVELOPE = 12
-
-
 def input_code(name: str, reason: Reason) -> int:
     """``CTRL_STATUS.Reason`` for a required input that is not valid:
     ``16 * (its index in REQUIRED) + reason`` (0-59; the controller's own codes are 60-63)."""
     return 16 * REQUIRED.index(name) + int(reason)
-
-
-_FROM_DECODE = {DecodeStatus.OUT_OF_RANGE: Reason.OUT_OF_RANGE}
-#: Frames that are not the sender's: dropped without a fault (see above).
-_DROPPED = {
-    DecodeStatus.WRONG_CRC: Reason.WRONG_CRC,
-    DecodeStatus.WRONG_LENGTH: Reason.WRONG_LENGTH,
-    DecodeStatus.MALFORMED: Reason.MALFORMED,
-}
 
 
 @dataclass(frozen=True)
@@ -115,81 +75,6 @@ VALIDITY_BOUNDS = {
 }
 
 
-def _finite(record: frames.Record) -> bool:
-    # One sum: a NaN or an Inf anywhere makes it non-finite (enums and flags are ints).
-    return math.isfinite(sum(record))
-
-
-class MessageMonitor:
-    """Validity of one message from the frames that arrive for it."""
-
-    def __init__(self, name: str, cycle_ns: int, config: ValidityConfig, timeout_cycles: float | None = None) -> None:
-        """``timeout_cycles`` overrides the configuration's, for a receiver
-        other than the controller (the plant's EPS watchdog)."""
-        self.name = name
-        self.cycle_ns = cycle_ns
-        self.timeout_ns = int((config.timeout_cycles if timeout_cycles is None else timeout_cycles) * cycle_ns)
-        self._max_delta = config.max_delta_counter
-        self._recover = config.recover_frames
-        self.latest: frames.Record | None = None  #: the last accepted record
-        self.last_ok_ns: int | None = None
-        self._counter: int | None = None
-        self._fault = Reason.OK
-        self._good_run = 0
-        self._repeats = 0
-        self.dropped = 0  #: frames with a wrong CRC or length
-
-    def on_frame(self, decoded: Decoded, t_ns: int) -> Reason:
-        """Take one frame of this message; returns the frame's own verdict."""
-        dropped = _DROPPED.get(decoded.status)
-        if dropped is not None:
-            self.dropped += 1
-            return dropped
-        reason = _FROM_DECODE.get(decoded.status)
-        if reason is not None:
-            return self._reject(reason)
-        seq = e2e.sequence(self._counter, decoded.counter, self._max_delta)
-        if seq is e2e.Sequence.REPEATED:
-            self._repeats += 1
-            return Reason.COUNTER_STUCK  # no new data; the timeout will tell
-        self._counter = decoded.counter
-        self._repeats = 0
-        if seq is e2e.Sequence.WRONG_SEQUENCE:
-            return self._reject(Reason.WRONG_SEQUENCE)  # re-synchronised on this counter
-        record = decoded.record
-        if not _finite(record):
-            return self._reject(Reason.NOT_FINITE)
-        if self.name == "CAM_LANE" and record.quality is frames.LaneQuality.NONE:
-            return self._reject(Reason.LANE_LOST)
-        self.latest = record
-        self.last_ok_ns = t_ns
-        self._good_run += 1
-        if self._fault is not Reason.OK and self._good_run >= self._recover:
-            self._fault = Reason.OK
-        return Reason.OK
-
-    def mark_implausible(self) -> None:
-        """A cross-message check failed on the latest record."""
-        self._reject(Reason.IMPLAUSIBLE)
-
-    def _reject(self, reason: Reason) -> Reason:
-        self._fault = reason
-        self._good_run = 0
-        return reason
-
-    def status(self, t_ns: int) -> Reason:
-        if self.last_ok_ns is None:
-            return self._fault if self._fault is not Reason.OK else Reason.NEVER_RECEIVED
-        if self._fault is not Reason.OK:
-            return self._fault
-        age = t_ns - self.last_ok_ns
-        # A frame newer than the question is a clock out of order (lock-step
-        # time from a bad SIM_STEP): its age is unknown, so it is not fresh.
-        if age > self.timeout_ns or age < 0:
-            return Reason.COUNTER_STUCK if self._repeats else Reason.TIMEOUT
-        return Reason.OK
-
-
 class Verdict(NamedTuple):
     valid: bool  #: every required message valid: the controller may steer
     reasons: tuple[tuple[str, Reason], ...]  #: the invalid messages, in REQUIRED order then the rest
@@ -205,7 +90,16 @@ class InputMonitor:
     def __init__(self, matrix: CanMatrix, config: ValidityConfig = ValidityConfig(), names=None) -> None:
         names = tuple(names) if names is not None else (*REQUIRED, "LAT_REQUEST")
         self.config = config
-        self.monitors = {n: MessageMonitor(n, matrix[n].cycle_ns, config) for n in names}
+        self.monitors = {
+            n: MessageMonitor(
+                n,
+                matrix[n].cycle_ns,
+                timeout_cycles=config.timeout_cycles,
+                max_delta_counter=config.max_delta_counter,
+                recover_frames=config.recover_frames,
+            )
+            for n in names
+        }
         self._required = tuple(n for n in REQUIRED if n in self.monitors)
         # (camera heading, IMU yaw rate, yaw rate relative to the road) at the last camera frames
         self._window: deque[tuple[float, float, float]] = deque(maxlen=config.stuck_frames + 1)

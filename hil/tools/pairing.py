@@ -1,0 +1,113 @@
+"""Plant and controller paired: the one place that runs both, for the demo,
+the benchmark's stream, the tests and campaigns. Neither program imports the
+other; this module imports both.
+
+In one process they run lock-step (or real time) on python-can's in-process
+``virtual`` bus; as two processes (``hil run`` and ``plant run``) on SocketCAN.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tempfile
+import threading
+from dataclasses import replace
+from pathlib import Path
+
+from hil.config.settings import ControllerConfig, EstimatorConfig, dump_config
+from hil.control.vehicle import PRESETS
+from hil.errors import UserError
+from hil.runtime.service import Service
+from hil.supervisor.controller import Controller, warm_up
+from hil.wire.bus import open_bus
+from plant.canlog import open_log
+from plant.emulator import Emulator
+from plant.node import PlantNode
+
+
+def controller_config_for(scenario) -> ControllerConfig:
+    """The controller's configuration for a scenario: its vehicle, look-ahead,
+    and the latencies it knows of (camera delay; EPS dead time plus its lag,
+    rounded to periods)."""
+    dt_s = ControllerConfig().timing.period_ms / 1e3
+    estimator = EstimatorConfig(
+        camera_latency_steps=scenario.camera.latency_steps,
+        actuator_latency_steps=scenario.eps.dead_time_steps + int(round(scenario.eps.tau_s / dt_s)),
+    )
+    return replace(
+        ControllerConfig(), vehicle=PRESETS[scenario.vehicle], lookahead_m=scenario.lookahead_m, estimator=estimator
+    )
+
+
+def run_pair(
+    scenario,
+    channel: str,
+    *,
+    lockstep: bool = True,
+    keep_series: bool = True,
+    log_path: Path | None = None,
+) -> tuple[dict, Emulator, Service]:
+    """Plant in this thread, controller in another, each on its own virtual bus
+    of ``channel``; returns the plant's summary, the emulator and the service."""
+    config = controller_config_for(scenario)
+    controller = Controller(config)
+    warm_up(controller)
+    ctrl_bus = open_bus({"interface": "virtual", "channel": channel})
+    plant_bus = open_bus({"interface": "virtual", "channel": channel})
+    stop = threading.Event()
+    service = Service(controller, ctrl_bus, lockstep=lockstep)
+    thread = threading.Thread(target=service.run, args=(stop,), name="controller", daemon=True)
+    thread.start()
+    logger = open_log(log_path, channel) if log_path is not None else None
+    emulator = Emulator(scenario, controller.matrix, keep_series=keep_series)
+    try:
+        summary = PlantNode(emulator, plant_bus, lockstep=lockstep, logger=logger).run()
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+        if logger is not None:
+            logger.stop()
+        ctrl_bus.shutdown()
+        plant_bus.shutdown()
+    return summary, emulator, service
+
+
+def run_in_process(scenario, out: Path | None, channel: str = "hil-demo") -> tuple[dict, Path]:
+    """The demo in one process, lock-step: summary and the path of its time series."""
+    summary, emulator, _ = run_pair(scenario, channel, log_path=out / "demo.log" if out is not None else None)
+    series = (out or Path(tempfile.mkdtemp())) / "demo_series.csv"
+    emulator.record.write_series(series)
+    return summary, series
+
+
+def run_two_processes(
+    scenario: str, config: ControllerConfig, channel: str, out: Path | None, extra: list[str] = ()
+) -> tuple[dict, Path]:
+    """``hil run`` and ``plant run`` as child processes on SocketCAN, in lock-step."""
+    work = out or Path(tempfile.mkdtemp())
+    summary_path, series = work / "demo_summary.json", work / "demo_series.csv"
+    config_path = work / "demo_controller.toml"
+    config_path.write_text(dump_config(config))
+    bus = ["--interface", "socketcan", "--channel", channel]
+    controller = subprocess.Popen(
+        [sys.executable, "-m", "hil", "run", "--config", str(config_path), *bus, "--lockstep"]
+    )
+    try:
+        plant = subprocess.run(
+            [
+                sys.executable, "-m", "plant", "run", "--scenario", scenario, *bus, "--lockstep",
+                "--json", str(summary_path), "--series", str(series), "--log", str(work / "demo.log"), *extra,
+            ],
+            check=False,
+        )  # fmt: skip
+    finally:
+        controller.terminate()
+        try:
+            controller.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            controller.kill()
+    if plant.returncode != 0:
+        raise UserError(f"the plant exited with status {plant.returncode}")
+    return json.loads(summary_path.read_text()), series
