@@ -31,9 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.config.tables import ConfigError, build, check_keys, load_toml, typed
 from hil.control.vehicle import PRESETS
 from hil.errors import UserError
+from hil.tables import ConfigError, build, check_keys, load_toml, typed
 from plant import bounds
 from plant.eps import ActuatorParams
 from plant.faults import Fault

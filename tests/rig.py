@@ -3,7 +3,8 @@ rig of the controller's tests (a helper module, like wire.py)."""
 
 from dataclasses import replace
 
-from hil.config.settings import ControllerConfig, EstimatorConfig, TimingConfig
+from hil.config.settings import ControllerConfig, TimingConfig
+from hil.control.estimator import EstimatorConfig
 from hil.supervisor.controller import Controller
 from hil.wire import frames as F
 from hil.wire.codec import Codec

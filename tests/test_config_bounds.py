@@ -6,20 +6,13 @@ import math
 
 import pytest
 
-from hil.config.settings import (
-    ESTIMATOR_BOUNDS,
-    TIMING_BOUNDS,
-    ConfigError,
-    EstimatorConfig,
-    TimingConfig,
-    config_from_dict,
-)
+from hil.config.settings import REALTIME_BOUNDS, TIMING_BOUNDS, ConfigError, TimingConfig, config_from_dict
+from hil.control.estimator import ESTIMATOR_BOUNDS, EstimatorConfig
 from hil.control.mpc import MPC_BOUNDS
 from hil.control.presets import PAPER_CASES
 from hil.control.qp import SOLVER_BOUNDS, SolverSettings
 from hil.control.vehicle import SEDAN, VEHICLE_BOUNDS
 from hil.inputs.validity import VALIDITY_BOUNDS, ValidityConfig
-from hil.runtime.realtime import REALTIME_BOUNDS
 
 # (TOML table, its bounds, the defaults that give tuple keys their length)
 TABLES = [

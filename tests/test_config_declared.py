@@ -8,11 +8,17 @@ from pathlib import Path
 
 import pytest
 
-from hil.config.settings import ControllerConfig, EstimatorConfig, config_from_dict, config_keys, dump_config
+from hil.config.settings import (
+    ControllerConfig,
+    EstimatorConfig,
+    RealtimeConfig,
+    config_from_dict,
+    config_keys,
+    dump_config,
+)
 from hil.control.prediction import Horizon
 from hil.control.presets import PAPER_CASES
 from hil.control.vehicle import BMW_320I
-from hil.runtime.realtime import RealtimeConfig
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "docker" / "hil.toml"
 

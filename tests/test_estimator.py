@@ -1,8 +1,7 @@
 import numpy as np
 import pytest
 
-from hil.config.settings import EstimatorConfig
-from hil.control.estimator import LateralEstimator, steady_state_gain
+from hil.control.estimator import EstimatorConfig, LateralEstimator, steady_state_gain
 
 
 def run(fine_model, config, steps=400, camera_latency=0, actuator_latency=0, seed=0):

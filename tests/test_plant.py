@@ -3,8 +3,8 @@ import math
 import numpy as np
 import pytest
 
-from hil.config.tables import ConfigError
 from hil.errors import UserError
+from hil.tables import ConfigError
 from hil.wire import frames as F
 from hil.wire.codec import Codec
 from hil.wire.matrix import CanMatrix

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from hil.config.tables import ConfigError
+from hil.tables import ConfigError
 from plant.cli import main as plant_main
 from plant.scenario import load_scenario
 

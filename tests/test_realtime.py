@@ -4,8 +4,8 @@ import os
 
 import pytest
 
-from hil.config.tables import ConfigError
 from hil.runtime.realtime import QuietCollector, RealtimeConfig, apply
+from hil.tables import ConfigError
 
 
 def test_a_refused_request_is_a_warning_not_a_crash():

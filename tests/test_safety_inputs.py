@@ -318,7 +318,7 @@ class _ShutdownableDyingBus(_DyingBus):
 
 def test_a_period_other_than_the_cameras_cycle_is_refused():
     from hil.config.settings import TimingConfig
-    from hil.config.tables import ConfigError
+    from hil.tables import ConfigError
 
     base = ControllerConfig()
     timing = replace(TimingConfig(), period_ms=20.0, camera_late_ms=24.0)
@@ -328,7 +328,7 @@ def test_a_period_other_than_the_cameras_cycle_is_refused():
 
 
 def test_a_steer_limit_beyond_eps_cmd_is_refused(tmp_path):
-    from hil.config.tables import ConfigError
+    from hil.tables import ConfigError
     from hil.wire.matrix import DEFAULT_DBC
 
     dbc = tmp_path / "narrow.dbc"

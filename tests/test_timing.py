@@ -10,9 +10,9 @@ import pytest
 from test_service import FakeBus, FakeClock, frames_until
 
 from hil.config.settings import ControllerConfig, TimingConfig
-from hil.runtime.probe import Probe
 from hil.runtime.service import Service
 from hil.supervisor.controller import Controller
+from hil.supervisor.probe import Probe
 from hil.tools import bench
 from hil.tools.bench import WARM_UP_CYCLES, run_bench
 from hil.tools.pairing import run_in_process
@@ -139,7 +139,7 @@ def test_reported_cycle_times_agree_with_what_the_plant_sees():
 
 @pytest.mark.parametrize("deadline_ms", [0.1, 11.0])
 def test_deadline_must_fit_in_the_period(deadline_ms):
-    from hil.config.tables import ConfigError
+    from hil.tables import ConfigError
 
     with pytest.raises(ConfigError, match="deadline_ms"):
         TimingConfig(deadline_ms=deadline_ms)

@@ -16,59 +16,18 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from hil.config.tables import Bound, ConfigError, changed_keys, check_bounds, kinds_of, load_toml, toml_value
-from hil.config.tables import build as _build
-from hil.config.tables import check_keys as _check_keys
-from hil.config.tables import typed as _typed
+from hil.control.estimator import EstimatorConfig
 from hil.control.mpc import MpcConfig
 from hil.control.prediction import Horizon
 from hil.control.presets import PAPER_CASES, PAPER_LOOKAHEAD_M
 from hil.control.qp import SolverSettings
 from hil.control.vehicle import SEDAN, VehicleParams
 from hil.inputs.validity import ValidityConfig
-from hil.runtime.realtime import RealtimeConfig
+from hil.tables import Bound, ConfigError, changed_keys, check_bounds, kinds_of, load_toml, toml_value
+from hil.tables import build as _build
+from hil.tables import check_keys as _check_keys
+from hil.tables import typed as _typed
 from hil.wire.matrix import DEFAULT_DBC
-
-
-@dataclass(frozen=True)
-class EstimatorConfig:
-    """Kalman filter on the discrete lateral model, with latency compensation."""
-
-    #: Age of a camera measurement when it arrives, in periods of Tc.
-    camera_latency_steps: int = 0
-    #: Periods between sending a steer request and the EPS applying it.
-    actuator_latency_steps: int = 0
-    #: Process noise standard deviations per state and period
-    #: (e_yL m, de_y/dt m/s, e_psi rad, psi_dot rad/s).
-    process_std: tuple[float, float, float, float] = (1e-3, 2e-2, 2e-4, 2e-3)
-    #: Measurement noise standard deviations (e_yL m, e_psi rad, psi_dot rad/s).
-    measurement_std: tuple[float, float, float] = (5e-3, 1e-3, 1e-3)
-    #: A measurement this far from the filter's prediction (e_yL m, e_psi rad,
-    #: psi_dot rad/s) is not used; several in a row make the sensor implausible.
-    #: About 10 measurement standard deviations: a stuck or drifting sensor
-    #: crosses it within a few periods once the car moves, noise never does.
-    innovation_gate: tuple[float, float, float] = (0.05, 0.01, 0.02)
-    #: Consecutive out-of-gate measurements that make the sensor implausible.
-    gate_frames: int = 3
-    #: After this many, the filter starts over from the measurement.
-    reinit_after: int = 20
-
-    def __post_init__(self) -> None:
-        check_bounds(self, ESTIMATOR_BOUNDS, "estimator")
-        for name, n in (("process_std", 4), ("measurement_std", 3), ("innovation_gate", 3)):
-            if len(getattr(self, name)) != n:
-                raise ConfigError(f"estimator.{name} must have {n} entries, got {getattr(self, name)!r}")
-
-
-ESTIMATOR_BOUNDS = {
-    "camera_latency_steps": Bound(0, 20, "a camera 200 ms late cannot steer a car", integer=True),
-    "actuator_latency_steps": Bound(0, 20, "an EPS 200 ms late cannot be steered through", integer=True),
-    "process_std": Bound(1e-9, 10.0, "per period, in the states' units; beyond is no model at all"),
-    "measurement_std": Bound(1e-9, 10.0, "in the outputs' units; beyond is no sensor at all"),
-    "innovation_gate": Bound(1e-6, 100.0, "in the outputs' units"),
-    "gate_frames": Bound(1, 20, "a sensor out of the gate for 200 ms is implausible", integer=True),
-    "reinit_after": Bound(1, 1000, "periods of coasting before the filter starts over", integer=True),
-}
 
 
 @dataclass(frozen=True)
@@ -122,6 +81,22 @@ TIMING_BOUNDS = {
     "speed_step_mps": Bound(0.1, 6.0, "m/s between the models of the speed schedule"),
     "ready_cycles": Bound(3, 1000, "the filter needs a few periods to reconstruct de_y/dt", integer=True),
     "hold_cycles": Bound(0, 50, "holding a request longer than 0.5 s steers blind", integer=True),
+}
+
+
+@dataclass(frozen=True)
+class RealtimeConfig:
+    priority: int = 0  #: SCHED_FIFO priority 1..99; 0 leaves the scheduler alone
+    cpus: tuple[int, ...] = ()  #: CPUs to pin the process to; empty: all
+    lock_memory: bool = False  #: mlockall(), so no page of the loop is ever swapped or faulted in late
+
+    def __post_init__(self) -> None:
+        check_bounds(self, REALTIME_BOUNDS, "realtime")
+
+
+REALTIME_BOUNDS = {
+    "priority": Bound(0, 99, "SCHED_FIFO priorities", integer=True),
+    "cpus": Bound(0, 4095, "CPU numbers", integer=True),
 }
 
 

@@ -13,12 +13,54 @@ already in flight.
 from __future__ import annotations
 
 from collections import deque
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
 
-from hil.config.settings import EstimatorConfig
 from hil.control.model import N_STATES, DiscreteModel
+from hil.tables import Bound, ConfigError, check_bounds
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Kalman filter on the discrete lateral model, with latency compensation."""
+
+    #: Age of a camera measurement when it arrives, in periods of Tc.
+    camera_latency_steps: int = 0
+    #: Periods between sending a steer request and the EPS applying it.
+    actuator_latency_steps: int = 0
+    #: Process noise standard deviations per state and period
+    #: (e_yL m, de_y/dt m/s, e_psi rad, psi_dot rad/s).
+    process_std: tuple[float, float, float, float] = (1e-3, 2e-2, 2e-4, 2e-3)
+    #: Measurement noise standard deviations (e_yL m, e_psi rad, psi_dot rad/s).
+    measurement_std: tuple[float, float, float] = (5e-3, 1e-3, 1e-3)
+    #: A measurement this far from the filter's prediction (e_yL m, e_psi rad,
+    #: psi_dot rad/s) is not used; several in a row make the sensor implausible.
+    #: About 10 measurement standard deviations: a stuck or drifting sensor
+    #: crosses it within a few periods once the car moves, noise never does.
+    innovation_gate: tuple[float, float, float] = (0.05, 0.01, 0.02)
+    #: Consecutive out-of-gate measurements that make the sensor implausible.
+    gate_frames: int = 3
+    #: After this many, the filter starts over from the measurement.
+    reinit_after: int = 20
+
+    def __post_init__(self) -> None:
+        check_bounds(self, ESTIMATOR_BOUNDS, "estimator")
+        for name, n in (("process_std", 4), ("measurement_std", 3), ("innovation_gate", 3)):
+            if len(getattr(self, name)) != n:
+                raise ConfigError(f"estimator.{name} must have {n} entries, got {getattr(self, name)!r}")
+
+
+ESTIMATOR_BOUNDS = {
+    "camera_latency_steps": Bound(0, 20, "a camera 200 ms late cannot steer a car", integer=True),
+    "actuator_latency_steps": Bound(0, 20, "an EPS 200 ms late cannot be steered through", integer=True),
+    "process_std": Bound(1e-9, 10.0, "per period, in the states' units; beyond is no model at all"),
+    "measurement_std": Bound(1e-9, 10.0, "in the outputs' units; beyond is no sensor at all"),
+    "innovation_gate": Bound(1e-6, 100.0, "in the outputs' units"),
+    "gate_frames": Bound(1, 20, "a sensor out of the gate for 200 ms is implausible", integer=True),
+    "reinit_after": Bound(1, 1000, "periods of coasting before the filter starts over", integer=True),
+}
 
 
 def steady_state_gain(model: DiscreteModel, config: EstimatorConfig) -> np.ndarray:

@@ -24,10 +24,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from hil.config.tables import Bound, ConfigError, check_bounds
 from hil.control.model import N_OUTPUTS, N_STATES
 from hil.control.prediction import Horizon, LiftedPrediction
 from hil.control.qp import DenseQp, QpResult, QpSnapshot, QpStatus, SolverSettings
+from hil.tables import Bound, ConfigError, check_bounds
 
 
 def _vec3(name: str, value) -> tuple[float, float, float]:

@@ -18,7 +18,7 @@ from typing import NamedTuple
 import numpy as np
 import piqp
 
-from hil.config.tables import Bound, check_bounds
+from hil.tables import Bound, check_bounds
 
 
 class QpStatus(enum.Enum):

@@ -9,8 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.config.settings import EstimatorConfig, TimingConfig
-from hil.control.estimator import steady_state_gain
+from hil.control.estimator import EstimatorConfig, steady_state_gain
 from hil.control.model import DiscreteModel, discretise, lateral_error_model
 from hil.control.mpc import Mpc, MpcConfig, condense
 from hil.control.prediction import lift
@@ -32,11 +31,13 @@ class SpeedSchedule:
         lookahead_m: float,
         mpc: MpcConfig,
         estimator: EstimatorConfig,
-        timing: TimingConfig,
+        speed_min_mps: float,
+        speed_max_mps: float,
+        speed_step_mps: float,
     ) -> None:
-        n = int(round((timing.speed_max_mps - timing.speed_min_mps) / timing.speed_step_mps)) + 1
-        self.speeds = timing.speed_min_mps + timing.speed_step_mps * np.arange(n)
-        self._min, self._step = timing.speed_min_mps, timing.speed_step_mps
+        n = int(round((speed_max_mps - speed_min_mps) / speed_step_mps)) + 1
+        self.speeds = speed_min_mps + speed_step_mps * np.arange(n)
+        self._min, self._step = speed_min_mps, speed_step_mps
         self.points = tuple(self._build(vehicle, float(v), lookahead_m, mpc, estimator) for v in self.speeds)
 
     @staticmethod

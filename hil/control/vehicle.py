@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from hil.config.tables import Bound, check_bounds
+from hil.tables import Bound, check_bounds
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ from collections import deque
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from hil.config.tables import Bound, check_bounds
+from hil.tables import Bound, check_bounds
 from hil.wire.codec import Decoded
 from hil.wire.matrix import CanMatrix
 from hil.wire.receive import MessageMonitor, Reason

@@ -9,29 +9,12 @@ import ctypes.util
 import gc
 import logging
 import os
-from dataclasses import dataclass
 
-from hil.config.tables import Bound, check_bounds
+from hil.config.settings import RealtimeConfig
 
 log = logging.getLogger(__name__)
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
-
-
-@dataclass(frozen=True)
-class RealtimeConfig:
-    priority: int = 0  #: SCHED_FIFO priority 1..99; 0 leaves the scheduler alone
-    cpus: tuple[int, ...] = ()  #: CPUs to pin the process to; empty: all
-    lock_memory: bool = False  #: mlockall(), so no page of the loop is ever swapped or faulted in late
-
-    def __post_init__(self) -> None:
-        check_bounds(self, REALTIME_BOUNDS, "realtime")
-
-
-REALTIME_BOUNDS = {
-    "priority": Bound(0, 99, "SCHED_FIFO priorities", integer=True),
-    "cpus": Bound(0, 4095, "CPU numbers", integer=True),
-}
 
 
 def apply(config: RealtimeConfig) -> list[str]:

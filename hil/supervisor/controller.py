@@ -21,7 +21,6 @@ from typing import NamedTuple
 import numpy as np
 
 from hil.config.settings import ControllerConfig
-from hil.config.tables import ConfigError
 from hil.control.estimator import LateralEstimator
 from hil.control.limits import limit_steer
 from hil.control.mpc import Receding
@@ -29,8 +28,9 @@ from hil.control.reference import TargetFollower
 from hil.control.schedule import SpeedSchedule
 from hil.control.shaping import SteerLimits, shape
 from hil.inputs.validity import REQUIRED, InputMonitor, Reason, input_code
-from hil.runtime.probe import NO_PROBE, Probe
+from hil.supervisor.probe import NO_PROBE, Probe
 from hil.supervisor.states import Mode, Supervisor, Tick
+from hil.tables import ConfigError
 from hil.wire import e2e
 from hil.wire.codec import Codec
 from hil.wire.frames import ControllerState, ControllerStatus, EpsState, LatRequest, SteerCommand
@@ -73,14 +73,23 @@ class Controller:
         probe: Probe = NO_PROBE,
     ) -> None:
         """``probe`` sees the stages of each cycle end and the MPC solved in it
-        (the benchmark's stopwatch; :mod:`hil.runtime.probe`). The core reads no clock."""
+        (the benchmark's stopwatch; :mod:`hil.supervisor.probe`). The core reads no clock."""
         self.config = config
         self._probe = probe
         self.matrix = matrix if matrix is not None else CanMatrix(config.dbc)
         _check_against_matrix(config, self.matrix)
         self.codec = Codec(self.matrix)
         self.inputs = InputMonitor(self.matrix, config.validity)
-        self.schedule = SpeedSchedule(config.vehicle, config.lookahead_m, config.mpc, config.estimator, config.timing)
+        timing = config.timing
+        self.schedule = SpeedSchedule(
+            config.vehicle,
+            config.lookahead_m,
+            config.mpc,
+            config.estimator,
+            timing.speed_min_mps,
+            timing.speed_max_mps,
+            timing.speed_step_mps,
+        )
         self.estimator = LateralEstimator(config.estimator)
         self.target = TargetFollower()
         self._period_s = config.timing.period_ms / 1e3

@@ -36,9 +36,9 @@ from hil.config.settings import ControllerConfig
 from hil.control.qp import QpSnapshot
 from hil.errors import UserError
 from hil.runtime.guard import DeadlineGuard
-from hil.runtime.probe import Probe
 from hil.runtime.realtime import QuietCollector
 from hil.supervisor.controller import Controller, warm_up
+from hil.supervisor.probe import Probe
 from hil.wire.frames import ControllerStatus, SteerCommand
 from hil.wire.matrix import CanMatrix
 from plant.emulator import Emulator

@@ -16,7 +16,8 @@ import threading
 from dataclasses import replace
 from pathlib import Path
 
-from hil.config.settings import ControllerConfig, EstimatorConfig, dump_config
+from hil.config.settings import ControllerConfig, dump_config
+from hil.control.estimator import EstimatorConfig
 from hil.control.vehicle import PRESETS
 from hil.errors import UserError
 from hil.runtime.service import Service
