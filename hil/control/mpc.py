@@ -147,11 +147,31 @@ class CondensedQp:
     z_bound: float  #: the box |z| <= z_bound
     du_scale: float
     cost_scale: float
+    row_scale: np.ndarray  #: what each row of G was multiplied by
     soft: SoftQp  #: the same QP with every limit softened, for the ticks the hard one fails
 
     @property
     def n_vars(self) -> int:
         return self.lifted.horizon.n_points
+
+    def physical(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+        """The same QP for the vector ``p`` in physical units (rad, the cost of
+        eq. 12), undoing the scaling: ``(H, f, G, h_l, h_u, du_max)`` of
+        ``min 1/2 dU' H dU + f' dU  s.t.  h_l <= G dU <= h_u, |dU| <= du_max``
+        (``hil tune-solver`` compares PIQP on it with the scaled one)."""
+        n, ng = self.n_vars, self.G.shape[0]
+        w = self.W @ p
+        row = self.row_scale
+        G = self.G / (row[:, None] * self.du_scale)
+        g = w[n : n + ng]
+        return (
+            self.H,
+            w[:n] / (self.cost_scale * self.du_scale),
+            G,
+            (self.lo + g) / row,
+            (self.hi + g) / row,
+            self.du_scale,
+        )
 
     @property
     def n_params(self) -> int:
@@ -281,6 +301,7 @@ def condense(lifted: LiftedPrediction, config: MpcConfig) -> CondensedQp:
         z_bound=1.0,
         du_scale=d,
         cost_scale=cost_scale,
+        row_scale=row,
         soft=SoftQp.of(P, G, lo, hi, n_output_rows, 1.0),
     )
 

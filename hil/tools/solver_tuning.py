@@ -11,10 +11,9 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
 
 import numpy as np
-import piqp
 
 from hil.control.mpc import MpcConfig
-from hil.control.qp import SolverSettings
+from hil.control.qp import DenseQp, SolverSettings
 from hil.tools.closed_loop import Experiment, build_mpc, simulate
 
 REFERENCE_SETTINGS = SolverSettings(eps_abs=1e-11, eps_rel=1e-12, max_iter=200, preconditioner_iter=10)
@@ -85,33 +84,24 @@ def measure_unscaled(
     """The same QPs in physical units (rad, cost as in eq. 12), PIQP at its default
     tolerances, with its own (Ruiz) preconditioner on or off."""
     mpc, _ = build_mpc(experiment, config)
-    lifted, npts = mpc.qp.lifted, config.horizon.n_points
-    q = np.tile(config.q_diag, npts)
-    Th = lifted.Theta
-    H = 2.0 * (Th.T @ (q[:, None] * Th) + config.r * np.eye(npts))
-    G = np.vstack([Th, np.tril(np.ones((npts, npts)))])
-    solver = piqp.DenseSolver()
-    solver.settings.compute_timings = True
-    solver.settings.max_iter = config.solver.max_iter
-    solver.settings.preconditioner_iter = preconditioner_iter
-    box = np.full(npts, config.du_max_rad)
-    zeros_g = np.zeros(G.shape[0])
-    solver.setup(np.asfortranarray(H), np.zeros(npts), None, None, np.asfortranarray(G), zeros_g, zeros_g, -box, box)
+    qp = mpc.qp
+    params = [np.concatenate([t.x, [t.u_prev, 0.0], np.ravel(t.preview)]) for t in ticks]
+    H, _, G, _, _, du_max = qp.physical(params[0])
+    box = np.full(qp.n_vars, du_max)
+    # SolverSettings' tolerances are PIQP's defaults.
+    solver = DenseQp(H, G, -box, box, None, SolverSettings(preconditioner_iter=preconditioner_iter))
     times, iters, du0 = [], [], []
     failures = 0
-    for t in ticks:
-        free = lifted.Psi @ t.x + lifted.Gamma * t.u_prev
-        f = -2.0 * Th.T @ (q * (np.ravel(t.preview) - free))
-        h_l = np.concatenate([np.tile(config.y_min, npts) - free, np.full(npts, -config.u_max_rad - t.u_prev)])
-        h_u = np.concatenate([np.tile(config.y_max, npts) - free, np.full(npts, config.u_max_rad - t.u_prev)])
-        solver.update(c=f, h_l=h_l, h_u=h_u)
-        if solver.solve() != piqp.PIQP_SOLVED:
+    for p in params:
+        _, f, _, h_l, h_u, _ = qp.physical(p)
+        res = solver.solve(f, h_l, h_u)
+        if not res.ok:
             failures += 1
             du0.append(np.nan)
             continue
-        times.append(solver.result.info.run_time)
-        iters.append(solver.result.info.iter)
-        du0.append(solver.result.x[0])
+        times.append(res.run_time_s)
+        iters.append(res.iterations)
+        du0.append(res.z[0])
     label = f"unscaled eps_abs=1e-08 eps_rel=1e-09 precond={preconditioner_iter} (PIQP defaults, rad)"
     return _result(label, times, iters, failures, np.array(du0), du0_ref)
 
