@@ -27,7 +27,7 @@ from hil.control.mpc import Receding
 from hil.control.reference import TargetFollower
 from hil.control.schedule import SpeedSchedule
 from hil.control.shaping import SteerLimits, shape
-from hil.inputs.validity import REQUIRED, InputMonitor, Reason, input_code
+from hil.inputs.validity import InputMonitor, Reason, Verdict, input_code
 from hil.supervisor.probe import NO_PROBE, Probe
 from hil.supervisor.states import Mode, Supervisor, Tick
 from hil.tables import ConfigError
@@ -328,10 +328,9 @@ class Controller:
             log.log(logging.WARNING if limited else logging.INFO, "limited %s", "on" if limited else "off")
         self.limited = limited
 
-    def _input_reason(self, verdict, eps, speed) -> int:
-        for name, reason in verdict.reasons:
-            if name in REQUIRED:
-                return input_code(name, reason)
+    def _input_reason(self, verdict: Verdict, eps, speed) -> int:
+        if not verdict.valid:  # the required messages come first
+            return input_code(*verdict.first)
         if not self._speed_range[0] <= speed.speed_mps <= self._speed_range[1]:
             # No model for this speed (below the schedule: not a speed to steer at).
             return input_code("VEH_SPEED", Reason.OUTSIDE_ENVELOPE)
