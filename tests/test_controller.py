@@ -156,4 +156,4 @@ def test_a_solver_that_keeps_failing_degrades_once_the_plan_runs_out(monkeypatch
     assert results[0].state is S.ACTIVE and results[0].reason == 62  # the shifted plan, counted
     degraded = [i for i, r in enumerate(results) if r.state is S.DEGRADED]
     assert degraded and degraded[0] == 20  # the plan (20 fine steps) used up, then DEGRADED
-    assert rig.ctl.fallbacks >= 21
+    assert rig.ctl.stats.fallbacks >= 21

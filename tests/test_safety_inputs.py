@@ -58,7 +58,7 @@ def test_camera_frames_faster_than_half_a_period_do_not_tick():
     for dt_ms, due in ((1, False), (4, False), (5, True)):
         fid, data = _camera_frame(rig)
         assert rig.ctl.on_frame(fid, data, t_tick + dt_ms * MS) is due, dt_ms
-    assert rig.ctl.early_camera_frames == 2
+    assert rig.ctl.stats.early_camera_frames == 2
 
 
 def test_the_rate_limit_holds_per_unit_of_time_whatever_the_number_of_cycles():
@@ -204,9 +204,9 @@ def test_a_lateral_request_inside_its_recovery_is_not_acted_on():
     rig.feed(request, (counter + 8) % 16)
     rig.feed(request, (counter + 9) % 16)
     rig.feed(request, (counter + 10) % 16)
-    assert rig.ctl.target.target_m == 0.0  # the forged target is not followed
+    assert rig.ctl.requests.target.target_m == 0.0  # the forged target is not followed
     rig.feed(request, (counter + 11) % 16)  # three good frames in a row: valid again
-    assert rig.ctl.target.target_m == 3.0
+    assert rig.ctl.requests.target.target_m == 3.0
 
 
 # -- item 6: lock-step time ----------------------------------------------------------
@@ -224,7 +224,7 @@ def test_a_sim_step_from_the_future_is_refused():
     assert rig.ctl.on_sim_step(_sim_step(rig.codec, 10**9)) is None  # jumps
     assert rig.ctl.on_sim_step(_sim_step(rig.codec, 0)) is None  # goes back
     assert rig.ctl.on_sim_step(_sim_step(rig.codec, 2)) == 2  # the real next one
-    assert rig.ctl.rejected_steps == 2
+    assert rig.ctl.steps.rejected == 2
 
 
 def test_a_sim_step_out_of_sequence_or_corrupt_is_refused():
@@ -376,7 +376,7 @@ def test_a_refused_request_is_flagged_and_followed_once_the_bend_allows_it():
     rig.run(30)
     rig.feed(F.LatRequest(3.5, 5.0))
     result = rig.step()
-    assert rig.ctl.target.target_m is None  # refused: the lane centre stays the target
+    assert rig.ctl.requests.target.target_m is None  # refused: the lane centre stays the target
     status = rig.codec.decode(*rig.ctl.status(100, False)).record
     assert status.limited and result.state is S.ACTIVE
     rig.lane = F.CameraLane(0.0, 0.0, 0.0, F.LaneQuality.HIGH)  # the road straightens
@@ -384,7 +384,7 @@ def test_a_refused_request_is_flagged_and_followed_once_the_bend_allows_it():
     rig.run(2)
     rig.feed(F.LatRequest(3.5, 5.0))  # the planner repeats its request every 100 ms
     rig.step()
-    assert rig.ctl.target.target_m == 3.5
+    assert rig.ctl.requests.target.target_m == 3.5
     assert not rig.codec.decode(*rig.ctl.status(100, False)).record.limited
 
 

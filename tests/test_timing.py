@@ -62,7 +62,7 @@ def test_a_stuck_solve_gets_the_fallback_out_by_the_deadline_and_counts_it():
     t_sent, decoded = in_slow_cycle[0]
     assert t_sent - start <= deadline_ns + 1 <= 10 * MS  # within the period
     assert decoded.ok and decoded.record.active  # the next step of the plan, still steering
-    assert controller.deadline_misses == 1
+    assert controller.stats.deadline_misses == 1
     # The counters stay in sequence across the fallback: the EPS sees no gap.
     counters = [d.counter for _, d in commands]
     assert all((b - a) % 16 == 1 for a, b in zip(counters, counters[1:]))

@@ -59,10 +59,11 @@ def run(args: argparse.Namespace) -> int:
         stats = Service(controller, bus, lockstep=args.lockstep).run(stop, max_cycles=args.max_cycles)
     finally:
         bus.shutdown()
+    cycles = controller.stats
     log.info(
         "stopped after %d cycles (%d timer ticks, %d deadline misses, %d send errors, %d QP fallbacks); "
         "frames dropped for a wrong CRC or length: %d; camera frames too early to tick: %d; SIM_STEP refused: %d",
-        stats.cycles, stats.timer_ticks, controller.deadline_misses, stats.send_errors, controller.fallbacks,
-        controller.inputs.dropped, controller.early_camera_frames, controller.rejected_steps,
+        stats.cycles, stats.timer_ticks, cycles.deadline_misses, stats.send_errors, cycles.fallbacks,
+        controller.inputs.dropped, cycles.early_camera_frames, controller.steps.rejected,
     )  # fmt: skip
     return 0

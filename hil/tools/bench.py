@@ -245,7 +245,7 @@ def run_bench(
                 for stage, t in marks:
                     stage_ns[stage][k] = t - previous
                     previous = t
-                iterations[k] = controller.iterations
+                iterations[k] = controller.stats.iterations
                 probe.keep_next = (k + 1) % PIQP_SAMPLE == 0
                 stream.answer(command_frame, status)
                 collector.slack()  # untimed, as in the service: after the command is out

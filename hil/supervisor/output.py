@@ -1,0 +1,40 @@
+"""The last guard before the bus: every command, whatever its source, within
+the steer angle limit and the rate limit, and never NaN or Inf. The rate limit
+holds per unit of time (the EPS sees rad/s): a cycle that comes early gets its
+share of a period's step, so no number of cycles beats it."""
+
+from __future__ import annotations
+
+from hil.control.limits import limit_steer
+from hil.wire.frames import SteerCommand
+
+#: The angle field of an inactive command only needs the NaN guard.
+INACTIVE_RANGE_RAD = 0.5
+
+
+class SteerOutput:
+    def __init__(self, u_max_rad: float, du_max_rad: float, period_ns: int) -> None:
+        self.u_max = u_max_rad
+        self.du_max = du_max_rad  #: per period
+        self.period_ns = period_ns
+        self.last = SteerCommand(0.0, False)  #: the last command made
+        self._last_ns: int | None = None
+
+    def step_at(self, t_ns: int) -> float:
+        """The largest steer change allowed at ``t_ns``: never more than one period's."""
+        if self._last_ns is None:
+            return self.du_max
+        return self.du_max * min(max(t_ns - self._last_ns, 0) / self.period_ns, 1.0)
+
+    def limit(self, command: SteerCommand, t_ns: int) -> SteerCommand:
+        """``command`` within the limits at ``t_ns``; it becomes the last command."""
+        if command.active:
+            angle = limit_steer(command.angle_rad, self.last.angle_rad, self.u_max, self.step_at(t_ns))
+        else:
+            angle = limit_steer(command.angle_rad, command.angle_rad, INACTIVE_RANGE_RAD, INACTIVE_RANGE_RAD)
+        self.last, self._last_ns = SteerCommand(angle, command.active), t_ns
+        return self.last
+
+    def replaced(self, command: SteerCommand) -> None:
+        """What went out instead (the deadline guard's, or the final release)."""
+        self.last = command
