@@ -1,0 +1,351 @@
+"""The controller's safety behaviour, through its public interface only: frames
+in (``on_frame``), one ``tick`` per 10 ms of a fabricated clock, and what goes
+out (the ``TickResult``, the encoded ``EPS_CMD`` and the decoded ``CTRL_STATUS``).
+
+The rig (``make_rig`` in conftest.py) ticks at the nominal period, where the
+rate limit is 0.0007 rad per cycle."""
+
+import pytest
+
+from hil.can import frames as F
+from hil.can.validity import REQUIRED, Reason
+from hil.controller import (
+    DRIVER_OVERRIDE_NM,
+    REASON_DRIVER_OVERRIDE,
+    REASON_EPS_NOT_READY,
+    REASON_INTERNAL_FAULT,
+    REASON_QP_FALLBACK,
+)
+
+S = F.ControllerState
+DU_MAX = 0.0007  # rad per nominal 10 ms cycle
+U_MAX = 0.007
+EPS = 1e-9  # the EPS_CMD resolution is 1e-6 rad; the limits are exact to far better
+
+
+def steer_until_saturated(rig, n=40):
+    cycles = rig.run(n)
+    assert cycles[-1].state is S.ACTIVE
+    return cycles
+
+
+# -- the reason codes CTRL_STATUS publishes (README, "The controller") --------------
+
+
+def test_reason_codes_keep_their_published_values():
+    published = {
+        "OK": 0,
+        "NEVER_RECEIVED": 1,
+        "TIMEOUT": 2,
+        "COUNTER_STUCK": 3,
+        "WRONG_SEQUENCE": 4,
+        "WRONG_CRC": 5,
+        "WRONG_LENGTH": 6,
+        "OUT_OF_RANGE": 7,
+        "NOT_FINITE": 8,
+        "IMPLAUSIBLE": 9,
+        "LANE_LOST": 10,
+        "MALFORMED": 11,
+    }
+    assert {name: int(Reason[name]) for name in published} == published
+    assert all(int(r) < 16 for r in Reason)  # 16 * index + reason stays unambiguous
+    assert (REASON_EPS_NOT_READY, REASON_DRIVER_OVERRIDE, REASON_QP_FALLBACK, REASON_INTERNAL_FAULT) == (60, 61, 62, 63)
+    assert REQUIRED == ("CAM_LANE", "IMU", "VEH_SPEED", "EPS_STATUS")
+    assert DRIVER_OVERRIDE_NM == 3.0
+
+
+@pytest.mark.parametrize("index", range(4))
+def test_a_missing_input_is_16_times_its_index_plus_never_received(make_rig, index):
+    rig = make_rig()
+    rig.send.discard(REQUIRED[index])
+    cycles = rig.run(3)
+    assert all(c.state is S.INIT and not c.active for c in cycles)
+    assert cycles[-1].status.reason == 16 * index + Reason.NEVER_RECEIVED
+    assert cycles[-1].result.reason == cycles[-1].status.reason
+
+
+def test_the_first_invalid_input_in_required_order_is_the_reason(make_rig):
+    rig = make_rig()
+    rig.send -= {"EPS_STATUS", "IMU"}
+    assert rig.run(3)[-1].status.reason == 16 * 1 + Reason.NEVER_RECEIVED  # IMU before EPS_STATUS
+
+
+@pytest.mark.parametrize("index", range(4))
+def test_an_input_that_stops_degrades_with_its_timeout_reason(make_rig, index):
+    rig = make_rig()
+    steer_until_saturated(rig, 30)
+    rig.send.discard(REQUIRED[index])
+    cycles = rig.run(6)
+    first = next(c for c in cycles if c.state is S.DEGRADED)
+    assert first.status.reason == 16 * index + Reason.TIMEOUT
+    assert first.status.state is S.DEGRADED
+
+
+def test_a_lost_lane_is_reason_10(make_rig):
+    rig = make_rig()
+    steer_until_saturated(rig, 30)
+    rig.lane = rig.lane._replace(quality=F.LaneQuality.NONE)
+    cycle = rig.step()
+    assert cycle.state is S.DEGRADED and cycle.status.reason == 16 * 0 + Reason.LANE_LOST
+
+
+def test_an_implausible_imu_is_reason_25(make_rig):
+    rig = make_rig()
+    steer_until_saturated(rig, 30)
+    rig.imu = F.Imu(0.1, 0.0)  # 30 m/s * 0.1 rad/s = 3 m/s^2 expected, 0 measured
+    cycle = rig.step()
+    assert cycle.state is S.DEGRADED and cycle.status.reason == 16 * 1 + Reason.IMPLAUSIBLE
+
+
+def test_an_eps_that_is_not_ready_is_reason_60_and_ready_or_active_are_fine(make_rig):
+    for state, steers in ((F.EpsState.NOT_READY, False), (F.EpsState.FAULT, False), (F.EpsState.ACTIVE, True)):
+        rig = make_rig()
+        rig.eps = rig.eps._replace(state=state)
+        cycles = rig.run(15)
+        assert (cycles[-1].state is S.ACTIVE) is steers
+        assert cycles[-1].status.reason == (0 if steers else REASON_EPS_NOT_READY)
+
+
+# -- the driver takes over, either way --------------------------------------------
+
+
+@pytest.mark.parametrize("torque_nm", [5.0, -5.0, 3.01, -3.01])
+def test_the_driver_takes_over_steering_either_way(make_rig, torque_nm):
+    rig = make_rig()
+    held = steer_until_saturated(rig, 30)[-1].angle
+    rig.eps = F.EpsStatus(F.EpsState.ACTIVE, held, torque_nm)
+    cycles = rig.run(25)
+    assert cycles[0].state is S.DEGRADED and cycles[0].status.reason == REASON_DRIVER_OVERRIDE
+    assert not cycles[-1].active and cycles[-1].state is S.INIT
+
+
+@pytest.mark.parametrize("torque_nm", [3.0, -3.0, 2.5, -2.5])
+def test_a_hand_resting_on_the_wheel_is_not_an_override(make_rig, torque_nm):
+    rig = make_rig()
+    steer_until_saturated(rig, 30)
+    rig.eps = F.EpsStatus(F.EpsState.ACTIVE, 0.0, torque_nm)  # |torque| <= 3 Nm
+    cycles = rig.run(5)
+    assert all(c.state is S.ACTIVE and c.status.reason == 0 for c in cycles)
+
+
+@pytest.mark.parametrize("torque_nm", [5.0, -5.0])
+def test_a_driver_override_in_ready_goes_back_to_init(make_rig, torque_nm):
+    rig = make_rig()
+    rig.run(5)
+    rig.eps = F.EpsStatus(F.EpsState.READY, 0.0, torque_nm)
+    cycle = rig.step()
+    assert cycle.state is S.INIT and not cycle.active and cycle.status.reason == REASON_DRIVER_OVERRIDE
+
+
+# -- DEGRADED: hold, ramp out, release; both directions ---------------------------
+
+
+def assert_hold_ramp_release(cycles, held, hold_cycles):
+    """From the first DEGRADED cycle: ``held`` for ``hold_cycles``, then steps of
+    exactly the rate limit towards zero, then the request flag goes off (INIT)."""
+    first = next(i for i, c in enumerate(cycles) if c.state is S.DEGRADED)
+    hold = cycles[first : first + hold_cycles]
+    assert [c.angle for c in hold] == pytest.approx([held] * hold_cycles, abs=EPS)
+    assert all(c.active and c.state is S.DEGRADED for c in hold)
+    rest = cycles[first + hold_cycles :]
+    release = next(i for i, c in enumerate(rest) if not c.active)
+    ramp = [held] + [c.angle for c in rest[:release]]
+    steps = [b - a for a, b in zip(ramp, ramp[1:])]
+    sign = 1.0 if held > 0 else -1.0
+    assert len(steps) == pytest.approx(abs(held) / DU_MAX, abs=1.0)  # no step skipped, none wasted
+    assert all(-DU_MAX - EPS <= sign * s <= 0.0 for s in steps)  # towards zero, within the rate limit
+    assert all(sign * s == pytest.approx(-DU_MAX, abs=EPS) for s in steps[:-1])  # at the rate limit
+    assert ramp[-1] == 0.0 and all(sign * a >= 0.0 for a in ramp)  # down to zero, never beyond
+    assert rest[release].angle == 0.0 and rest[release].state is S.INIT
+    return first + hold_cycles + release
+
+
+@pytest.mark.parametrize("side", [+1, -1])
+def test_lost_camera_holds_then_ramps_out_then_releases_either_way(make_rig, side):
+    rig = make_rig(timing=dict(hold_cycles=5))
+    rig.lane = rig.lane._replace(lat_offset_m=0.2 * side)
+    held = steer_until_saturated(rig)[-1].angle
+    assert held == pytest.approx(side * U_MAX, abs=EPS)  # left for a lane to the left, right for one to the right
+    rig.send.discard("CAM_LANE")
+    cycles = rig.run(30)
+    released = assert_hold_ramp_release(cycles, held, 5)
+    assert all(c.state is S.INIT and not c.active for c in cycles[released:])
+
+
+@pytest.mark.parametrize("hold_cycles", [0, 3])
+def test_the_hold_lasts_hold_cycles(make_rig, hold_cycles):
+    rig = make_rig(timing=dict(hold_cycles=hold_cycles))
+    held = steer_until_saturated(rig)[-1].angle
+    rig.send.discard("CAM_LANE")
+    assert_hold_ramp_release(rig.run(25), held, hold_cycles)
+
+
+def test_a_command_already_near_zero_is_released_after_the_hold(make_rig):
+    rig = make_rig(timing=dict(hold_cycles=2))
+    rig.lane = rig.lane._replace(lat_offset_m=0.0)
+    cycles = rig.run(20)
+    assert cycles[-1].state is S.ACTIVE and abs(cycles[-1].angle) < 1e-12
+    rig.send.discard("CAM_LANE")
+    cycles = rig.run(8)
+    first = next(i for i, c in enumerate(cycles) if c.state is S.DEGRADED)
+    assert [c.active for c in cycles[first : first + 3]] == [True, True, False]
+
+
+# -- back from DEGRADED only through INIT and a full READY warm-up ------------------
+
+
+def test_inputs_back_while_degraded_finish_the_ramp_then_init_ready_active(make_rig):
+    rig = make_rig(timing=dict(hold_cycles=5, ready_cycles=10))
+    held = steer_until_saturated(rig)[-1].angle
+    rig.send.discard("CAM_LANE")
+    cycles = rig.run_until(S.DEGRADED)
+    rig.send.add("CAM_LANE")  # the camera is back during the hold
+    cycles = cycles[-1:] + rig.run(60)
+    released = assert_hold_ramp_release(cycles, held, 5)
+    after = cycles[released:]
+    states = [c.state for c in after]
+    assert states[0] is S.INIT
+    first_active = states.index(S.ACTIVE)
+    assert states[1:first_active] == [S.READY] * 10  # the full warm-up, not a cycle less
+    assert all(not c.active for c in after[:first_active])
+    assert all(c.state is S.ACTIVE and c.active for c in after[first_active:])
+
+
+def test_a_second_degraded_episode_gets_its_full_hold(make_rig):
+    rig = make_rig(timing=dict(hold_cycles=5, ready_cycles=3))
+    held = steer_until_saturated(rig)[-1].angle
+    rig.send.discard("CAM_LANE")
+    assert_hold_ramp_release(rig.run(25), held, 5)
+    rig.send.add("CAM_LANE")
+    held = steer_until_saturated(rig)[-1].angle
+    rig.send.discard("CAM_LANE")
+    assert_hold_ramp_release(rig.run(25), held, 5)
+
+
+def test_invalid_inputs_in_ready_go_back_to_init_and_restart_the_warm_up(make_rig):
+    rig = make_rig(timing=dict(ready_cycles=10))
+    rig.run(6)  # READY for a few cycles
+    rig.lane = rig.lane._replace(quality=F.LaneQuality.NONE)
+    cycle = rig.step()
+    assert cycle.state is S.INIT and cycle.status.reason == Reason.LANE_LOST
+    rig.lane = rig.lane._replace(quality=F.LaneQuality.HIGH)
+    states = [c.state for c in rig.run(20)]
+    # The lane is valid again after recover_frames = 3 good frames, then 10 READY cycles.
+    first_active = states.index(S.ACTIVE)
+    assert states[first_active - 10 : first_active] == [S.READY] * 10
+    assert S.READY not in states[: first_active - 10]
+
+
+# -- a failed solve: the shifted plan, counted ---------------------------------------
+
+
+def first_harder_cycle(cycles):
+    """The first ACTIVE cycle, still steering at the rate limit, whose QP needed
+    more iterations than every cycle before it; and that many of the others."""
+    most = 0
+    for i, c in enumerate(cycles):
+        moving = i > 0 and abs(c.angle - cycles[i - 1].angle) > DU_MAX / 2
+        if c.state is S.ACTIVE and moving and c.status.qp_iterations > most and most > 0:
+            return i, most
+        most = max(most, c.status.qp_iterations)
+    raise AssertionError("no harder QP while steering; the calibration needs another manoeuvre")
+
+
+def test_a_failed_solve_sends_the_next_step_of_the_last_plan(make_rig):
+    # Calibrate: with the usual solver settings, find a cycle whose QP needs more
+    # iterations than any before; then allow only as many as those before needed
+    # (PIQP stops with MAX_ITER when it reaches max_iter, so a solve that takes
+    # n iterations needs max_iter = n + 1). The same inputs give the same cycles
+    # up to there, and that cycle's QP fails.
+    cycles = make_rig().run(40)
+    k, most = first_harder_cycle(cycles)
+    rig = make_rig(solver=dict(max_iter=most + 1))
+    limited = rig.run(k)
+    assert [c.angle for c in limited] == [c.angle for c in cycles[:k]]
+    fallback, _ = rig.ctl.fallback()()  # what the deadline guard would send now
+    failed = rig.run(3)
+    last = limited[-1].angle
+    assert not failed[0].result.solved and failed[0].state is S.ACTIVE and failed[0].active
+    assert failed[0].status.reason == REASON_QP_FALLBACK and failed[0].result.reason == REASON_QP_FALLBACK
+    # Not a hold, not u(k-1): the plan's next step, towards the lane, within the rate limit.
+    assert failed[0].angle == pytest.approx(fallback.angle_rad, abs=EPS)
+    assert DU_MAX / 2 < failed[0].angle - last <= DU_MAX + EPS
+    # A second failure reads the plan one step further on.
+    if not failed[1].result.solved:
+        assert DU_MAX / 2 < failed[1].angle - failed[0].angle <= DU_MAX + EPS
+
+
+def test_a_solver_that_never_solves_never_steers_and_degrades(make_rig):
+    # One iteration is never enough for these QPs: no plan ever exists.
+    rig = make_rig(solver=dict(max_iter=1), timing=dict(ready_cycles=3))
+    cycles = rig.run(40)
+    assert not any(c.result.solved for c in cycles)
+    assert all(abs(c.angle) < 1e-12 for c in cycles)  # the hold of a centred wheel, never more
+    active = [c for c in cycles if c.state is S.ACTIVE]
+    assert active and all(c.status.reason == REASON_QP_FALLBACK for c in active)
+    assert S.DEGRADED in [c.state for c in cycles]  # the (absent) plan has run out
+
+
+# -- the deadline guard's fallback --------------------------------------------------
+
+
+def test_fallback_while_steering_is_the_next_plan_step_with_the_cycles_counter(make_rig):
+    rig = make_rig()
+    cycles = rig.run(13)
+    assert cycles[-1].state is S.ACTIVE and cycles[-1].angle > 0
+    make = rig.ctl.fallback()
+    command, frame = make()
+    decoded = rig.codec.decode(*frame)
+    assert decoded.ok and decoded.record.active and decoded.record.angle_rad == pytest.approx(command.angle_rad, abs=5e-7)
+    assert command.active
+    assert command.angle_rad == pytest.approx(cycles[-1].angle + DU_MAX, abs=EPS)  # still ramping left
+    own = rig.step()  # the cycle's own EPS_CMD carries the same counter: one of the two goes out
+    assert rig.codec.decode(*own.result.frame).counter == decoded.counter
+    assert make() == (command, frame)  # made of values fixed when fallback() was called
+
+
+@pytest.mark.parametrize("state", [S.INIT, S.READY])
+def test_fallback_when_not_steering_repeats_the_inactive_command(make_rig, state):
+    rig = make_rig()
+    rig.eps = rig.eps._replace(steer_angle_rad=0.0021)
+    if state is S.INIT:
+        rig.send.discard("CAM_LANE")
+    cycles = rig.run(5)
+    assert cycles[-1].state is state
+    command, frame = rig.ctl.fallback()()
+    assert command == F.SteerCommand(0.0021, False) == cycles[-1].result.command
+    assert rig.codec.decode(*frame).record == F.SteerCommand(pytest.approx(0.0021, abs=5e-7), False)
+
+
+def test_fallback_while_degraded_holds_the_last_request(make_rig):
+    rig = make_rig(timing=dict(hold_cycles=5))
+    steer_until_saturated(rig, 13)
+    rig.send.discard("CAM_LANE")
+    cycles = rig.run_until(S.DEGRADED)
+    held = cycles[-2].angle  # the last ACTIVE command
+    assert 0 < held < U_MAX - DU_MAX  # the plan would still steer further left
+    command, _ = rig.ctl.fallback()()
+    assert command == F.SteerCommand(cycles[-1].angle, True)
+    assert command.angle_rad == pytest.approx(held, abs=EPS)
+
+
+def test_fallback_after_a_limit_is_still_inside_the_limits(make_rig):
+    rig = make_rig()
+    steer_until_saturated(rig)
+    command, _ = rig.ctl.fallback()()
+    assert command.active and command.angle_rad == pytest.approx(U_MAX, abs=EPS)
+
+
+def test_the_next_cycle_starts_from_what_the_guard_sent(make_rig):
+    rig = make_rig()
+    before = rig.run(15)[-1]
+    assert before.state is S.ACTIVE
+    command, _ = rig.ctl.fallback()()
+    assert command.angle_rad == pytest.approx(before.angle + DU_MAX, abs=EPS)
+    rig.lane = rig.lane._replace(lat_offset_m=-0.3)  # now the lane is to the right
+    own = rig.step()  # late: the guard's command went out instead of this one
+    rig.ctl.fallback_sent(command)
+    assert own.angle == pytest.approx(before.angle - DU_MAX, abs=EPS)
+    after = rig.step()
+    # Rate-limited from what was sent, not from the cycle's own command.
+    assert after.angle == pytest.approx(command.angle_rad - DU_MAX, abs=EPS)
