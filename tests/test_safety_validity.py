@@ -1,0 +1,316 @@
+"""Receive validity, at its thresholds: the defaults the README documents, the
+configuration bounds, the yaw-rate plausibility in either frame order, and the
+stuck-sensor check (both branches, its threshold, its window and running sum).
+Frames are made by the project's Codec, as a sender would."""
+
+import math
+
+import pytest
+
+from hil.can import frames as F
+from hil.can.codec import Codec, Decoded, DecodeStatus
+from hil.can.validity import InputMonitor, MessageMonitor, Reason, ValidityConfig
+from hil.errors import UserError
+
+MS = 1_000_000
+CYCLE = 10 * MS
+DT = 0.01  # s, the camera period
+HIGH = F.LaneQuality.HIGH
+READY_EPS = F.EpsStatus(F.EpsState.READY, 0.0, 0.0)
+
+
+class Senders:
+    """The four required senders, each with its own counter, one frame each per cycle."""
+
+    def __init__(self, matrix, config=ValidityConfig(), names=None):
+        self.codec = Codec(matrix)
+        self.inputs = InputMonitor(matrix, config) if names is None else InputMonitor(matrix, config, names)
+        self.k = 0
+
+    @property
+    def t(self):
+        return self.k * CYCLE
+
+    def send(self, record, **encode):
+        return self.inputs.on_frame(self.codec.decode(*self.codec.encode(record, **encode)), self.t)
+
+    def cycle(self, heading=0.0, yaw=0.0, curvature=0.0, speed=30.0, accel=None, order=("imu", "speed", "eps", "cam")):
+        """One cycle; the lateral acceleration agrees with the yaw rate unless given."""
+        accel = speed * yaw if accel is None else accel
+        records = {
+            "imu": F.Imu(yaw, accel),
+            "speed": F.VehicleSpeed(speed),
+            "eps": READY_EPS,
+            "cam": F.CameraLane(0.0, heading, curvature, HIGH),
+        }
+        for name in order:
+            self.send(records[name])
+        verdict = self.inputs.verdict(self.t)
+        self.k += 1
+        return verdict
+
+
+@pytest.fixture
+def senders(can_matrix):
+    return lambda **kw: Senders(can_matrix, **kw)
+
+
+# -- defaults and bounds --------------------------------------------------------------
+
+
+def test_default_thresholds_are_the_documented_ones():
+    c = ValidityConfig()
+    assert c.timeout_cycles == 2.5  # two missed periods plus jitter
+    assert c.max_delta_counter == 3  # two lost frames in a row
+    assert c.recover_frames == 3
+    assert c.yaw_accel_tolerance_mps2 == 2.0
+    assert c.plausibility_min_speed_mps == 5.0
+    assert c.stuck_frames == 10
+    assert c.turning_rps == 0.02
+
+
+def test_default_timeout_is_two_and_a_half_periods():
+    m = MessageMonitor("IMU", CYCLE, ValidityConfig())
+    m.on_frame(Decoded(DecodeStatus.OK, "IMU", F.Imu(0.0, 0.0), 0), 0)
+    assert m.status(25 * MS) is Reason.OK
+    assert m.status(25 * MS + 1) is Reason.TIMEOUT
+
+
+def test_default_counter_tolerance_is_two_lost_frames(senders):
+    s = senders()
+    assert s.send(F.Imu(0.0, 0.0), counter=0) is Reason.OK
+    assert s.send(F.Imu(0.0, 0.0), counter=3) is Reason.OK  # two lost
+    assert s.send(F.Imu(0.0, 0.0), counter=7) is Reason.WRONG_SEQUENCE  # three lost
+
+
+def test_default_recovery_takes_three_good_frames(senders):
+    s = senders()
+    s.cycle()
+    assert s.send(F.Imu(1.305, 0.0), strict=False) is Reason.OUT_OF_RANGE  # beyond the DBC's 1.3 rad/s
+    reasons = []
+    for _ in range(3):
+        reasons.append(dict(s.cycle(yaw=0.0, speed=2.0).reasons).get("IMU", Reason.OK))
+    assert reasons == [Reason.OUT_OF_RANGE, Reason.OUT_OF_RANGE, Reason.OK]
+
+
+def test_a_fault_before_any_good_frame_is_reported_as_itself(senders):
+    s = senders()
+    s.send(F.Imu(1.305, 0.0), strict=False)
+    assert dict(s.inputs.verdict(0).reasons)["IMU"] is Reason.OUT_OF_RANGE
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(timeout_cycles=1.0),
+        dict(max_delta_counter=1),
+        dict(max_delta_counter=15),
+        dict(recover_frames=1),
+        dict(yaw_accel_tolerance_mps2=0.001),
+        dict(plausibility_min_speed_mps=0.0),
+        dict(stuck_frames=2),
+        dict(turning_rps=0.001),
+    ],
+)
+def test_validity_configuration_at_its_lower_bounds_is_accepted(kwargs):
+    assert getattr(ValidityConfig(**kwargs), next(iter(kwargs))) == next(iter(kwargs.values()))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        (dict(timeout_cycles=0.999), "timeout_cycles"),
+        (dict(timeout_cycles=math.inf), "timeout_cycles"),
+        (dict(timeout_cycles=math.nan), "timeout_cycles"),
+        (dict(max_delta_counter=3.0), "max_delta_counter"),
+        (dict(recover_frames=3.0), "recover_frames"),
+        (dict(yaw_accel_tolerance_mps2=0.0), "yaw_accel_tolerance"),
+        (dict(yaw_accel_tolerance_mps2=math.inf), "yaw_accel_tolerance"),
+        (dict(plausibility_min_speed_mps=-0.01), "plausibility_min_speed"),
+        (dict(plausibility_min_speed_mps=math.inf), "plausibility_min_speed"),
+        (dict(stuck_frames=1), "stuck_frames"),
+        (dict(stuck_frames=10.0), "stuck_frames"),
+        (dict(turning_rps=0.0), "turning_rps"),
+        (dict(turning_rps=math.inf), "turning_rps"),
+    ],
+)
+def test_validity_configuration_beyond_its_bounds_is_rejected(kwargs, match):
+    with pytest.raises(UserError, match=match):
+        ValidityConfig(**kwargs)
+
+
+# -- yaw rate against lateral acceleration -------------------------------------------
+
+
+@pytest.mark.parametrize("order", [("imu", "speed", "eps", "cam"), ("speed", "imu", "eps", "cam")])
+def test_an_implausible_imu_is_caught_in_either_frame_order(senders, order):
+    s = senders()
+    assert s.cycle(yaw=0.1, accel=3.0, order=order).valid
+    verdict = s.cycle(yaw=0.1, accel=0.2, order=order)  # 3 m/s^2 expected at 30 m/s
+    assert verdict.first == ("IMU", Reason.IMPLAUSIBLE)
+
+
+def test_a_speed_frame_can_make_the_latest_imu_implausible(senders):
+    s = senders()
+    assert s.cycle(yaw=0.1, accel=3.0).valid
+    s.send(F.VehicleSpeed(5.0))  # 0.5 m/s^2 expected now, 3 measured
+    assert s.inputs.verdict(s.t).first == ("IMU", Reason.IMPLAUSIBLE)
+
+
+@pytest.mark.parametrize(("accel", "plausible"), [(2.99, True), (3.01, False), (-0.99, True), (-1.01, False)])
+def test_yaw_accel_tolerance_is_2_mps2_either_side(senders, accel, plausible):
+    s = senders()
+    assert s.cycle(yaw=0.1, speed=10.0, accel=accel).valid is plausible  # 1 m/s^2 expected
+
+
+@pytest.mark.parametrize(("speed", "checked"), [(5.0, True), (4.99, False)])
+def test_the_plausibility_check_starts_at_5_mps(senders, speed, checked):
+    s = senders()
+    assert s.cycle(yaw=0.5, speed=speed, accel=0.0).valid is not checked  # 2.5 m/s^2 expected
+
+
+def test_an_imu_before_any_speed_is_not_judged(senders):
+    s = senders()
+    assert s.send(F.Imu(0.5, 0.0)) is Reason.OK
+    s.cycle(yaw=0.0)
+    assert "IMU" not in dict(s.inputs.verdict(s.t).reasons)
+
+
+# -- the stuck-sensor check -------------------------------------------------------------
+
+
+def run_cycles(s, rows):
+    """``rows`` of keyword arguments for :meth:`Senders.cycle`; the verdicts."""
+    return [s.cycle(**row) for row in rows]
+
+
+def test_a_frozen_camera_heading_while_the_imu_turns_is_a_stuck_camera(senders):
+    s = senders()
+    verdicts = run_cycles(s, [dict(heading=0.01, yaw=0.05)] * 12)
+    # The window is stuck_frames + 1 = 11 camera frames: judged at the 11th.
+    assert all(v.valid for v in verdicts[:10])
+    assert verdicts[10].first == ("CAM_LANE", Reason.IMPLAUSIBLE)
+
+
+def test_a_frozen_yaw_rate_while_the_heading_turns_is_a_stuck_imu(senders):
+    s = senders()
+    verdicts = run_cycles(s, [dict(heading=round(0.0005 * k, 5), yaw=0.0) for k in range(12)])
+    assert all(v.valid for v in verdicts[:10])
+    assert verdicts[10].first == ("IMU", Reason.IMPLAUSIBLE)
+
+
+def test_a_mismatch_without_a_frozen_signal_blames_no_one(senders):
+    s = senders()
+    rows = [dict(heading=round(0.0005 * k, 5), yaw=0.001 * (k % 2)) for k in range(15)]
+    assert all(v.valid for v in run_cycles(s, rows))
+
+
+def test_a_heading_that_turns_as_the_imu_says_is_fine_even_with_a_constant_yaw_rate(senders):
+    s = senders()
+    # d(e_psi)/dt = -(r - Vx kappa): r = 0.05 rad/s on a straight road.
+    rows = [dict(heading=round(-0.0005 * k, 5), yaw=0.05) for k in range(30)]
+    assert all(v.valid for v in run_cycles(s, rows))
+
+
+def test_a_steady_bend_is_no_stuck_sensor(senders):
+    s = senders()
+    # r = Vx kappa: the car follows the bend, the heading error stays constant.
+    rows = [dict(heading=0.004, yaw=0.06, curvature=0.002, speed=30.0)] * 30
+    assert all(v.valid for v in run_cycles(s, rows))
+
+
+def test_a_frozen_heading_in_a_bend_the_car_does_not_follow_is_caught(senders):
+    s = senders()
+    rows = [dict(heading=0.004, yaw=0.0, curvature=0.002, speed=30.0)] * 11
+    assert run_cycles(s, rows)[-1].first == ("CAM_LANE", Reason.IMPLAUSIBLE)
+
+
+@pytest.mark.parametrize(("yaw", "stuck"), [(0.019, False), (0.021, True), (-0.019, False), (-0.021, True)])
+def test_the_stuck_threshold_is_0_02_rad_per_s(senders, yaw, stuck):
+    s = senders()
+    verdict = run_cycles(s, [dict(heading=0.0, yaw=yaw)] * 11)[-1]
+    assert verdict.valid is not stuck
+
+
+@pytest.mark.parametrize("stuck_frames", [2, 4])
+def test_the_window_is_stuck_frames_plus_one_camera_frames(senders, stuck_frames):
+    s = senders(config=ValidityConfig(stuck_frames=stuck_frames))
+    verdicts = run_cycles(s, [dict(heading=0.01, yaw=0.05)] * (stuck_frames + 2))
+    assert all(v.valid for v in verdicts[:stuck_frames])
+    assert verdicts[stuck_frames].first == ("CAM_LANE", Reason.IMPLAUSIBLE)
+
+
+def test_the_rate_sum_follows_the_window_as_it_slides(senders):
+    # A hard turn that the heading follows exactly (each frame's heading step
+    # is that frame's relative yaw rate), then straight on: judged over every
+    # window position, the sum of rates must be of the window's own frames.
+    s = senders()
+    yaws = [0.3] * 15 + [0.0] * 25 + [0.1] * 15
+    heading, rows = 0.0, []
+    for k, yaw in enumerate(yaws):
+        if k > 0:
+            heading = round(heading - yaw * DT, 5)
+        rows.append(dict(heading=heading, yaw=yaw))
+    verdicts = run_cycles(s, rows)
+    assert all(v.valid for v in verdicts), [i for i, v in enumerate(verdicts) if not v.valid]
+
+
+def test_the_stuck_check_recovers_after_good_frames(senders):
+    s = senders()
+    run_cycles(s, [dict(heading=0.01, yaw=0.05)] * 11)
+    rows = [dict(heading=round(0.01 - 0.0005 * k, 5), yaw=0.05) for k in range(1, 20)]
+    assert run_cycles(s, rows)[-1].valid
+
+
+def test_a_monitor_without_the_imu_or_the_speed_makes_no_cross_checks(can_matrix):
+    for names in (("CAM_LANE", "VEH_SPEED"), ("CAM_LANE", "IMU")):
+        s = Senders(can_matrix, names=names)
+        for k in range(15):
+            s.send(F.Imu(0.5, 0.0))
+            s.send(F.VehicleSpeed(30.0))
+            s.send(F.CameraLane(0.0, 0.01, 0.0, HIGH))
+            s.k += 1
+        assert s.inputs.verdict(s.t - CYCLE).valid  # nothing judged implausible
+
+
+def test_the_stuck_check_waits_for_imu_and_speed(senders):
+    s = senders()
+    for _ in range(12):  # camera frames only, frozen
+        s.send(F.CameraLane(0.0, 0.01, 0.0, HIGH))
+        s.k += 1
+    assert "CAM_LANE" not in dict(s.inputs.verdict(s.t - CYCLE).reasons)
+    verdicts = run_cycles(s, [dict(heading=0.01, yaw=0.0)] * 12)
+    assert all(v.valid for v in verdicts)  # frozen, but nothing says it should move
+
+
+# -- the verdict ------------------------------------------------------------------------
+
+
+def test_the_verdict_lists_required_messages_first_then_the_rest(senders):
+    s = senders()
+    s.cycle()
+    s.send(F.LatRequest(20.0, 1.0), strict=False)  # out of range
+    s.k += 3  # every 10 ms message has timed out, VEH_SPEED (20 ms) not yet
+    verdict = s.inputs.verdict(s.t)
+    assert not verdict.valid
+    names = [n for n, _ in verdict.reasons]
+    assert names == ["CAM_LANE", "IMU", "EPS_STATUS", "LAT_REQUEST"]
+    assert dict(verdict.reasons)["LAT_REQUEST"] is Reason.OUT_OF_RANGE
+
+
+def test_only_lat_request_invalid_is_still_valid(senders):
+    s = senders()
+    s.send(F.LatRequest(20.0, 1.0), strict=False)
+    verdict = s.cycle()
+    assert verdict.valid and verdict.first == ("LAT_REQUEST", Reason.OUT_OF_RANGE)
+
+
+def test_a_timed_out_sender_that_repeats_its_counter_is_counter_stuck(senders):
+    s = senders()
+    s.send(F.Imu(0.0, 0.0), counter=5)
+    for k in range(1, 4):
+        s.k = k
+        assert s.send(F.Imu(0.0, 0.0), counter=5) is Reason.COUNTER_STUCK
+    assert dict(s.inputs.verdict(3 * CYCLE).reasons)["IMU"] is Reason.COUNTER_STUCK
+    s.send(F.Imu(0.0, 0.0), counter=6)  # new data again
+    assert "IMU" not in dict(s.inputs.verdict(3 * CYCLE).reasons)
