@@ -5,7 +5,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 OUT ?= out
 
-.PHONY: setup demo paper test test-host clean
+.PHONY: setup demo paper test test-host mutation clean
 
 setup: $(VENV)/.installed
 
@@ -31,6 +31,12 @@ test: setup
 
 test-host: setup
 	$(BIN)/python -m pytest -q -m "not vcan"
+
+# Mutation testing of the safety modules (tools/mutation.py; README, "Mutation
+# testing"). Not part of make test. One module: make mutation MODULE=hil/qp.py
+MODULE ?=
+mutation: setup
+	OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 $(BIN)/python tools/mutation.py $(MODULE)
 
 clean:
 	rm -rf $(VENV) $(OUT) *.egg-info

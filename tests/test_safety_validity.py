@@ -9,7 +9,7 @@ import pytest
 
 from hil.can import frames as F
 from hil.can.codec import Codec, Decoded, DecodeStatus
-from hil.can.validity import InputMonitor, MessageMonitor, Reason, ValidityConfig
+from hil.can.validity import REQUIRED, InputMonitor, MessageMonitor, Reason, ValidityConfig
 from hil.errors import UserError
 
 MS = 1_000_000
@@ -53,6 +53,29 @@ class Senders:
 @pytest.fixture
 def senders(can_matrix):
     return lambda **kw: Senders(can_matrix, **kw)
+
+
+# -- the reason codes (CTRL_STATUS carries them: 16 * input index + reason) ---------
+
+
+def test_reason_codes_keep_their_published_values():
+    published = {
+        "OK": 0,
+        "NEVER_RECEIVED": 1,
+        "TIMEOUT": 2,
+        "COUNTER_STUCK": 3,
+        "WRONG_SEQUENCE": 4,
+        "WRONG_CRC": 5,
+        "WRONG_LENGTH": 6,
+        "OUT_OF_RANGE": 7,
+        "NOT_FINITE": 8,
+        "IMPLAUSIBLE": 9,
+        "LANE_LOST": 10,
+        "MALFORMED": 11,
+    }
+    assert {name: int(Reason[name]) for name in published} == published
+    assert all(0 <= int(r) < 16 for r in Reason)  # 16 * index + reason stays unambiguous
+    assert REQUIRED == ("CAM_LANE", "IMU", "VEH_SPEED", "EPS_STATUS")
 
 
 # -- defaults and bounds --------------------------------------------------------------

@@ -54,11 +54,11 @@ ROOT = Path(__file__).resolve().parent.parent
 #: killed when one of these fails. The one place this mapping is kept.
 MODULES: dict[str, tuple[str, ...]] = {
     "hil/limits.py": ("tests/test_limits.py",),
-    "hil/can/e2e.py": ("tests/test_e2e.py", "tests/test_codec.py"),
-    "hil/can/codec.py": ("tests/test_codec.py",),
-    "hil/can/validity.py": ("tests/test_validity.py", "tests/test_safety_validity.py"),
+    "hil/can/e2e.py": ("tests/test_e2e.py", "tests/test_safety_codec.py", "tests/test_codec.py"),
+    "hil/can/codec.py": ("tests/test_safety_codec.py", "tests/test_codec.py"),
+    "hil/can/validity.py": ("tests/test_safety_validity.py", "tests/test_validity.py"),
     "hil/mpc.py": ("tests/test_mpc.py", "tests/test_safety_mpc.py"),
-    "hil/controller.py": ("tests/test_controller.py", "tests/test_safety_controller.py"),
+    "hil/controller.py": ("tests/test_safety_controller.py", "tests/test_controller.py"),
     "hil/qp.py": ("tests/test_safety_qp.py", "tests/test_mpc.py"),
 }
 
@@ -206,6 +206,15 @@ def _replace(tree: ast.AST, node: ast.AST, new: ast.AST) -> None:
         getattr(parent, field)[i] = new
 
 
+def _default_shown(arguments: ast.arguments, default: ast.AST) -> str:
+    """``name=value`` of the parameter whose default is ``default``."""
+    positional = arguments.posonlyargs + arguments.args
+    pairs = list(zip(positional[len(positional) - len(arguments.defaults) :], arguments.defaults))
+    pairs += [(a, d) for a, d in zip(arguments.kwonlyargs, arguments.kw_defaults) if d is not None]
+    arg = next(a for a, d in pairs if d is default)
+    return f"{arg.arg}={ast.unparse(default)}"
+
+
 def _apply(tree: ast.AST, number: int, variant: tuple) -> tuple[str, str]:
     """Mutate ``tree`` in place; returns the changed code ``(before, after)``."""
     node = next(n for k, n in enumerate(ast.walk(tree)) if k == number)
@@ -221,9 +230,15 @@ def _apply(tree: ast.AST, number: int, variant: tuple) -> tuple[str, str]:
         return before, ast.unparse(node.operand)
     elif op == "binop":
         node.op = _BINOP[type(node.op)]()
-    elif op == "const":
+    elif op == "const":  # shown with its parent, so that two constants of one line differ
+        parent = _parents(tree)[id(node)][0]
+        show = (lambda: _default_shown(parent, node)) if isinstance(parent, ast.arguments) else (
+            lambda: ast.unparse(parent).splitlines()[0]
+        )
+        before = show()
         v = node.value
         node.value = (not v) if isinstance(v, bool) else v + 1
+        return before, show()
     elif op == "clamp":
         arg = node.args[variant[1]]
         _replace(tree, node, arg)
