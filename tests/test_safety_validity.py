@@ -186,6 +186,12 @@ def test_yaw_accel_tolerance_is_2_mps2_either_side(senders, accel, plausible):
     assert s.cycle(yaw=0.1, speed=10.0, accel=accel).valid is plausible  # 1 m/s^2 expected
 
 
+@pytest.mark.parametrize("accel", [2.0, -2.0])
+def test_exactly_the_tolerance_is_still_plausible(senders, accel):
+    s = senders()
+    assert s.cycle(yaw=0.0, speed=10.0, accel=accel).valid  # |a_y - Vx r| = 2 m/s^2, exact on the wire
+
+
 @pytest.mark.parametrize(("speed", "checked"), [(5.0, True), (4.99, False)])
 def test_the_plausibility_check_starts_at_5_mps(senders, speed, checked):
     s = senders()
@@ -220,6 +226,26 @@ def test_a_frozen_yaw_rate_while_the_heading_turns_is_a_stuck_imu(senders):
     verdicts = run_cycles(s, [dict(heading=round(0.0005 * k, 5), yaw=0.0) for k in range(12)])
     assert all(v.valid for v in verdicts[:10])
     assert verdicts[10].first == ("IMU", Reason.IMPLAUSIBLE)
+
+
+def test_a_frozen_yaw_rate_in_a_bend_is_a_stuck_imu(senders):
+    s = senders()
+    # The road turns (kappa = 0.002 1/m at 30 m/s) and the IMU says the car does
+    # not: the heading error should grow at 0.06 rad/s; the camera says -0.05.
+    rows = [dict(heading=round(-0.0005 * k, 5), yaw=0.0, curvature=0.002) for k in range(11)]
+    assert run_cycles(s, rows)[-1].first == ("IMU", Reason.IMPLAUSIBLE)
+
+
+def test_the_stuck_threshold_itself_is_still_fine(can_matrix):
+    # turning_rps set to exactly what the check computes for a frozen heading
+    # and a constant yaw rate: the mean of ten equal relative rates.
+    codec = Codec(can_matrix)
+    yaw = codec.decode(*codec.encode(F.Imu(0.013, 0.39))).record.yaw_rate_rps
+    total = 0.0
+    for _ in range(10):
+        total += yaw - 30.0 * 0.0
+    s = Senders(can_matrix, config=ValidityConfig(turning_rps=abs(total / 10)))
+    assert all(v.valid for v in run_cycles(s, [dict(heading=0.0, yaw=0.013)] * 12))
 
 
 def test_a_mismatch_without_a_frozen_signal_blames_no_one(senders):
@@ -296,6 +322,23 @@ def test_a_monitor_without_the_imu_or_the_speed_makes_no_cross_checks(can_matrix
         assert s.inputs.verdict(s.t - CYCLE).valid  # nothing judged implausible
 
 
+def test_the_stuck_check_waits_for_the_speed(senders):
+    s = senders()
+    for _ in range(12):  # IMU and camera, no speed yet
+        s.send(F.Imu(0.05, 1.5))
+        s.send(F.CameraLane(0.0, 0.01, 0.0, HIGH))
+        s.k += 1
+    assert "CAM_LANE" not in dict(s.inputs.verdict(s.t - CYCLE).reasons)
+
+
+def test_latest_is_the_last_accepted_record(senders):
+    s = senders()
+    assert s.inputs.latest("IMU") is None
+    s.cycle(yaw=0.02)
+    assert s.inputs.latest("IMU") == F.Imu(pytest.approx(0.02, abs=1e-5), pytest.approx(0.6, abs=1e-3))
+    assert s.inputs.latest("VEH_SPEED") == F.VehicleSpeed(30.0)
+
+
 def test_the_stuck_check_waits_for_imu_and_speed(senders):
     s = senders()
     for _ in range(12):  # camera frames only, frozen
@@ -337,3 +380,5 @@ def test_a_timed_out_sender_that_repeats_its_counter_is_counter_stuck(senders):
     assert dict(s.inputs.verdict(3 * CYCLE).reasons)["IMU"] is Reason.COUNTER_STUCK
     s.send(F.Imu(0.0, 0.0), counter=6)  # new data again
     assert "IMU" not in dict(s.inputs.verdict(3 * CYCLE).reasons)
+    # A sender that then falls silent has timed out; its old repeats are forgotten.
+    assert dict(s.inputs.verdict(6 * CYCLE).reasons)["IMU"] is Reason.TIMEOUT
