@@ -11,6 +11,7 @@ from hil.can import frames as F
 from hil.can.validity import REQUIRED, Reason
 from hil.controller import (
     DRIVER_OVERRIDE_NM,
+    warm_up,
     REASON_DRIVER_OVERRIDE,
     REASON_EPS_NOT_READY,
     REASON_INTERNAL_FAULT,
@@ -349,3 +350,138 @@ def test_the_next_cycle_starts_from_what_the_guard_sent(make_rig):
     after = rig.step()
     # Rate-limited from what was sent, not from the cycle's own command.
     assert after.angle == pytest.approx(command.angle_rad - DU_MAX, abs=EPS)
+
+
+# -- what else a cycle reports ----------------------------------------------------------
+
+
+def test_no_solve_and_a_centred_inactive_command_without_inputs(make_rig):
+    rig = make_rig()
+    rig.send = set()
+    cycles = rig.run(3)
+    assert all(not c.result.solved and c.result.command == F.SteerCommand(0.0, False) for c in cycles)
+    assert all(c.status.solve_time_us == 0 and c.status.qp_iterations == 0 for c in cycles)
+
+
+def test_ready_solves_without_requesting_and_reports_the_solve(make_rig):
+    rig = make_rig()
+    rig.eps = rig.eps._replace(steer_angle_rad=-0.0013)
+    cycles = rig.run(5)
+    assert all(c.state is S.READY and c.result.solved for c in cycles[1:])
+    assert all(c.result.command == F.SteerCommand(-0.0013, False) for c in cycles)  # the wheel's own angle
+    last = cycles[-1].status
+    assert last.qp_iterations > 0 and last.solve_time_us == int(round(rig.ctl.solve_time_s * 1e6)) > 0
+    assert rig.ctl.ticks == 5
+
+
+def test_status_counts_every_missed_deadline(make_rig):
+    rig = make_rig()
+    rig.run(3)
+    for missed, total in ((True, 1), (False, 1), (True, 2)):
+        frame = rig.ctl.status(cycle_time_us=9000, deadline_missed=missed)
+        status = rig.codec.decode(*frame).record
+        assert status.deadline_misses == total and status.cycle_time_us == 9000
+
+
+def test_a_failed_solve_is_counted(make_rig):
+    rig = make_rig(solver=dict(max_iter=1))
+    cycles = rig.run(6)
+    attempted = sum(1 for c in cycles if c.state in (S.READY, S.ACTIVE))
+    assert attempted > 0 and rig.ctl.fallbacks == attempted
+
+
+def test_the_stages_are_marked_in_order_each_cycle(make_rig):
+    rig = make_rig()
+    marks = []
+    rig.ctl = type(rig.ctl)(rig.config, rig.ctl.matrix, mark=marks.append)
+    rig.send.discard("CAM_LANE")
+    rig.step()
+    assert marks == ["validity"]  # no camera yet: nothing to estimate
+    rig.send.add("CAM_LANE")
+    marks.clear()
+    rig.step()
+    assert marks == ["validity", "estimator", "reference", "mpc"]
+
+
+def test_an_internal_error_is_fault_for_good(make_rig, caplog):
+    rig = make_rig()
+    rig.eps = rig.eps._replace(steer_angle_rad=0.002)
+    failing = {"on": False}
+
+    def mark(stage):
+        if failing["on"] and stage == "mpc":
+            raise RuntimeError("stopwatch broke")
+
+    rig.ctl = type(rig.ctl)(rig.config, rig.ctl.matrix, mark=mark)
+    assert rig.run(15)[-1].state is S.ACTIVE
+    failing["on"] = True
+    with caplog.at_level("ERROR", logger="hil.controller"):
+        cycles = rig.run(2)
+    failing["on"] = False
+    cycles += rig.run(3)
+    for c in cycles:
+        assert c.state is S.FAULT and c.status.state is S.FAULT and c.status.reason == REASON_INTERNAL_FAULT
+        assert c.result.command == F.SteerCommand(0.0, False) and not c.result.solved
+    assert len([r for r in caplog.records if "internal error" in r.getMessage()]) == 1
+
+
+def test_release_is_inactive_and_so_is_the_fallback_after_it(make_rig):
+    rig = make_rig()
+    rig.run(20)
+    assert rig.codec.decode(*rig.ctl.release()).record == F.SteerCommand(0.0, False)
+    command, _ = rig.ctl.fallback()()
+    assert command == F.SteerCommand(0.0, False)
+
+
+def test_on_frame_names_the_message(make_rig):
+    rig = make_rig()
+    assert rig.ctl.on_frame(*rig.codec.encode(F.Imu(0.0, 0.0)), 0) == "IMU"
+    assert rig.ctl.on_frame(0x7FF, bytes(8), 0) is None
+
+
+def test_decode_step_reads_a_valid_sim_step_only(make_rig):
+    rig = make_rig()
+    _, data = rig.codec.encode(F.SimStep(1234))
+    assert rig.ctl.decode_step(data) == 1234
+    assert rig.ctl.decode_step(bytes([data[0] ^ 0xFF]) + data[1:]) is None
+
+
+@pytest.mark.parametrize("side", [+1, -1])
+def test_a_lane_change_request_steers_towards_its_side(make_rig, side):
+    rig = make_rig()
+    rig.lane = rig.lane._replace(lat_offset_m=0.0)
+    assert all(abs(c.angle) < 1e-9 for c in rig.run(15))  # centred: no steering
+    cycles = []
+    for k in range(60):
+        if k % 10 == 0:  # LAT_REQUEST is a 100 ms message
+            rig.feed(F.LatRequest(1.0 * side, 2.0))
+        cycles.append(rig.step())
+    assert all(c.state is S.ACTIVE for c in cycles)
+    assert side * cycles[-1].angle > 0.001
+    assert all(side * c.angle >= -1e-9 for c in cycles[:30])  # towards the target from the start
+
+
+def test_an_estimate_the_camera_contradicts_blames_the_camera(make_rig):
+    rig = make_rig(gate=None)  # the estimator's own innovation gate, as configured by default
+    rig.lane = rig.lane._replace(lat_offset_m=0.0)
+    assert rig.run(15)[-1].state is S.ACTIVE
+    rig.lane = rig.lane._replace(lat_offset_m=0.3)  # a jump of 0.3 m in 10 ms
+    cycles = rig.run(5)
+    first = next(c for c in cycles if c.state is S.DEGRADED)
+    assert first.status.reason == 16 * 0 + Reason.IMPLAUSIBLE
+
+
+def test_an_estimate_the_imu_contradicts_blames_the_imu(make_rig):
+    rig = make_rig(gate=None)
+    rig.lane = rig.lane._replace(lat_offset_m=0.0)
+    assert rig.run(15)[-1].state is S.ACTIVE
+    rig.imu = F.Imu(0.05, 1.5)  # a yaw rate the camera and the model do not show (a_y agrees)
+    cycles = rig.run(5)
+    first = next(c for c in cycles if c.state is S.DEGRADED)
+    assert first.status.reason == 16 * 1 + Reason.IMPLAUSIBLE
+
+
+def test_warm_up_changes_no_command(make_rig):
+    plain, warmed = make_rig(), make_rig()
+    warm_up(warmed.ctl)
+    assert [c.angle for c in warmed.run(20)] == [c.angle for c in plain.run(20)]
