@@ -453,12 +453,34 @@ def test_a_lane_change_request_steers_towards_its_side(make_rig, side):
     assert all(abs(c.angle) < 1e-9 for c in rig.run(15))  # centred: no steering
     cycles = []
     for k in range(60):
-        if k % 10 == 0:  # LAT_REQUEST is a 100 ms message
-            rig.feed(F.LatRequest(1.0 * side, 2.0))
+        if k % 10 == 0:  # LAT_REQUEST is a 100 ms message; one good frame makes it valid
+            rig.feed(F.LatRequest(0.5 * side, 5.0))
         cycles.append(rig.step())
     assert all(c.state is S.ACTIVE for c in cycles)
     assert side * cycles[-1].angle > 0.001
     assert all(side * c.angle >= -1e-9 for c in cycles[:30])  # towards the target from the start
+    # The MPC previews the manoeuvre from the cycle it starts in: it steers at
+    # once, and gently (a quintic starts slowly), not at the rate limit.
+    assert 1e-7 < side * cycles[0].angle < DU_MAX / 2
+
+
+def test_a_fresh_controller_reports_init_and_would_send_a_centred_inactive_command(make_rig):
+    rig = make_rig()
+    status = rig.codec.decode(*rig.ctl.status(cycle_time_us=0, deadline_missed=False)).record
+    assert status == F.ControllerStatus(S.INIT, 0, 0, 0, 0, 0)
+    command, frame = rig.ctl.fallback()()
+    assert command == F.SteerCommand(0.0, False) and rig.codec.decode(*frame).record == command
+    assert rig.ctl.last_mpc is None
+    rig.run(2)
+    assert rig.ctl.last_mpc is rig.ctl.schedule.at(30.0).mpc  # the benchmark reads the last solver
+
+
+def test_each_state_change_is_logged_once(make_rig, caplog):
+    rig = make_rig(timing=dict(ready_cycles=3))
+    with caplog.at_level("INFO", logger="hil.controller"):
+        rig.run(10)
+    changes = [r.getMessage() for r in caplog.records if r.getMessage().startswith("state ")]
+    assert changes == ["state INIT -> READY (reason 0)", "state READY -> ACTIVE (reason 0)"]
 
 
 def test_an_estimate_the_camera_contradicts_blames_the_camera(make_rig):
@@ -469,6 +491,8 @@ def test_an_estimate_the_camera_contradicts_blames_the_camera(make_rig):
     cycles = rig.run(5)
     first = next(c for c in cycles if c.state is S.DEGRADED)
     assert first.status.reason == 16 * 0 + Reason.IMPLAUSIBLE
+    # The blame is on the input itself: its receive monitor holds it invalid.
+    assert rig.ctl.inputs.verdict(rig.t).first == ("CAM_LANE", Reason.IMPLAUSIBLE)
 
 
 def test_an_estimate_the_imu_contradicts_blames_the_imu(make_rig):
@@ -476,9 +500,9 @@ def test_an_estimate_the_imu_contradicts_blames_the_imu(make_rig):
     rig.lane = rig.lane._replace(lat_offset_m=0.0)
     assert rig.run(15)[-1].state is S.ACTIVE
     rig.imu = F.Imu(0.05, 1.5)  # a yaw rate the camera and the model do not show (a_y agrees)
-    cycles = rig.run(5)
-    first = next(c for c in cycles if c.state is S.DEGRADED)
+    first = rig.run_until(S.DEGRADED, limit=5)[-1]
     assert first.status.reason == 16 * 1 + Reason.IMPLAUSIBLE
+    assert ("IMU", Reason.IMPLAUSIBLE) in rig.ctl.inputs.verdict(rig.t).reasons
 
 
 def test_warm_up_changes_no_command(make_rig):
