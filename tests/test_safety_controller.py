@@ -343,13 +343,45 @@ def test_the_next_cycle_starts_from_what_the_guard_sent(make_rig):
     assert before.state is S.ACTIVE
     command, _ = rig.ctl.fallback()()
     assert command.angle_rad == pytest.approx(before.angle + DU_MAX, abs=EPS)
-    rig.lane = rig.lane._replace(lat_offset_m=-0.3)  # now the lane is to the right
+    rig.lane = rig.lane._replace(lat_offset_m=-0.3)  # for one cycle the lane is to the right
     own = rig.step()  # late: the guard's command went out instead of this one
     rig.ctl.fallback_sent(command)
     assert own.angle == pytest.approx(before.angle - DU_MAX, abs=EPS)
+    rig.lane = rig.lane._replace(lat_offset_m=0.2)  # and back to the left
     after = rig.step()
-    # Rate-limited from what was sent, not from the cycle's own command.
-    assert after.angle == pytest.approx(command.angle_rad - DU_MAX, abs=EPS)
+    # The MPC starts from what was sent, and the rate limit counts from it:
+    # one step on from the guard's command, not from the cycle's own.
+    assert after.angle == pytest.approx(command.angle_rad + DU_MAX, abs=EPS)
+
+
+def test_the_fallback_reads_the_plan_one_step_on_like_a_failed_solve(make_rig):
+    # A gentle lane change (no step at the rate limit), and a QP that fails in
+    # the middle of it (max_iter calibrated as above): the deadline guard's
+    # fallback and the failed cycle both take the plan's next step.
+    def script(rig, n):
+        rig.lane = rig.lane._replace(lat_offset_m=0.0)
+        cycles = rig.run(15)
+        for k in range(n):
+            if k % 10 == 0:
+                rig.feed(F.LatRequest(0.5, 5.0))
+            cycles.append(rig.step())
+        return cycles
+
+    cycles = script(make_rig(), 40)
+    iterations = [c.status.qp_iterations for c in cycles]
+    k = next(i for i in range(16, len(cycles)) if iterations[i] > max(iterations[:i]))  # during the manoeuvre
+    most = max(iterations[:k])
+    rig = make_rig(solver=dict(max_iter=most + 1))
+    limited = script(rig, k - 15)
+    assert [c.angle for c in limited] == [c.angle for c in cycles[:k]]
+    fallback, _ = rig.ctl.fallback()()
+    if (k - 15) % 10 == 0:
+        rig.feed(F.LatRequest(0.5, 5.0))
+    failed = rig.step()
+    assert not failed.result.solved and failed.state is S.ACTIVE
+    step = failed.angle - limited[-1].angle
+    assert 0 < step < DU_MAX / 2  # the plan's next step: neither a hold nor a jump
+    assert fallback.angle_rad == pytest.approx(failed.angle, abs=EPS)
 
 
 # -- what else a cycle reports ----------------------------------------------------------
@@ -489,8 +521,12 @@ def test_an_estimate_the_camera_contradicts_blames_the_camera(make_rig):
     assert rig.run(15)[-1].state is S.ACTIVE
     rig.lane = rig.lane._replace(lat_offset_m=0.3)  # a jump of 0.3 m in 10 ms
     cycles = rig.run(5)
-    first = next(c for c in cycles if c.state is S.DEGRADED)
+    # Three measurements out of the gate in a row (gate_frames): no steering on
+    # the third one already, in the very cycle it is found.
+    assert [c.state for c in cycles[:3]] == [S.ACTIVE, S.ACTIVE, S.DEGRADED]
+    first = cycles[2]
     assert first.status.reason == 16 * 0 + Reason.IMPLAUSIBLE
+    assert first.angle == pytest.approx(cycles[1].angle, abs=EPS)  # the hold, not the MPC's answer
     # The blame is on the input itself: its receive monitor holds it invalid.
     assert rig.ctl.inputs.verdict(rig.t).first == ("CAM_LANE", Reason.IMPLAUSIBLE)
 
@@ -509,3 +545,28 @@ def test_warm_up_changes_no_command(make_rig):
     plain, warmed = make_rig(), make_rig()
     warm_up(warmed.ctl)
     assert [c.angle for c in warmed.run(20)] == [c.angle for c in plain.run(20)]
+
+
+def test_a_cycle_without_a_new_camera_frame_does_not_reuse_the_old_one(make_rig):
+    rig = make_rig(gate=None)
+    rig.lane = rig.lane._replace(lat_offset_m=0.0)
+    assert rig.run(15)[-1].state is S.ACTIVE
+    rig.lane = rig.lane._replace(lat_offset_m=0.3)  # out of the gate: refused, one
+    cycles = [rig.step()]
+    rig.send.discard("CAM_LANE")  # one camera frame late (not yet timed out): nothing to refuse
+    cycles.append(rig.step())
+    rig.send.add("CAM_LANE")
+    cycles += rig.run(3)  # refused, two; refused, three: implausible
+    assert [c.state for c in cycles[:4]] == [S.ACTIVE, S.ACTIVE, S.ACTIVE, S.DEGRADED]
+    assert cycles[3].status.reason == 16 * 0 + Reason.IMPLAUSIBLE
+
+
+def test_a_repeated_lane_change_request_is_one_manoeuvre(make_rig, caplog):
+    rig = make_rig()
+    rig.run(12)
+    with caplog.at_level("INFO", logger="hil.controller"):
+        for target in (0.5, 0.5, 0.5, -0.5):
+            rig.feed(F.LatRequest(target, 5.0))
+            rig.run(10)
+    started = [r.getMessage() for r in caplog.records if r.getMessage().startswith("new lateral target")]
+    assert started == ["new lateral target 0.500 m over 5.0 s", "new lateral target -0.500 m over 5.0 s"]

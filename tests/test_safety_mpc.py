@@ -89,13 +89,13 @@ def test_a_lower_output_bound_of_zero_without_an_upper_one_is_a_usable_row(fine_
     assert sol.ok and np.isfinite(sol.du).all()
 
 
-def test_non_finite_model_matrices_are_refused_at_build_time(fine_model):
+@pytest.mark.parametrize("matrix", ["Theta", "Psi"])  # Psi reaches only W; Theta also P and G
+def test_non_finite_model_matrices_are_refused_at_build_time(fine_model, matrix):
     lifted = lift(fine_model, H_A)
-    theta = lifted.Theta.copy()
-    theta[0, 0] = math.inf
-    broken = dataclasses.replace(lifted, Theta=theta)
+    broken = getattr(lifted, matrix).copy()
+    broken[0, 0] = math.inf
     with np.errstate(all="ignore"), pytest.raises(ValueError, match="non-finite"):
-        condense(broken, MpcConfig(horizon=H_A))
+        condense(dataclasses.replace(lifted, **{matrix: broken}), MpcConfig(horizon=H_A))
 
 
 def test_the_solver_knows_its_horizon(fine_model):
@@ -111,6 +111,7 @@ def test_last_vectors_reproduce_the_last_solve(fine_model, terminal):
     raw, c, h_l, h_u, b = mpc.last_vectors()
     assert (b is not None) is terminal
     if terminal:
+        assert b.shape == (3,)  # y at the last point = r there: one equality per output
         raw.update(c=c, h_l=h_l, h_u=h_u, b=b)
     else:
         raw.update(c=c, h_l=h_l, h_u=h_u)
