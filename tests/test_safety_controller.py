@@ -11,11 +11,11 @@ from hil.can import frames as F
 from hil.can.validity import REQUIRED, Reason
 from hil.controller import (
     DRIVER_OVERRIDE_NM,
-    warm_up,
     REASON_DRIVER_OVERRIDE,
     REASON_EPS_NOT_READY,
     REASON_INTERNAL_FAULT,
     REASON_QP_FALLBACK,
+    warm_up,
 )
 
 S = F.ControllerState
@@ -297,7 +297,9 @@ def test_fallback_while_steering_is_the_next_plan_step_with_the_cycles_counter(m
     make = rig.ctl.fallback()
     command, frame = make()
     decoded = rig.codec.decode(*frame)
-    assert decoded.ok and decoded.record.active and decoded.record.angle_rad == pytest.approx(command.angle_rad, abs=5e-7)
+    assert (
+        decoded.ok and decoded.record.active and decoded.record.angle_rad == pytest.approx(command.angle_rad, abs=5e-7)
+    )
     assert command.active
     assert command.angle_rad == pytest.approx(cycles[-1].angle + DU_MAX, abs=EPS)  # still ramping left
     own = rig.step()  # the cycle's own EPS_CMD carries the same counter: one of the two goes out

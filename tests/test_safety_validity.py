@@ -314,7 +314,7 @@ def test_the_stuck_check_recovers_after_good_frames(senders):
 def test_a_monitor_without_the_imu_or_the_speed_makes_no_cross_checks(can_matrix):
     for names in (("CAM_LANE", "VEH_SPEED"), ("CAM_LANE", "IMU")):
         s = Senders(can_matrix, names=names)
-        for k in range(15):
+        for _ in range(15):
             s.send(F.Imu(0.5, 0.0))
             s.send(F.VehicleSpeed(30.0))
             s.send(F.CameraLane(0.0, 0.01, 0.0, HIGH))

@@ -232,8 +232,10 @@ def _apply(tree: ast.AST, number: int, variant: tuple) -> tuple[str, str]:
         node.op = _BINOP[type(node.op)]()
     elif op == "const":  # shown with its parent, so that two constants of one line differ
         parent = _parents(tree)[id(node)][0]
-        show = (lambda: _default_shown(parent, node)) if isinstance(parent, ast.arguments) else (
-            lambda: ast.unparse(parent).splitlines()[0]
+        show = (
+            (lambda: _default_shown(parent, node))
+            if isinstance(parent, ast.arguments)
+            else (lambda: ast.unparse(parent).splitlines()[0])
         )
         before = show()
         v = node.value
@@ -460,8 +462,10 @@ def main(argv: list[str] | None = None) -> int:
     killed = sum(r["killed"] for r in rows)
     counted = sum(r["counted"] for r in rows)
     total = 100.0 * killed / counted if counted else 100.0
-    print(f"{'total':22s} {sum(r['mutants'] for r in rows):8d} {killed:7d} {sum(r['survived'] for r in rows):9d}"
-          f" {sum(r['equivalent'] for r in rows):7d} {total:6.1f}% {time.monotonic() - start:6.0f}s")
+    print(
+        f"{'total':22s} {sum(r['mutants'] for r in rows):8d} {killed:7d} {sum(r['survived'] for r in rows):9d}"
+        f" {sum(r['equivalent'] for r in rows):7d} {total:6.1f}% {time.monotonic() - start:6.0f}s"
+    )
     survivors = [s for r in rows for s in r["survivors"]]
     if survivors:
         print("\nsurvivors:")
