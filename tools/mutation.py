@@ -57,7 +57,11 @@ MODULES: dict[str, tuple[str, ...]] = {
     "hil/wire/e2e.py": ("tests/test_e2e.py", "tests/test_safety_codec.py", "tests/test_codec.py"),
     "hil/wire/codec.py": ("tests/test_safety_codec.py", "tests/test_codec.py"),
     "hil/wire/receive.py": ("tests/test_safety_validity.py", "tests/test_validity.py"),
-    "hil/inputs/validity.py": ("tests/test_safety_validity.py", "tests/test_validity.py", "tests/test_safety_inputs.py"),
+    "hil/inputs/validity.py": (
+        "tests/test_safety_validity.py",
+        "tests/test_validity.py",
+        "tests/test_safety_inputs.py",
+    ),
     "hil/control/mpc.py": ("tests/test_mpc.py", "tests/test_safety_mpc.py"),
     "hil/control/shaping.py": ("tests/test_shaping.py",),
     "hil/supervisor/controller.py": (
