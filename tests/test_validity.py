@@ -260,3 +260,29 @@ def test_random_frame_streams_are_accepted_only_with_right_crc_and_counter(matri
     # The assertions ran (accepted frames, and accepted after an accepted one), and so did the refusals.
     assert reached[Reason.OK] >= 50 and reached["in sequence"] >= 10, reached
     assert reached[Reason.WRONG_CRC] >= 50 and reached[Reason.WRONG_SEQUENCE] >= 10, reached
+
+
+def test_a_lost_camera_frame_does_not_make_a_turning_car_look_stuck(matrix):
+    # Found by mutation testing: the heading rate was taken over the nominal
+    # period of the window, so one lost camera frame (a tolerated counter step)
+    # made a steadily turning car's constant yaw rate look like a stuck IMU.
+    from hil.wire.codec import Codec
+
+    sender = Codec(matrix)
+    inputs = InputMonitor(matrix, ValidityConfig())
+    yaw = 0.3  # rad/s at 30 m/s: a_y = 9 m/s^2, bit for bit the same every frame
+    camera_counter = 0
+    for k in range(40):
+        t = k * CYCLE
+        inputs.on_frame(sender.decode(*sender.encode(frames.Imu(yaw, 30.0 * yaw))), t)
+        if k % 2 == 0:
+            inputs.on_frame(sender.decode(*sender.encode(frames.VehicleSpeed(30.0))), t)
+        heading = -yaw * k * 0.01  # d(e_psi)/dt = -(r - V kappa): the heading turns as the IMU says
+        lane = frames.CameraLane(0.0, heading, 0.0, frames.LaneQuality.HIGH)
+        fid, data = sender.encode(lane, camera_counter % 16)
+        camera_counter += 1
+        if k == 20:
+            continue  # this frame is lost on the bus: the next one steps the counter by 2
+        inputs.on_frame(sender.decode(fid, data), t)
+        bad = [name for name, _ in inputs.verdict(t).reasons if name in ("IMU", "CAM_LANE")]
+        assert not bad, (k, inputs.verdict(t).reasons)

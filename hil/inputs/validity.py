@@ -102,8 +102,9 @@ class InputMonitor:
         }
         self._required = tuple(n for n in REQUIRED if n in self.monitors)
         # (camera heading, IMU yaw rate, yaw rate relative to the road) at the last camera frames
-        self._window: deque[tuple[float, float, float]] = deque(maxlen=config.stuck_frames + 1)
-        self._relative_sum = 0.0  #: of the relative yaw rates of window[1:]
+        # (camera heading, IMU yaw rate, yaw rate relative to the road, t_ns) at the last camera frames
+        self._window: deque[tuple[float, float, float, int]] = deque(maxlen=config.stuck_frames + 1)
+        self._turned = 0.0  #: the heading change the IMU says over the window: sum of relative rate * dt, rad
         self._last_speed: tuple[float, int] | None = None  #: (speed, t_ns) of the last VEH_SPEED frame
 
     def on_frame(self, decoded: Decoded, t_ns: int) -> Reason | None:
@@ -118,7 +119,7 @@ class InputMonitor:
             if decoded.name in ("IMU", "VEH_SPEED"):
                 self._check_yaw_against_accel()
             if decoded.name == "CAM_LANE" and "IMU" in self.monitors and "VEH_SPEED" in self.monitors:
-                self._check_stuck(decoded.record)
+                self._check_stuck(decoded.record, t_ns)
         return reason
 
     @property
@@ -155,28 +156,29 @@ class InputMonitor:
         if abs(imu.lat_accel_mps2 - speed.speed_mps * imu.yaw_rate_rps) > self.config.yaw_accel_tolerance_mps2:
             self.monitors["IMU"].mark_implausible()
 
-    def _check_stuck(self, lane) -> None:
+    def _check_stuck(self, lane, t_ns: int) -> None:
         """The camera's heading error must change as the IMU says the car turns
         relative to the road: d(e_psi)/dt = -(r - Vx kappa) (eq. 1, row 3).
         Over ``stuck_frames`` camera frames, if it does not, and one of the two
-        did not change at all (bit for bit), that one is stuck."""
+        did not change at all (bit for bit), that one is stuck. The frames'
+        own times count, not the nominal period: a lost frame (a tolerated
+        counter step) must not make a car that turns look stuck."""
         imu, speed = self.monitors["IMU"].latest, self.monitors["VEH_SPEED"].latest
         if imu is None or speed is None:
             return
         window = self._window
         relative = imu.yaw_rate_rps - speed.speed_mps * lane.curvature_1pm
-        full = len(window) == window.maxlen
-        if full:
-            self._relative_sum -= window[1][2]  # it leaves the last n (window[0]'s is not in the sum)
-        window.append((lane.heading_err_rad, imu.yaw_rate_rps, relative))
-        self._relative_sum += relative
+        if len(window) == window.maxlen:  # window[1]'s turn, since window[0], leaves the sum
+            self._turned -= window[1][2] * (window[1][3] - window[0][3]) * 1e-9
+        if window:
+            self._turned += relative * (t_ns - window[-1][3]) * 1e-9
+        else:
+            self._turned = 0.0
+        window.append((lane.heading_err_rad, imu.yaw_rate_rps, relative, t_ns))
         if len(window) < window.maxlen:
-            if len(window) == 1:
-                self._relative_sum = 0.0  # the first frame's rate is not part of any sum
             return
-        n = len(window) - 1
-        rate = (window[-1][0] - window[0][0]) / (n * self.monitors["CAM_LANE"].cycle_ns * 1e-9)
-        if abs(rate + self._relative_sum / n) <= self.config.turning_rps:
+        span_s = (window[-1][3] - window[0][3]) * 1e-9
+        if span_s <= 0.0 or abs(window[-1][0] - window[0][0] + self._turned) <= self.config.turning_rps * span_s:
             return
         if all(w[0] == window[0][0] for w in window):
             self.monitors["CAM_LANE"].mark_implausible()
