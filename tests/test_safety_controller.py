@@ -277,15 +277,16 @@ def test_a_failed_solve_sends_the_next_step_of_the_last_plan(make_rig):
         assert DU_MAX / 2 < failed[1].angle - failed[0].angle <= DU_MAX + EPS
 
 
-def test_a_solver_that_never_solves_never_steers_and_degrades(make_rig):
-    # One iteration is never enough for these QPs: no plan ever exists.
+def test_a_solver_that_never_solves_never_becomes_active(make_rig):
+    # One iteration is never enough for these QPs: no plan ever exists. (It used
+    # to go ACTIVE anyway and hold a centred wheel until the absent plan "ran out".)
     rig = make_rig(solver=dict(max_iter=1), timing=dict(ready_cycles=3))
     cycles = rig.run(40)
     assert not any(c.result.solved for c in cycles)
-    assert all(abs(c.angle) < 1e-12 for c in cycles)  # the hold of a centred wheel, never more
-    active = [c for c in cycles if c.state is S.ACTIVE]
-    assert active and all(c.status.reason == REASON_QP_FALLBACK for c in active)
-    assert S.DEGRADED in [c.state for c in cycles]  # the (absent) plan has run out
+    assert all(not c.active and abs(c.angle) < 1e-12 for c in cycles)
+    assert all(c.state in (S.INIT, S.READY) for c in cycles)
+    ready = [c for c in cycles if c.state is S.READY]
+    assert ready and all(c.status.reason == REASON_QP_FALLBACK for c in ready)  # ready, but without a plan
 
 
 # -- the deadline guard's fallback --------------------------------------------------

@@ -201,7 +201,7 @@ class Controller:
         probe = self._probe
         probe.stage("validity")
 
-        solved = cannot_follow = qp_failed = plan_exhausted = False
+        solved = cannot_follow = qp_failed = False
         u_req = self.output.last.angle_rad
         if cam is not None and imu is not None and speed is not None:
             op = self.schedule.at(speed.speed_mps)
@@ -229,14 +229,18 @@ class Controller:
                 u_req = self.receding.input(sol, u_prev)
                 solved, qp_failed = sol.ok, not sol.ok
                 cannot_follow = sol.ok and sol.output_slack > SLACK_REPORTED
-                plan_exhausted = qp_failed and self.receding.exhausted
                 self.stats.fallbacks += qp_failed
 
         self.requests.report(t_ns * 1e-9, cannot_follow)
         mode = self.supervisor.update(
-            Tick(reason, qp_failed, plan_exhausted, REASON_QP_FALLBACK, self.output.last.angle_rad)
+            Tick(reason, qp_failed, self._no_plan(qp_failed), REASON_QP_FALLBACK, self.output.last.angle_rad)
         )
         return self._send(self._command_for(mode, u_req, eps), solved, t_ns)
+
+    def _no_plan(self, qp_failed: bool) -> bool:
+        """Nothing to steer by: no plan was ever made, or this tick has none
+        and the last one has run out."""
+        return self.receding.plan is None or (qp_failed and self.receding.exhausted)
 
     def _command_for(self, mode: Mode, u_req: float, eps) -> SteerCommand:
         if mode is Mode.STEER:

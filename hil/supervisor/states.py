@@ -45,7 +45,7 @@ class Tick(NamedTuple):
 
     reason: int  #: 0 when every input is valid and the EPS follows; else why not (CTRL_STATUS.Reason)
     qp_failed: bool = False  #: the MPC ran and gave no plan
-    plan_exhausted: bool = False  #: ...and the last plan has run out
+    no_plan: bool = False  #: nothing to steer by: no plan made yet, or the last one has run out
     qp_reason: int = 0  #: the reason to publish for a failed QP while steering
     last_angle_rad: float = 0.0  #: the last command sent
 
@@ -68,8 +68,8 @@ class Supervisor:
         """The one state transition of a tick, and the kind of command to send."""
         previous = self.state
         self.state, mode = self._next(tick)
-        steering = State.ACTIVE in (previous, self.state)
-        self.reason = tick.qp_reason if tick.qp_failed and steering else tick.reason
+        # A failed QP is the reason while the inputs are fine (the MPC runs only then).
+        self.reason = tick.qp_reason if tick.qp_failed else tick.reason
         if self.state is not previous:
             log.info("state %s -> %s (reason %d)", previous.name, self.state.name, self.reason)
         return mode
@@ -83,7 +83,7 @@ class Supervisor:
         if state is State.DEGRADED:
             return self._degrading(tick.last_angle_rad)
         if state is State.ACTIVE:
-            if ok and not tick.plan_exhausted:
+            if ok and not tick.no_plan:
                 return State.ACTIVE, Mode.STEER
             self._valid_run = 0
             self._degraded_for = 0
@@ -92,7 +92,7 @@ class Supervisor:
             return State.INIT, Mode.PASSIVE
         if state is State.INIT:
             self._valid_run = 1
-        if self._valid_run > self.ready_cycles and not tick.plan_exhausted:  # never ACTIVE without a plan
+        if self._valid_run > self.ready_cycles and not tick.no_plan:  # never ACTIVE without a plan
             return State.ACTIVE, Mode.STEER
         return State.READY, Mode.PASSIVE
 
