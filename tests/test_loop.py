@@ -80,9 +80,16 @@ def test_nonlinear_plant_with_latencies_tracks_the_curvy_road():
 def test_bench_replays_a_recorded_can_log(lane_change_run):
     from hil.tools.bench import WARM_UP_CYCLES, run_bench
 
+    import can
+
     _, series = lane_change_run
-    result = run_bench(100_000, log=series.parent / "demo.log")
-    assert result.cycles == 3000 - WARM_UP_CYCLES  # one cycle per camera frame of the log
+    log = series.parent / "demo.log"
+    result = run_bench(100_000, log=log)
+    # One cycle per camera frame of the log: 3000, and one more for each time the
+    # plant repeated step 0 because the controller was slow to answer (a loaded machine).
+    cameras = sum(1 for msg in can.LogReader(str(log)) if msg.arbitration_id == 0x120)
+    assert 3000 <= cameras <= 3010
+    assert result.cycles == cameras - WARM_UP_CYCLES
     assert result.iterations.max() > 0  # the replayed frames made the controller solve
     summary = result.summary()  # no timing bound: a loaded machine may make any cycle late
     assert summary["cycle_us"]["p50"] > 0 and summary["piqp_alone_us"]["p50"] > 0
