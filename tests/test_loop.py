@@ -78,9 +78,9 @@ def test_nonlinear_plant_with_latencies_tracks_the_curvy_road():
 
 
 def test_bench_replays_a_recorded_can_log(lane_change_run):
-    from hil.tools.bench import WARM_UP_CYCLES, run_bench
-
     import can
+
+    from hil.tools.bench import WARM_UP_CYCLES, run_bench
 
     _, series = lane_change_run
     log = series.parent / "demo.log"
