@@ -236,6 +236,20 @@ def test_ctrl_c_while_the_parser_is_built_is_an_interrupt_not_a_traceback(monkey
     assert capsys.readouterr().err == "error: interrupted\n"
 
 
+def _wait_for_sigint_handler(pid: int, timeout_s: float = 60.0) -> None:
+    """Until the process catches SIGINT (its bit in SigCgt of /proc/PID/status)."""
+    give_up = time.monotonic() + timeout_s
+    while time.monotonic() < give_up:
+        try:
+            status = Path(f"/proc/{pid}/status").read_text()
+        except OSError:
+            return  # gone already: the test's assertions will say why
+        caught = next((int(line.split()[1], 16) for line in status.splitlines() if line.startswith("SigCgt:")), 0)
+        if caught & (1 << (signal.SIGINT - 1)):
+            return
+        time.sleep(0.01)
+
+
 @pytest.mark.parametrize("delay_s", [0.3, 1.5])
 @pytest.mark.parametrize("command", [["bench", "-n", "100000"], ["demo", "--in-process"], ["paper"]])
 def test_ctrl_c_during_start_up_ends_in_error_interrupted(tmp_path, command, delay_s):
@@ -251,6 +265,10 @@ def test_ctrl_c_during_start_up_ends_in_error_interrupted(tmp_path, command, del
         text=True,
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
+    # Before the interpreter has installed its SIGINT handler a Ctrl-C kills it
+    # silently, before any code of ours runs (no program can catch that); on a
+    # loaded machine that can take longer than the delays below, so wait for it.
+    _wait_for_sigint_handler(child.pid)
     time.sleep(delay_s)  # start-up takes seconds (imports, speed schedule, PIQP warm-up), longer under load
     child.send_signal(signal.SIGINT)
     _, err = child.communicate(timeout=120)

@@ -68,7 +68,6 @@ class MessageMonitor:
         cycle times after its last good frame; a counter may step by at most
         ``max_delta_counter``; ``recover_frames`` good frames in a row clear a fault."""
         self.name = name
-        self.cycle_ns = cycle_ns
         self.timeout_ns = int(timeout_cycles * cycle_ns)
         self._max_delta = max_delta_counter
         self._recover = recover_frames
