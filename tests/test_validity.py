@@ -291,3 +291,41 @@ def test_a_lost_camera_frame_does_not_make_a_turning_car_look_stuck(matrix):
 def test_the_reason_for_a_speed_outside_the_schedule_is_twelve():
     # Published in CTRL_STATUS as 16 * 2 + 12 = 44 for VEH_SPEED (README).
     assert Reason.OUTSIDE_ENVELOPE == 12
+
+
+def _speed_monitor(matrix):
+    from hil.wire.codec import Codec
+
+    sender = Codec(matrix)
+    inputs = InputMonitor(matrix, ValidityConfig())
+
+    def speed(v, t_ns):
+        inputs.on_frame(sender.decode(*sender.encode(frames.VehicleSpeed(v))), t_ns)
+        return inputs.status("VEH_SPEED", t_ns)
+
+    return speed
+
+
+def test_a_speed_step_within_the_braking_limit_and_its_resolution_is_believed(matrix):
+    # 15 m/s^2 over 20 ms is 0.30 m/s; two steps of the resolution (0.02) are not acceleration.
+    speed = _speed_monitor(matrix)
+    assert speed(30.0, 100 * 10**9) is Reason.OK
+    assert speed(29.69, 100 * 10**9 + 20 * MS) is Reason.OK  # 0.31 m/s: 15.5 m/s^2, inside 0.32
+
+
+def test_a_speed_step_beyond_the_braking_limit_is_implausible_late_in_a_drive(matrix):
+    # The time between the two frames counts, not the time since the start.
+    speed = _speed_monitor(matrix)
+    assert speed(30.0, 100 * 10**9) is Reason.OK
+    assert speed(29.6, 100 * 10**9 + 20 * MS) is Reason.IMPLAUSIBLE  # 20 m/s^2
+
+
+def test_the_frames_that_were_not_their_senders_are_counted_over_all_messages(matrix):
+    from hil.wire.codec import Codec
+
+    sender = Codec(matrix)
+    inputs = InputMonitor(matrix, ValidityConfig())
+    for record in (frames.Imu(0.0, 0.0), frames.VehicleSpeed(30.0)):
+        fid, data = sender.encode(record)
+        inputs.on_frame(sender.decode(fid, bytes([data[0] ^ 1]) + data[1:]), 0)
+    assert inputs.dropped == 2

@@ -60,9 +60,11 @@ MODULES: dict[str, tuple[str, ...]] = {
     "hil/inputs/validity.py": (
         "tests/test_safety_validity.py",
         "tests/test_validity.py",
+        "tests/test_config_bounds.py",
+        "tests/test_safety_controller.py",
         "tests/test_safety_inputs.py",
     ),
-    "hil/control/mpc.py": ("tests/test_mpc.py", "tests/test_safety_mpc.py"),
+    "hil/control/mpc.py": ("tests/test_mpc.py", "tests/test_safety_mpc.py", "tests/test_config_bounds.py"),
     "hil/control/shaping.py": ("tests/test_shaping.py",),
     "hil/supervisor/controller.py": (
         "tests/test_safety_controller.py",
@@ -73,7 +75,7 @@ MODULES: dict[str, tuple[str, ...]] = {
     "hil/supervisor/output.py": ("tests/test_safety_controller.py", "tests/test_safety_inputs.py"),
     "hil/supervisor/requests.py": ("tests/test_safety_controller.py", "tests/test_safety_inputs.py"),
     "hil/supervisor/lockstep.py": ("tests/test_safety_inputs.py", "tests/test_safety_controller.py"),
-    "hil/control/qp.py": ("tests/test_safety_qp.py", "tests/test_mpc.py"),
+    "hil/control/qp.py": ("tests/test_safety_qp.py", "tests/test_mpc.py", "tests/test_config_bounds.py"),
 }
 
 EQUIVALENT_FILE = ROOT / "tools" / "mutation_equivalent.txt"

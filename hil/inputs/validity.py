@@ -170,10 +170,8 @@ class InputMonitor:
         relative = imu.yaw_rate_rps - speed.speed_mps * lane.curvature_1pm
         if len(window) == window.maxlen:  # window[1]'s turn, since window[0], leaves the sum
             self._turned -= window[1][2] * (window[1][3] - window[0][3]) * 1e-9
-        if window:
+        if window:  # (the window never empties: _turned starts at 0 once)
             self._turned += relative * (t_ns - window[-1][3]) * 1e-9
-        else:
-            self._turned = 0.0
         window.append((lane.heading_err_rad, imu.yaw_rate_rps, relative, t_ns))
         if len(window) < window.maxlen:
             return
