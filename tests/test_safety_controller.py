@@ -9,7 +9,6 @@ import pytest
 
 from hil.inputs.validity import REQUIRED, Reason
 from hil.supervisor.controller import (
-    DRIVER_OVERRIDE_NM,
     REASON_DRIVER_OVERRIDE,
     REASON_EPS_NOT_READY,
     REASON_INTERNAL_FAULT,
@@ -32,28 +31,6 @@ def steer_until_saturated(rig, n=40):
 
 
 # -- the reason codes CTRL_STATUS publishes (README, "The controller") --------------
-
-
-def test_reason_codes_keep_their_published_values():
-    published = {
-        "OK": 0,
-        "NEVER_RECEIVED": 1,
-        "TIMEOUT": 2,
-        "COUNTER_STUCK": 3,
-        "WRONG_SEQUENCE": 4,
-        "WRONG_CRC": 5,
-        "WRONG_LENGTH": 6,
-        "OUT_OF_RANGE": 7,
-        "NOT_FINITE": 8,
-        "IMPLAUSIBLE": 9,
-        "LANE_LOST": 10,
-        "MALFORMED": 11,
-    }
-    assert {name: int(Reason[name]) for name in published} == published
-    assert all(int(r) < 16 for r in Reason)  # 16 * index + reason stays unambiguous
-    assert (REASON_EPS_NOT_READY, REASON_DRIVER_OVERRIDE, REASON_QP_FALLBACK, REASON_INTERNAL_FAULT) == (60, 61, 62, 63)
-    assert REQUIRED == ("CAM_LANE", "IMU", "VEH_SPEED", "EPS_STATUS")
-    assert DRIVER_OVERRIDE_NM == 3.0
 
 
 @pytest.mark.parametrize("index", range(4))

@@ -73,6 +73,7 @@ def test_reason_codes_keep_their_published_values():
         "IMPLAUSIBLE": 9,
         "LANE_LOST": 10,
         "MALFORMED": 11,
+        "OUTSIDE_ENVELOPE": 12,  # VEH_SPEED only: 44 in CTRL_STATUS
     }
     assert {name: int(Reason[name]) for name in published} == published
     assert all(0 <= int(r) < 16 for r in Reason)  # 16 * index + reason stays unambiguous

@@ -288,11 +288,6 @@ def test_a_lost_camera_frame_does_not_make_a_turning_car_look_stuck(matrix):
         assert not bad, (k, inputs.verdict(t).reasons)
 
 
-def test_the_reason_for_a_speed_outside_the_schedule_is_twelve():
-    # Published in CTRL_STATUS as 16 * 2 + 12 = 44 for VEH_SPEED (README).
-    assert Reason.OUTSIDE_ENVELOPE == 12
-
-
 def _speed_monitor(matrix):
     from hil.wire.codec import Codec
 
