@@ -272,9 +272,10 @@ def test_ctrl_c_during_start_up_ends_in_error_interrupted(tmp_path, command, del
     time.sleep(delay_s)  # start-up takes seconds (imports, speed schedule, PIQP warm-up), longer under load
     child.send_signal(signal.SIGINT)
     _, err = child.communicate(timeout=120)
-    assert "Traceback" not in err and err.splitlines()[-1] == "error: interrupted"
+    # (A log line of a thread that was stopping may follow the message.)
+    assert "Traceback" not in err and "error: interrupted" in err.splitlines(), (child.returncode, err[-2000:])
     # 130, or killed by SIGINT after that message, which a shell reports as 130 too: CPython 3.11
     # remembers a KeyboardInterrupt that passed through exec() of a string (dataclasses and
     # namedtuple do that while modules import) as unhandled, even when it was caught, and then
     # ends the process with SIGINT, as it does for a real unhandled one.
-    assert child.returncode in (130, -signal.SIGINT)
+    assert child.returncode in (130, -signal.SIGINT), (child.returncode, err[-2000:])
