@@ -12,7 +12,7 @@ setup: $(VENV)/.installed
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[plot,plant,test]'
+	$(BIN)/python -m pip install --quiet -e '.[plot,plant,sweep,test]'
 	touch $@
 
 demo: setup

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.wire.frames import ControllerStatus, SteerCommand
+from hil.wire.frames import ControllerState, ControllerStatus, SteerCommand
 
 SERIES_COLUMNS = (
     "t_s", "e_yL_m", "e_yL_ref_m", "e_y_m", "e_psi_rad", "e_psi_ref_rad", "yaw_rate_rps",
@@ -35,14 +35,26 @@ class RunRecord:
         self.commands_received = 0
         self.lost_commands = 0
         self.max_abs_steer_rad = 0.0
+        self.max_steer_step_rad = 0.0  #: between active commands of consecutive steps
+        self.limit_violations = 0  #: commands beyond the limits given to :meth:`watch_limits`
+        self._limits: tuple[float, float] | None = None
+        self._previous: tuple[int, SteerCommand] | None = None
         self.cycle_us: list[int] = []  #: as the controller reports them in CTRL_STATUS
         self.response_us: list[int] = []  #: lock-step: from SIM_STEP sent to EPS_CMD received, as seen here
         self.deadline_misses = 0
         self.limited_cycles = 0
+        self.active_status_frames = 0  #: CTRL_STATUS frames that said ACTIVE
+        self.dropouts = 0  #: times the controller left ACTIVE after it had been
+        self._was_active = False
         self._misses_wire: int | None = None
         self._command_step = 0
         self._err_sq = 0.0  # running figures, so a run without a kept series still has its summary
         self._err_max = 0.0
+
+    def watch_limits(self, u_max_rad: float, du_max_rad: float, tolerance_rad: float) -> None:
+        """Count every active command beyond ``u_max_rad``, or a step beyond
+        ``du_max_rad`` from the previous step's, by more than ``tolerance_rad``."""
+        self._limits = (u_max_rad + tolerance_rad, du_max_rad + tolerance_rad)
 
     # -- what happened ----------------------------------------------------------
 
@@ -61,12 +73,24 @@ class RunRecord:
         self._command_step = step
         if command.active:
             self.max_abs_steer_rad = max(self.max_abs_steer_rad, abs(command.angle_rad))
+            previous = self._previous
+            step_rad = 0.0
+            if previous is not None and previous[0] == step - 1 and previous[1].active:
+                step_rad = abs(command.angle_rad - previous[1].angle_rad)
+                self.max_steer_step_rad = max(self.max_steer_step_rad, step_rad)
+            if self._limits is not None:
+                self.limit_violations += abs(command.angle_rad) > self._limits[0] or step_rad > self._limits[1]
+        self._previous = (step, command)
 
     def status(self, status: ControllerStatus) -> None:
         """A valid CTRL_STATUS arrived: it follows its cycle's EPS_CMD, possibly after the plant moved on."""
         if self._keep_log:
             self.status_log[self._command_step] = (int(status.state), status.reason, status.limited)
         self.limited_cycles += status.limited
+        active = status.state == ControllerState.ACTIVE
+        self.active_status_frames += active
+        self.dropouts += self._was_active and not active
+        self._was_active = active
         self.cycle_us.append(status.cycle_time_us)
         if self._misses_wire is not None:
             self.deadline_misses += (status.deadline_misses - self._misses_wire) % DEADLINE_MISSES_MODULO

@@ -262,6 +262,28 @@ def scenario_from_dict(doc: dict, default_name: str) -> Scenario:
         raise ConfigError(str(err)) from err
 
 
+def scenario_to_dict(scenario: Scenario) -> dict:
+    """``scenario`` as the table :func:`scenario_from_dict` reads, every key
+    written out: the one form a campaign varies, hashes and writes to a file."""
+    doc = {
+        "name": scenario.name,
+        "duration_s": scenario.duration_s,
+        "model": scenario.model,
+        "vehicle": scenario.vehicle,
+        "lookahead_m": scenario.lookahead_m,
+        "seed": scenario.seed,
+        "road": [dataclasses.asdict(s) for s in scenario.road],
+        "speed": [{"t_s": t, "speed_mps": v} for t, v in scenario.speed],
+        "requests": [dataclasses.asdict(r) for r in scenario.requests],
+        "camera": {k: getattr(scenario.camera, k) for k in _CAMERA},
+        "imu": {k: getattr(scenario.imu, k) for k in _IMU},
+        "eps": {k: getattr(scenario.eps, k) for k in _EPS},
+        # TOML has no null: a fault without a value leaves the key out.
+        "faults": [{k: v for k, v in dataclasses.asdict(f).items() if v is not None} for f in scenario.faults],
+    }
+    return doc
+
+
 def load_scenario(name_or_path: str) -> Scenario:
     """A built-in scenario by name, or a scenario file (``.toml``)."""
     if name_or_path in BUILTIN:

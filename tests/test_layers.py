@@ -17,7 +17,10 @@ ALLOWED = {
     "hil.supervisor": {"hil.wire", "hil.inputs", "hil.control", "hil.config"},
     "hil.runtime": {"hil.wire", "hil.config", "hil.supervisor"},
     "hil.tools": {"hil.wire", "hil.inputs", "hil.control", "hil.config", "hil.supervisor", "hil.runtime", "plant"},
-    "hil.cli": {"hil.wire", "hil.control", "hil.config", "hil.supervisor", "hil.runtime", "hil.tools", "plant"},
+    "hil.campaign": {"hil.wire", "hil.control", "hil.config", "hil.supervisor", "hil.runtime", "hil.tools", "plant"},
+    "hil.cli": {
+        "hil.wire", "hil.control", "hil.config", "hil.supervisor", "hil.runtime", "hil.tools", "hil.campaign", "plant",
+    },
     "plant": {"hil.wire", "hil.control"},
     "hil.errors": set(),
     "hil.paths": set(),

@@ -13,6 +13,7 @@ import logging
 from dataclasses import replace
 from pathlib import Path
 
+from hil.config.settings import load_config
 from hil.paths import check_writable, make_output_dir
 from hil.tools.pairing import controller_config_for, run_in_process, run_two_processes
 from hil.wire.bus import host_has_vcan
@@ -29,6 +30,12 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         description=__doc__.splitlines()[0],
     )
     p.add_argument("--scenario", default="lane_change", help=f"built-in name ({', '.join(BUILTIN)}) or a .toml file")
+    p.add_argument(
+        "--config",
+        type=Path,
+        metavar="FILE",
+        help="the controller's configuration (default: the defaults, with the scenario's vehicle and latencies)",
+    )
     p.add_argument("--out", type=Path, metavar="DIR", help="write the time series, CAN log and figures into DIR")
     p.add_argument("--json", type=Path, metavar="PATH", help="write the plant's summary as JSON")
     p.add_argument("--channel", default="vcan0", help="SocketCAN channel to use when the host has it (default vcan0)")
@@ -45,6 +52,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
+    config = load_config(args.config) if args.config is not None else controller_config_for(scenario)
     if args.fault:
         scenario = replace(scenario, faults=scenario.faults + tuple(parse_fault(f) for f in args.fault))
     out = args.out
@@ -56,10 +64,10 @@ def run(args: argparse.Namespace) -> int:
     if not args.in_process and host_has_vcan(args.channel):
         print(f"{args.channel} found: plant and controller run as two processes on SocketCAN")
         faults = [arg for f in args.fault for arg in ("--fault", f)]
-        summary, series = run_two_processes(args.scenario, controller_config_for(scenario), args.channel, out, faults)
+        summary, series = run_two_processes(args.scenario, config, args.channel, out, faults)
     else:
         print("no vcan0 on this host: plant and controller run in this process on python-can's virtual bus")
-        summary, series = run_in_process(scenario, out)
+        summary, series = run_in_process(scenario, out, config=config)
     from plant.run import format_summary
 
     print(format_summary(summary))

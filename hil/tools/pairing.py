@@ -26,6 +26,7 @@ from hil.wire.bus import open_bus
 from plant.canlog import open_log
 from plant.emulator import Emulator
 from plant.node import PlantNode
+from plant.report import TOLERANCE_RAD as LIMIT_TOLERANCE_RAD
 
 
 def controller_config_for(scenario) -> ControllerConfig:
@@ -49,24 +50,34 @@ def run_pair(
     lockstep: bool = True,
     keep_series: bool = True,
     log_path: Path | None = None,
+    config: ControllerConfig | None = None,
+    stop: threading.Event | None = None,
 ) -> tuple[dict, Emulator, Service]:
     """Plant in this thread, controller in another, each on its own virtual bus
-    of ``channel``; returns the plant's summary, the emulator and the service."""
-    config = controller_config_for(scenario)
+    of ``channel``; returns the plant's summary, the emulator and the service.
+
+    The controller runs ``config`` (default: :func:`controller_config_for`
+    the scenario). Setting ``stop`` ends the run within a bus poll, with the
+    summary of the steps done.
+    """
+    if config is None:
+        config = controller_config_for(scenario)
     controller = Controller(config)
     warm_up(controller)
     ctrl_bus = open_bus({"interface": "virtual", "channel": channel})
     plant_bus = open_bus({"interface": "virtual", "channel": channel})
-    stop = threading.Event()
+    stop_controller = threading.Event()
     service = Service(controller, ctrl_bus, lockstep=lockstep)
-    thread = threading.Thread(target=service.run, args=(stop,), name="controller", daemon=True)
+    thread = threading.Thread(target=service.run, args=(stop_controller,), name="controller", daemon=True)
     thread.start()
     logger = open_log(log_path, channel) if log_path is not None else None
     emulator = Emulator(scenario, controller.matrix, keep_series=keep_series)
+    # Commands are counted against the limits the controller was configured with.
+    emulator.record.watch_limits(config.mpc.u_max_rad, config.mpc.du_max_rad, LIMIT_TOLERANCE_RAD)
     try:
-        summary = PlantNode(emulator, plant_bus, lockstep=lockstep, logger=logger).run()
+        summary = PlantNode(emulator, plant_bus, lockstep=lockstep, logger=logger).run(stop)
     finally:
-        stop.set()
+        stop_controller.set()
         thread.join(timeout=5)
         if logger is not None:
             logger.stop()
@@ -75,9 +86,12 @@ def run_pair(
     return summary, emulator, service
 
 
-def run_in_process(scenario, out: Path | None, channel: str = "hil-demo") -> tuple[dict, Path]:
+def run_in_process(
+    scenario, out: Path | None, channel: str = "hil-demo", config: ControllerConfig | None = None
+) -> tuple[dict, Path]:
     """The demo in one process, lock-step: summary and the path of its time series."""
-    summary, emulator, _ = run_pair(scenario, channel, log_path=out / "demo.log" if out is not None else None)
+    log_path = out / "demo.log" if out is not None else None
+    summary, emulator, _ = run_pair(scenario, channel, log_path=log_path, config=config)
     series = (out or Path(tempfile.mkdtemp())) / "demo_series.csv"
     emulator.record.write_series(series)
     return summary, series

@@ -1,0 +1,1 @@
+"""Validation campaigns: many closed-loop runs over axes, judged by criteria (`hil sweep`)."""

@@ -1,0 +1,80 @@
+"""The figures of one campaign run: the columns of the results, what the
+criteria can limit. Each is a number (or a flag) of the whole run, from the
+plant's record of it; a figure that does not apply (no fault to detect) is
+missing, and a criterion on it passes."""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+#: |e_yL - reference| beyond this, the car has left its lane: the loop diverged.
+DIVERGED_M = 3.5
+
+
+class Figure(NamedTuple):
+    kind: str  #: "float", "int" or "bool"
+    unit: str
+    what: str
+    deterministic: bool = True  #: the same for the same seed on any machine (not a timing)
+
+
+FIGURES: dict[str, Figure] = {
+    "rms_eyL_error_m": Figure("float", "m", "RMS lateral error at the look-ahead point against the reference"),
+    "max_eyL_error_m": Figure("float", "m", "largest lateral error at the look-ahead point"),
+    "max_abs_steer_rad": Figure("float", "rad", "largest steer angle commanded"),
+    "max_steer_step_rad": Figure("float", "rad", "largest change of the command from one period to the next"),
+    "limit_violations": Figure("int", "", "commands beyond the configured angle or rate limit"),
+    "lost_commands": Figure("int", "", "periods without an EPS_CMD"),
+    "limited_cycles": Figure("int", "", "cycles whose CTRL_STATUS said a request was shaped or refused"),
+    "active_fraction": Figure("float", "", "share of CTRL_STATUS frames that said ACTIVE"),
+    "dropouts": Figure("int", "", "times the controller left ACTIVE"),
+    "diverged": Figure("bool", "", f"the lateral error passed {DIVERGED_M:g} m"),
+    "faults": Figure("int", "", "faults injected"),
+    "faults_undetected": Figure("int", "", "faults no CTRL_STATUS reason reported"),
+    "max_detection_latency_s": Figure("float", "s", "slowest detection of a fault (inf: one was not detected)"),
+    "max_safe_command_latency_s": Figure("float", "s", "slowest safe command after a fault (inf: none came)"),
+    "max_recovery_s": Figure("float", "s", "slowest return to ACTIVE after a fault ended (inf: none)"),
+    "steps": Figure("int", "", "plant steps simulated"),
+    "deadline_misses": Figure("int", "", "cycles over the deadline (lock-step: counted, not enforced)", False),
+    "cycle_us_p50": Figure("float", "us", "median cycle time the controller reported", False),
+    "cycle_us_p99": Figure("float", "us", "99th percentile cycle time", False),
+    "cycle_us_max": Figure("float", "us", "longest cycle time", False),
+    "wall_s": Figure("float", "s", "wall time of the run", False),
+}
+
+
+def figures_of(summary: dict, record, steps: int) -> dict:
+    """The figures of a run from the plant's ``summary`` and ``record``."""
+    reports = summary["faults"]
+    cycle = summary["controller"]["cycle_us"] or {}
+    status_frames = summary["controller"]["status_frames"]
+    max_err = summary["max_eyL_error_m"]
+    return {
+        "rms_eyL_error_m": summary["rms_eyL_error_m"],
+        "max_eyL_error_m": max_err,
+        "max_abs_steer_rad": summary["max_abs_steer_rad"],
+        "max_steer_step_rad": record.max_steer_step_rad,
+        "limit_violations": record.limit_violations,
+        "lost_commands": summary["frames"]["lost_commands"],
+        "limited_cycles": summary["controller"]["limited_cycles"],
+        "active_fraction": record.active_status_frames / status_frames if status_frames else 0.0,
+        "dropouts": record.dropouts,
+        "diverged": not math.isfinite(max_err) or max_err > DIVERGED_M,
+        "faults": len(reports),
+        "faults_undetected": sum(not r["detected"] for r in reports),
+        "max_detection_latency_s": _slowest(reports, "detection_latency_s"),
+        "max_safe_command_latency_s": _slowest(reports, "safe_command_latency_s"),
+        "max_recovery_s": _slowest(reports, "back_to_active_s"),
+        "steps": steps,
+        "deadline_misses": summary["controller"]["deadline_misses"],
+        "cycle_us_p50": cycle.get("p50"),
+        "cycle_us_p99": cycle.get("p99"),
+        "cycle_us_max": cycle.get("max"),
+    }
+
+
+def _slowest(reports: list[dict], key: str) -> float | None:
+    if not reports:
+        return None
+    return max(math.inf if r[key] is None else r[key] for r in reports)

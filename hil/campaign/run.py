@@ -1,0 +1,67 @@
+"""One campaign run, where a worker runs it: the closed loop through the real
+codec and controller, lock-step in this process (what ``hil demo
+--in-process`` does), deterministic for its seed. Whatever happens, the
+answer is one row: a run that raises or passes its time limit says so in
+``status`` and ``error`` and never takes the campaign down."""
+
+from __future__ import annotations
+
+import threading
+import time
+import tomllib
+import traceback
+import uuid
+
+from hil.campaign.figures import figures_of
+from hil.campaign.spec import RunSpec
+from hil.config.settings import config_from_dict
+from hil.tools.pairing import run_pair
+from plant.scenario import scenario_from_dict
+
+OK, ERROR, TIMEOUT = "ok", "error", "timeout"
+
+
+def run_one(spec: RunSpec) -> dict:
+    """``{"key", "status", "error", "figures"}`` of one run."""
+    t0 = time.perf_counter()
+    try:
+        status, error, figures = _RUNS[spec.kind](spec)
+    except Exception as err:  # the row says what went wrong, and where
+        where = traceback.extract_tb(err.__traceback__)[-1]
+        status, error, figures = ERROR, f"{type(err).__name__}: {err} ({where.filename}:{where.lineno})", {}
+    figures["wall_s"] = time.perf_counter() - t0
+    return {"key": spec.key, "status": status, "error": error, "figures": figures}
+
+
+def _closed_loop(spec: RunSpec) -> tuple[str, str, dict]:
+    scenario = scenario_from_dict(spec.scenario, spec.scenario["name"])
+    config = config_from_dict(tomllib.loads(spec.controller))
+    stop = threading.Event()
+    timer = threading.Timer(spec.time_limit_s, stop.set)
+    timer.daemon = True
+    timer.start()
+    try:
+        # A channel of its own: python-can's virtual channels are shared by the whole process.
+        channel = f"sweep-{spec.key}-{uuid.uuid4().hex[:8]}"
+        summary, emulator, _ = run_pair(
+            scenario,
+            channel,
+            keep_series=False,
+            config=config,
+            stop=stop,
+        )
+    finally:
+        timer.cancel()
+    figures = figures_of(summary, emulator.record, emulator.k)
+    if stop.is_set() and not emulator.done:
+        done = f"{emulator.k} of {emulator.n_steps} steps"
+        return TIMEOUT, f"passed its time limit of {spec.time_limit_s:g} s after {done}", figures
+    return OK, "", figures
+
+
+def _empty(spec: RunSpec) -> tuple[str, str, dict]:
+    """No simulation: what the engine costs per run."""
+    return OK, "", {}
+
+
+_RUNS = {"closed_loop": _closed_loop, "empty": _empty}

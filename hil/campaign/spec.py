@@ -1,0 +1,424 @@
+"""A campaign file: a base scenario and controller, axes to vary, criteria to
+judge each run by, and a time limit per run. Expanded into one :class:`RunSpec`
+per point of the axes' product, each fully resolved and checked before any run
+starts, so that a bad value is an error naming its key and not a failed row
+an hour in.
+
+    name = "bends"
+    time_limit_s = 120          # per run; a run past it is a row with its error
+    seed = 1                    # of the random axes
+    run = "closed_loop"         # or "empty": no simulation, for the engine's own cost
+
+    [scenario]                  # `base` = a built-in name or a scenario file, then any scenario key
+    base = "lane_change"
+    duration_s = 20
+
+    [controller]                # `file` = a controller configuration, then any of its keys
+    mpc.preset = "B"
+
+    [axes]                      # path = values; the runs are every combination
+    "scenario.speed[0].speed_mps" = [10, 20, 30]                # a list
+    "scenario.road[1].curvature_1pm" = {start = 0, stop = 0.004, num = 5}   # or {start, stop, step}
+    "controller.mpc.u_max_rad" = {low = 0.005, high = 0.02, samples = 4}    # seeded uniform samples
+    faults = ["", "loss@12+0.3:message=IMU"]                    # `hil demo --fault` syntax; "" is none
+
+    [criteria]                  # name = a limit on one figure (hil/campaign/figures.py)
+    lane = {figure = "max_eyL_error_m", max = 0.3}
+    limits = {figure = "limit_violations", max = 0}
+
+A path names a key of the scenario or of the controller's configuration,
+dotted, with ``[i]`` for an element of a list (``road``, ``speed``,
+``requests``, ``faults``). The controller starts from what ``hil demo`` gives
+the scenario (its vehicle, look-ahead and latencies); the ``[controller]``
+table and the controller axes go on top of that.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import itertools
+import json
+import math
+import re
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hil.campaign.figures import FIGURES
+from hil.config.settings import config_from_dict, dump_config, load_config
+from hil.tables import ConfigError, check_keys, load_toml
+from hil.tools.pairing import controller_config_for
+from plant.faults import parse_fault
+from plant.scenario import load_scenario, scenario_from_dict, scenario_to_dict
+
+RUN_KINDS = ("closed_loop", "empty")
+MAX_RUNS = 10_000_000  #: a product past this is a typo, not a campaign
+MAX_TIME_LIMIT_S = 86_400.0
+_TOP = {"name", "time_limit_s", "seed", "run", "scenario", "controller", "axes", "criteria"}
+_RANGE = {"start", "stop", "step", "num"}
+_SAMPLES = {"low", "high", "samples"}
+_PATH = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)")
+
+
+@dataclass(frozen=True)
+class Criterion:
+    name: str
+    figure: str
+    min: float | None = None
+    max: float | None = None
+
+    def passes(self, value) -> bool:
+        """A figure that does not apply to the run (None: no fault to detect) passes."""
+        if value is None:
+            return True
+        v = float(value)
+        if math.isnan(v):
+            return False
+        return (self.min is None or v >= self.min) and (self.max is None or v <= self.max)
+
+    def describe(self) -> str:
+        parts = [f">= {self.min:g}" if self.min is not None else "", f"<= {self.max:g}" if self.max is not None else ""]
+        return f"{self.figure} " + " and ".join(p for p in parts if p)
+
+
+@dataclass(frozen=True)
+class Axis:
+    path: str
+    values: tuple
+
+    @property
+    def column(self) -> str:
+        return f"axis.{self.path}"
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run, resolved: what a worker needs, and the key it is known by."""
+
+    index: int
+    key: str
+    axes: dict  #: axis path -> the value of this run
+    scenario: dict  #: every key (plant.scenario.scenario_to_dict)
+    controller: str  #: the configuration file's text (dump_config)
+    kind: str
+    time_limit_s: float
+
+
+@dataclass(frozen=True)
+class Campaign:
+    name: str
+    time_limit_s: float
+    seed: int
+    kind: str
+    scenario: dict
+    controller: dict
+    axes: tuple[Axis, ...]
+    criteria: tuple[Criterion, ...]
+    source: str = field(default="", compare=False)  #: the file's text, kept with the results
+
+    @property
+    def n_runs(self) -> int:
+        return math.prod(len(a.values) for a in self.axes)
+
+    def runs(self) -> list[RunSpec]:
+        """Every run, in the order of the axes' product (the last axis fastest)."""
+        version = package_version()
+        derived: dict[str, dict] = {}  # scenario key -> its controller table, made once
+        out = []
+        for index, point in enumerate(itertools.product(*(a.values for a in self.axes))):
+            values = dict(zip((a.path for a in self.axes), point))
+            out.append(self._resolve(index, values, version, derived))
+        return out
+
+    def _resolve(self, index: int, values: dict, version: str, derived: dict) -> RunSpec:
+        scenario_doc = copy.deepcopy(self.scenario)
+        controller_doc: dict = {}
+        for path, value in values.items():
+            if path == "faults":
+                scenario_doc["faults"] = _faults(value, path)
+                continue
+            root, keys = _split(path)
+            set_path(scenario_doc if root == "scenario" else controller_doc, keys, copy.deepcopy(value), path)
+        where = ", ".join(f"{p} = {_show(v)}" for p, v in values.items()) or "the base"
+        try:
+            scenario = scenario_from_dict(scenario_doc, self.scenario.get("name", "campaign"))
+        except ConfigError as err:
+            raise ConfigError(f"scenario at {where}: {err}") from None
+        resolved = scenario_to_dict(scenario)
+        s_key = json.dumps(resolved, sort_keys=True)
+        if s_key not in derived:
+            derived[s_key] = tomllib.loads(dump_config(controller_config_for(scenario)))
+        doc = deep_merge(deep_merge(derived[s_key], self.controller), controller_doc)
+        try:
+            config = config_from_dict(doc)
+        except ConfigError as err:
+            raise ConfigError(f"controller at {where}: {err}") from None
+        text = dump_config(config)
+        digest = hashlib.sha256(
+            json.dumps({"scenario": resolved, "controller": text, "version": version, "run": self.kind}).encode()
+        ).hexdigest()[:16]
+        return RunSpec(index, digest, values, resolved, text, self.kind, self.time_limit_s)
+
+
+def package_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("hil")
+    except PackageNotFoundError:  # a source tree on PYTHONPATH
+        return "0+unknown"
+
+
+def load_campaign(path: str | Path) -> Campaign:
+    path = Path(path)
+    campaign = load_toml(path, lambda doc: campaign_from_dict(doc, path.parent, path.stem))
+    return _with_source(campaign, path.read_text())
+
+
+def _with_source(campaign: Campaign, text: str) -> Campaign:
+    from dataclasses import replace
+
+    return replace(campaign, source=text)
+
+
+def campaign_from_dict(doc: dict, base_dir: Path = Path("."), default_name: str = "campaign") -> Campaign:
+    check_keys(doc, _TOP, "")
+    name = doc.get("name", default_name)
+    if not isinstance(name, str) or not name:
+        raise ConfigError(f"name must be a non-empty string, got {name!r}")
+    time_limit_s = _number(doc.get("time_limit_s", 600.0), "time_limit_s", 0.0, MAX_TIME_LIMIT_S, open_low=True)
+    seed = doc.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ConfigError(f"seed must be an integer >= 0, got {seed!r}")
+    kind = doc.get("run", "closed_loop")
+    if kind not in RUN_KINDS:
+        raise ConfigError(f"run must be one of {', '.join(RUN_KINDS)}, got {kind!r}")
+    scenario = _base_scenario(_table(doc.get("scenario", {}), "scenario"), base_dir)
+    controller = _base_controller(_table(doc.get("controller", {}), "controller"), base_dir)
+    rng = np.random.default_rng(seed)
+    axes = tuple(_axis(p, v, rng) for p, v in _flatten(_table(doc.get("axes", {}), "axes"), "").items())
+    criteria = tuple(_criterion(n, v) for n, v in _table(doc.get("criteria", {}), "criteria").items())
+    campaign = Campaign(name, time_limit_s, seed, kind, scenario, controller, axes, criteria)
+    if campaign.n_runs > MAX_RUNS:
+        raise ConfigError(f"the axes make {campaign.n_runs} runs, more than {MAX_RUNS}")
+    for axis in axes:  # each value alone on the base: the error names the axis and the value
+        for value in axis.values:
+            campaign._resolve(0, {axis.path: value}, "", {})
+    return campaign
+
+
+# -- the parts --------------------------------------------------------------------
+
+
+def _table(value, where: str) -> dict:
+    if not isinstance(value, dict):
+        raise ConfigError(f"{where} must be a table")
+    return value
+
+
+def _number(value, where: str, lo: float, hi: float, open_low: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError(f"{where} must be a finite number, got {value!r}")
+    if value > hi or value < lo or (open_low and value == lo):
+        raise ConfigError(f"{where} must be in {'(' if open_low else '['}{lo:g}, {hi:g}], got {value!r}")
+    return float(value)
+
+
+def _base_scenario(table: dict, base_dir: Path) -> dict:
+    table = dict(table)
+    base = table.pop("base", "lane_change")
+    if not isinstance(base, str):
+        raise ConfigError(f"scenario.base must be a built-in name or a file, got {base!r}")
+    if base.endswith(".toml") and not Path(base).is_absolute():
+        base = str(base_dir / base)
+    try:
+        doc = scenario_to_dict(load_scenario(base))
+    except ConfigError as err:
+        raise ConfigError(f"scenario.base: {err}") from None
+    except Exception as err:  # UserError for an unknown name
+        raise ConfigError(f"scenario.base: {err}") from None
+    doc = deep_merge(doc, table)
+    try:
+        scenario_from_dict(doc, doc["name"])
+    except ConfigError as err:
+        raise ConfigError(f"scenario: {err}") from None
+    return doc
+
+
+def _base_controller(table: dict, base_dir: Path) -> dict:
+    table = dict(table)
+    file = table.pop("file", None)
+    doc: dict = {}
+    if file is not None:
+        if not isinstance(file, str):
+            raise ConfigError(f"controller.file must be a path, got {file!r}")
+        path = Path(file) if Path(file).is_absolute() else base_dir / file
+        doc = tomllib.loads(dump_config(load_config(path)))
+    doc = deep_merge(doc, table)
+    try:
+        config_from_dict(doc)
+    except ConfigError as err:
+        raise ConfigError(f"controller: {err}") from None
+    return doc
+
+
+def _flatten(table: dict, prefix: str) -> dict:
+    """TOML's dotted keys nest (``scenario.eps.tau_s = [...]``): the axes are the
+    leaves, a list or a range/samples table."""
+    out = {}
+    for k, v in table.items():
+        path = f"{prefix}.{k}" if prefix else k
+        if isinstance(v, dict) and not (set(v) & (_RANGE | _SAMPLES | {"values"})):
+            out.update(_flatten(v, path))
+        else:
+            out[path] = v
+    return out
+
+
+def _axis(path: str, spec, rng: np.random.Generator) -> Axis:
+    where = f"axes.{path}"
+    if path != "faults":
+        _split(path)  # names a scenario or controller key, well formed
+    if isinstance(spec, list):
+        values = spec
+    elif isinstance(spec, dict) and "values" in spec:
+        check_keys(spec, {"values"}, where)
+        values = spec["values"]
+        if not isinstance(values, list):
+            raise ConfigError(f"{where}.values must be a list")
+    elif isinstance(spec, dict) and set(spec) & _RANGE:
+        values = _range(spec, where)
+    elif isinstance(spec, dict) and set(spec) & _SAMPLES:
+        values = _samples(spec, where, rng)
+    else:
+        raise ConfigError(
+            f"{where} must be a list, {{start, stop, step}}, {{start, stop, num}} or {{low, high, samples}}"
+        )
+    if not values:
+        raise ConfigError(f"{where} has no values")
+    return Axis(path, tuple(values))
+
+
+def _range(spec: dict, where: str) -> list:
+    check_keys(spec, _RANGE, where)
+    if "start" not in spec or "stop" not in spec or ("step" in spec) == ("num" in spec):
+        raise ConfigError(f"{where} needs start, stop and one of step or num")
+    start, stop = (_number(spec[k], f"{where}.{k}", -1e12, 1e12) for k in ("start", "stop"))
+    integers = all(isinstance(spec[k], int) for k in spec)
+    if "num" in spec:
+        num = spec["num"]
+        if isinstance(num, bool) or not isinstance(num, int) or not 1 <= num <= MAX_RUNS:
+            raise ConfigError(f"{where}.num must be an integer in 1..{MAX_RUNS}, got {num!r}")
+        values = np.linspace(start, stop, num)
+    else:
+        step = _number(spec["step"], f"{where}.step", -1e12, 1e12)
+        if step == 0 or (stop - start) / step < 0:
+            raise ConfigError(f"{where}.step must be non-zero and go from start towards stop")
+        n = math.floor((stop - start) / step + 1e-9) + 1  # stop included when a step lands on it
+        if n > MAX_RUNS:
+            raise ConfigError(f"{where} has {n} values, more than {MAX_RUNS}")
+        values = start + step * np.arange(n)
+    if integers and "num" not in spec:
+        return [int(round(v)) for v in values]
+    return [round(float(v), 12) for v in values]  # 0.1 * 3 is 0.30000000000000004
+
+
+def _samples(spec: dict, where: str, rng: np.random.Generator) -> list:
+    check_keys(spec, _SAMPLES, where)
+    if set(spec) != _SAMPLES:
+        raise ConfigError(f"{where} needs low, high and samples")
+    low, high = (_number(spec[k], f"{where}.{k}", -1e12, 1e12) for k in ("low", "high"))
+    n = spec["samples"]
+    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_RUNS:
+        raise ConfigError(f"{where}.samples must be an integer in 1..{MAX_RUNS}, got {n!r}")
+    if low > high:
+        raise ConfigError(f"{where}: low must not be above high")
+    if isinstance(spec["low"], int) and isinstance(spec["high"], int):
+        return [int(v) for v in rng.integers(spec["low"], spec["high"], n, endpoint=True)]
+    return [float(v) for v in rng.uniform(low, high, n)]
+
+
+def _criterion(name: str, spec) -> Criterion:
+    where = f"criteria.{name}"
+    if not isinstance(spec, dict):
+        raise ConfigError(f"{where} must be a table {{figure, min and/or max}}")
+    check_keys(spec, {"figure", "min", "max"}, where)
+    figure = spec.get("figure")
+    if figure not in FIGURES:
+        raise ConfigError(f"{where}.figure must be one of {', '.join(FIGURES)}, got {figure!r}")
+    if "min" not in spec and "max" not in spec:
+        raise ConfigError(f"{where} needs min or max")
+    lo = _number(spec["min"], f"{where}.min", -math.inf, math.inf) if "min" in spec else None
+    hi = _number(spec["max"], f"{where}.max", -math.inf, math.inf) if "max" in spec else None
+    if lo is not None and hi is not None and lo > hi:
+        raise ConfigError(f"{where}: min is above max")
+    return Criterion(name, figure, lo, hi)
+
+
+def _faults(value, where: str) -> list[dict]:
+    specs = value if isinstance(value, list) else [value]
+    faults = []
+    for spec in specs:
+        if not isinstance(spec, str):
+            raise ConfigError(f"axes.{where}: a value is a fault as `hil demo --fault` takes it, got {spec!r}")
+        if spec.strip() in ("", "none"):
+            continue
+        try:
+            fault = parse_fault(spec)
+        except Exception as err:
+            raise ConfigError(f"axes.{where}: {spec!r}: {err}") from None
+        faults.append({k: v for k, v in vars(fault).items() if v is not None})
+    return faults
+
+
+def _split(path: str) -> tuple[str, list]:
+    """``scenario.road[1].curvature_1pm`` -> ("scenario", ["road", 1, "curvature_1pm"])."""
+    parts = path.split(".")
+    if parts[0] not in ("scenario", "controller") or len(parts) < 2:
+        raise ConfigError(f"axes.{path}: a path starts with scenario. or controller. (or is faults)")
+    keys: list = []
+    for part in parts[1:]:
+        m = _PATH.fullmatch(part)
+        if m is None:
+            raise ConfigError(f"axes.{path}: {part!r} is not a key or key[index]")
+        keys.append(m.group(1))
+        keys += [int(i) for i in re.findall(r"\[(\d+)\]", m.group(2))]
+    return parts[0], keys
+
+
+def set_path(doc: dict, keys: list, value, path: str) -> None:
+    """Set ``doc[k0][k1]...`` to ``value``, making tables on the way; a list
+    index must exist in the base."""
+    node = doc
+    for i, k in enumerate(keys):
+        last = i == len(keys) - 1
+        if isinstance(k, int):
+            if not isinstance(node, list) or k >= len(node):
+                have = len(node) if isinstance(node, list) else "no"
+                raise ConfigError(f"axes.{path}: index [{k}] is not in the base ({have} elements)")
+        elif not isinstance(node, dict):
+            raise ConfigError(f"axes.{path}: {k!r} is not in a table")
+        if last:
+            node[k] = value
+        else:
+            if isinstance(k, str) and k not in node:
+                node[k] = [] if isinstance(keys[i + 1], int) else {}
+            node = node[k]
+
+
+def deep_merge(base: dict, top: dict) -> dict:
+    """``top`` over ``base``: tables merge, every other value replaces."""
+    out = copy.deepcopy(base)
+    for k, v in top.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = deep_merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def _show(value) -> str:
+    return value if isinstance(value, str) else json.dumps(value)

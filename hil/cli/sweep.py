@@ -1,0 +1,83 @@
+"""``hil sweep``: a validation campaign of closed-loop runs on Dask, and its report.
+
+    hil sweep CAMPAIGN.toml --out DIR [--workers N | --scheduler ADDRESS] [--resume]
+    hil sweep report DIR
+
+The campaign file is described in hil/campaign/spec.py and the README.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+from hil.errors import UserError
+
+
+def add_subparser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "sweep",
+        help="run a campaign of closed-loop runs on Dask; `hil sweep report DIR` writes its report",
+        description=__doc__.splitlines()[0],
+        epilog="`hil sweep report DIR` writes DIR/report/index.html and its images from the results in DIR.",
+    )
+    p.add_argument("campaign", metavar="CAMPAIGN.toml|report", help="the campaign file, or `report`")
+    p.add_argument("dir", nargs="?", type=Path, metavar="DIR", help="with `report`: the results directory")
+    p.add_argument("--out", type=Path, metavar="DIR", help="the results directory (required for a campaign)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        metavar="N",
+        help="worker processes of the embedded local cluster (default: one per core; 0: serially in this process)",
+    )
+    p.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler, e.g. tcp://HOST:8786")
+    p.add_argument("--resume", action="store_true", help="go on with the results in DIR: run only what they lack")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.campaign == "report":
+        return _report(args)
+    if args.dir is not None:
+        raise UserError(f"unexpected argument {args.dir}: the results directory goes after --out")
+    if args.out is None:
+        raise UserError("--out DIR is required: where the results go")
+    if args.workers is not None and not 0 <= args.workers <= 1024:
+        raise UserError(f"--workers must be in 0..1024, got {args.workers}")
+    if args.workers is not None and args.scheduler is not None:
+        raise UserError("--workers and --scheduler exclude each other: a scheduler has its own workers")
+    from hil.campaign.engine import cluster, run_campaign
+    from hil.campaign.spec import load_campaign
+    from hil.paths import make_output_dir
+
+    campaign = load_campaign(args.campaign)
+    if not (args.resume and args.out.is_dir()):
+        make_output_dir(args.out, "--out")
+    # The runs' own log lines (a request stretched, ...) would tear the progress bar apart.
+    for name in ("hil", "plant"):
+        logging.getLogger(name).setLevel(logging.ERROR)
+    logging.getLogger("hil.campaign").setLevel(logging.INFO)
+    logging.getLogger("distributed").setLevel(logging.WARNING)  # its INFO is every worker's start and stop
+    print(f"campaign {campaign.name}: {campaign.n_runs} runs, results in {args.out}")
+    if args.workers == 0:
+        tally = run_campaign(campaign, args.out, resume=args.resume, progress=not args.no_progress)
+    else:
+        with cluster(args.workers, args.scheduler) as client:
+            where = args.scheduler or f"a local cluster of {len(client.nthreads())} workers"
+            print(f"on {where}")
+            tally = run_campaign(campaign, args.out, client=client, resume=args.resume, progress=not args.no_progress)
+    print(tally.line)
+    print(f"report: hil sweep report {args.out}")
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    if args.dir is None:
+        raise UserError("hil sweep report DIR: which results directory?")
+    from hil.campaign.report import write_report
+
+    for path in write_report(args.dir):
+        print(f"wrote {path}")
+    return 0
