@@ -3,6 +3,7 @@
 # for linux/amd64 and linux/arm64 alike. Build from the repository root:
 #   docker build -f docker/Dockerfile --target controller -t hil-controller .
 #   docker build -f docker/Dockerfile --target plant -t hil-plant .
+#   docker build -f docker/Dockerfile --target campaign -t hil-campaign .   (Dask scheduler and workers for `hil sweep`)
 #   docker buildx build --platform linux/arm64 -f docker/Dockerfile --target controller -t hil-controller .
 # Both talk SocketCAN, so they run with the host's network (docker/compose.yaml).
 # BuildKit (the default builder since Docker 23) is needed for the wheel mounts below.
@@ -23,7 +24,7 @@ WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY hil ./hil
 COPY plant ./plant
-RUN pip wheel --wheel-dir /wheels ".[plant]"
+RUN pip wheel --wheel-dir /wheels ".[plant,sweep]"
 
 # The runtime: no compiler, and pip takes only the wheels built above
 # (--no-index), so what runs is what the build stage resolved.
@@ -41,6 +42,16 @@ RUN --mount=type=bind,from=build,source=/wheels,target=/wheels \
 USER nobody
 ENTRYPOINT ["plant", "run"]
 CMD ["--interface", "socketcan", "--channel", "vcan0", "--realtime", "--scenario", "lane_change", "--dbc", "/app/dbc/hil.dbc"]
+
+# A Dask scheduler or worker for campaigns (`hil sweep --scheduler`): the same
+# package, so that every worker runs what the client resolved. No CAN: a run
+# is the closed loop in one process.
+FROM base AS campaign
+RUN --mount=type=bind,from=build,source=/wheels,target=/wheels \
+    pip install --no-index --find-links=/wheels "hil[plant,sweep]"
+USER nobody
+ENTRYPOINT ["dask"]
+CMD ["worker", "tcp://scheduler:8786", "--nthreads", "1"]
 
 # Last, so that a plain `docker build` gives the controller.
 FROM base AS controller

@@ -3,6 +3,10 @@
 #
 # On the host, once:  sudo modprobe vcan && sudo ip link add dev vcan0 type vcan && sudo ip link set up vcan0
 # Then, from the repository root:  docker compose -f docker/compose.yaml up --build
+#
+# A Dask cluster for campaigns (`hil sweep`), no CAN needed, on its own profile:
+#   docker compose -f docker/compose.yaml --profile campaign up --build --scale worker=4
+#   hil sweep CAMPAIGN.toml --out DIR --scheduler tcp://localhost:8786
 services:
   controller:
     build:
@@ -30,3 +34,22 @@ services:
               "--dbc", "/app/dbc/hil.dbc"]
     depends_on:
       - controller
+  scheduler:
+    profiles: [campaign]
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+      target: campaign
+    command: ["scheduler", "--host", "0.0.0.0", "--port", "8786", "--no-dashboard"]
+    ports:
+      - "8786:8786"             # where `hil sweep --scheduler tcp://HOST:8786` submits
+  worker:
+    profiles: [campaign]
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+      target: campaign
+    # One single-threaded worker process per container: a run holds its core; scale with --scale worker=N.
+    command: ["worker", "tcp://scheduler:8786", "--nworkers", "1", "--nthreads", "1", "--no-dashboard"]
+    depends_on:
+      - scheduler

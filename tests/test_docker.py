@@ -39,14 +39,32 @@ def test_targets_named_by_compose_exist():
     for name, service in COMPOSE["services"].items():
         assert service["build"]["target"] in stages, name
         assert (ROOT / "docker" / service["build"]["context"] / service["build"]["dockerfile"]).is_file()
-        assert service["network_mode"] == "host"
+        # SocketCAN interfaces live in the host's network namespace; a campaign's cluster needs none.
+        if "campaign" in service.get("profiles", ()):
+            assert service["build"]["target"] == "campaign" and "network_mode" not in service
+        else:
+            assert service["network_mode"] == "host"
 
 
-def test_entry_points_are_console_scripts_of_the_package():
-    scripts = PYPROJECT["project"]["scripts"]
+def test_the_campaign_services_run_a_dask_scheduler_and_workers_that_find_it():
+    scheduler, worker = COMPOSE["services"]["scheduler"], COMPOSE["services"]["worker"]
+    assert scheduler["command"][0] == "scheduler" and "8786:8786" in scheduler["ports"]
+    assert worker["command"][:2] == ["worker", "tcp://scheduler:8786"] and "scheduler" in worker["depends_on"]
+    assert eval(instructions("ENTRYPOINT")[1]) == ["dask"]
+    assert 'pip install --no-index --find-links=/wheels "hil[plant,sweep]"' in runs("campaign")
+    extras = PYPROJECT["project"]["optional-dependencies"]["sweep"]
+    assert any(r.startswith("distributed") for r in extras)  # what provides the `dask scheduler/worker` commands
+
+
+def test_entry_points_are_console_scripts_of_the_package_or_of_dask():
+    from importlib.metadata import entry_points
+
+    scripts = set(PYPROJECT["project"]["scripts"])
+    dask = {e.name for e in entry_points(group="console_scripts") if e.name == "dask"}  # installed by the sweep extra
+    assert dask == {"dask"}
     for entry in instructions("ENTRYPOINT"):
         program = eval(entry)[0]  # JSON-form ENTRYPOINT ["hil", "run"]
-        assert program in scripts
+        assert program in scripts | dask
 
 
 def stages() -> dict[str, list[str]]:
@@ -70,10 +88,12 @@ def test_the_build_stage_has_a_compiler_and_builds_wheels_of_everything():
     build = runs("build")
     assert re.search(r"apt-get install .*\bgcc\b", build) and "libc6-dev" in build  # autosar-e2e is C
     assert "Python.h" in build  # the headers are checked, not assumed
-    assert 'pip wheel --wheel-dir /wheels ".[plant]"' in build  # the package, its deps, the plant's extra
+    assert 'pip wheel --wheel-dir /wheels ".[plant,sweep]"' in build  # the package, its deps, the extras
 
 
-@pytest.mark.parametrize("target, requirement", [("controller", "hil"), ("plant", '"hil[plant]"')])
+@pytest.mark.parametrize(
+    "target, requirement", [("controller", "hil"), ("plant", '"hil[plant]"'), ("campaign", '"hil[plant,sweep]"')]
+)
 def test_the_runtime_images_install_only_the_built_wheels_and_have_no_compiler(target, requirement):
     chain = stages()[target] + stages()["base"]
     assert stages()["base"][0] == "FROM python:3.11-slim" and stages()[target][0] == "FROM base"
@@ -113,7 +133,7 @@ AARCH64 = ["--platform", "manylinux2014_aarch64", "--python-version", "3.11", "-
 # Published with x86_64 wheels only: compiled in the Dockerfile's build stage on aarch64.
 BUILT_FROM_SOURCE = {"autosar-e2e"}
 RUNTIME = [Requirement(r) for r in PYPROJECT["project"]["dependencies"]] + [
-    Requirement(r) for r in PYPROJECT["project"]["optional-dependencies"]["plant"]
+    Requirement(r) for extra in ("plant", "sweep") for r in PYPROJECT["project"]["optional-dependencies"][extra]
 ]
 
 

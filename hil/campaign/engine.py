@@ -216,6 +216,25 @@ def _threads(client, wait_for_one: bool) -> int:
     return max(n, 1) if wait_for_one else n
 
 
+def quiet_runs(level: int = logging.ERROR) -> None:
+    """The runs' own log lines (a request stretched to fit the limits, ...) at
+    ``level`` and above only: thousands of runs would bury what matters."""
+    for name in ("hil", "plant"):
+        logging.getLogger(name).setLevel(level)
+    logging.getLogger(__name__).setLevel(logging.INFO)
+
+
+def _quiet_plugin():
+    """A Dask worker plugin: :func:`quiet_runs` on every worker, restarted ones too."""
+    from distributed import WorkerPlugin
+
+    class QuietRuns(WorkerPlugin):
+        def setup(self, worker) -> None:
+            quiet_runs()
+
+    return QuietRuns()
+
+
 @contextlib.contextmanager
 def cluster(workers: int | None, scheduler: str | None):
     """A Dask client: to the scheduler at ``scheduler``, else to a LocalCluster
@@ -224,10 +243,11 @@ def cluster(workers: int | None, scheduler: str | None):
 
     if scheduler is not None:
         try:
-            client = Client(scheduler, timeout=30)
+            client = Client(scheduler, timeout=10)
         except (OSError, TimeoutError) as err:
             raise UserError(f"cannot reach the Dask scheduler at {scheduler}: {err}") from None
         with client:
+            client.register_plugin(_quiet_plugin(), name="hil-quiet-runs")
             yield client
         return
     n = workers or os.cpu_count() or 1
@@ -237,4 +257,5 @@ def cluster(workers: int | None, scheduler: str | None):
         ) as local,
         Client(local) as client,
     ):
+        client.register_plugin(_quiet_plugin(), name="hil-quiet-runs")
         yield client

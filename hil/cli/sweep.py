@@ -48,23 +48,23 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--workers must be in 0..1024, got {args.workers}")
     if args.workers is not None and args.scheduler is not None:
         raise UserError("--workers and --scheduler exclude each other: a scheduler has its own workers")
-    from hil.campaign.engine import cluster, run_campaign
+    from hil.campaign.engine import cluster, quiet_runs, run_campaign
     from hil.campaign.spec import load_campaign
     from hil.paths import make_output_dir
 
     campaign = load_campaign(args.campaign)
     if not (args.resume and args.out.is_dir()):
         make_output_dir(args.out, "--out")
-    # The runs' own log lines (a request stretched, ...) would tear the progress bar apart.
-    for name in ("hil", "plant"):
-        logging.getLogger(name).setLevel(logging.ERROR)
-    logging.getLogger("hil.campaign").setLevel(logging.INFO)
-    logging.getLogger("distributed").setLevel(logging.WARNING)  # its INFO is every worker's start and stop
+    quiet_runs()  # their log lines would tear the progress bar apart
     print(f"campaign {campaign.name}: {campaign.n_runs} runs, results in {args.out}")
     if args.workers == 0:
         tally = run_campaign(campaign, args.out, resume=args.resume, progress=not args.no_progress)
     else:
+        import distributed  # noqa: F401 -- its loggers exist from here on
+
+        _quiet_dask()
         with cluster(args.workers, args.scheduler) as client:
+            _quiet_dask()
             where = args.scheduler or f"a local cluster of {len(client.nthreads())} workers"
             print(f"on {where}")
             tally = run_campaign(campaign, args.out, client=client, resume=args.resume, progress=not args.no_progress)
@@ -81,3 +81,10 @@ def _report(args: argparse.Namespace) -> int:
     for path in write_report(args.dir):
         print(f"wrote {path}")
     return 0
+
+
+def _quiet_dask() -> None:
+    """Dask logs every worker's start and stop at INFO, each of its loggers set on its own."""
+    for name in list(logging.root.manager.loggerDict):
+        if name == "distributed" or name.startswith("distributed."):
+            logging.getLogger(name).setLevel(logging.WARNING)
