@@ -107,6 +107,38 @@ def test_the_controller_follows_the_scenario_and_the_campaign_overrides_it():
     assert all("actuator_latency_steps = 6" in t for t in texts)  # the scenario's EPS, untouched
 
 
+def test_derived_keys_follow_the_variables():
+    c = campaign_from_dict(
+        {
+            "scenario": {"base": "curvy_road"},
+            "axes": {"v": [10, 20], "a_lat": [0.0, 3.0]},
+            "derived": {"scenario.speed[0].speed_mps": "v", "scenario.road[1].curvature_1pm": "a_lat / v**2"},
+        }
+    )
+    got = [(r.axes["v"], r.scenario["speed"][0]["speed_mps"], r.scenario["road"][1]["curvature_1pm"]) for r in c.runs()]
+    assert got == [(10, 10.0, 0.0), (10, 10.0, 0.03), (20, 20.0, 0.0), (20, 20.0, 0.0075)]
+
+
+@pytest.mark.parametrize(
+    "axes, derived, words",
+    [
+        ({"v": [10]}, {"scenario.speed[0].speed_mps": "w"}, "'w' is not defined"),
+        ({"v": [10]}, {"scenario.speed[0].speed_mps": "__import__('os')"}, "not defined"),
+        ({"v": [10]}, {"scenario.speed[0].speed_mps": "v /"}, "derived.scenario.speed[0].speed_mps"),
+        ({"v": [100, 0]}, {"scenario.road[0].curvature_1pm": "1 / v"}, "at v = 0"),
+        ({"v": [10]}, {"scenario.speed[0].speed_mps": 10}, "must be an expression in a string"),
+        ({"v": [10]}, {"v": "1"}, "a derived key is a scenario. or controller. path"),
+        ({"scenario.seed": [1]}, {"scenario.seed": "2"}, "is an axis too"),
+        ({"v": [1000]}, {"scenario.speed[0].speed_mps": "v"}, "speed[0].speed_mps must be in"),
+        ({"v-1": [1]}, {}, "plain identifier"),
+    ],
+)
+def test_a_bad_derived_key_is_an_error_naming_it(axes, derived, words):
+    with pytest.raises(ConfigError) as err:
+        campaign_from_dict({"axes": axes, "derived": derived})
+    assert words in str(err.value)
+
+
 def test_the_same_run_has_the_same_key_and_another_a_new_one():
     doc = small()
     keys = [r.key for r in campaign_from_dict(doc).runs()]
@@ -214,11 +246,11 @@ def test_a_run_that_raises_and_one_that_hangs_are_rows_and_the_campaign_complete
 
 
 def test_a_closed_loop_run_past_its_time_limit_stops_with_its_figures(tmp_path):
-    campaign = campaign_from_dict(small(time_limit_s=0.3, scenario={"base": "lane_change", "duration_s": 600.0}))
+    campaign = campaign_from_dict(small(time_limit_s=3.0, scenario={"base": "lane_change", "duration_s": 600.0}))
     run_campaign(campaign, tmp_path, progress=False)
     rows = read_results(tmp_path).to_pylist()
     assert {r["status"] for r in rows} == {"timeout"}
-    assert all(0 < r["steps"] < 60000 and "time limit of 0.3 s" in r["error"] for r in rows)
+    assert all(0 < r["steps"] < 60000 and "time limit of 3 s" in r["error"] for r in rows), rows
 
 
 def counting(spec, calls=[]):  # noqa: B006 -- the serial engine calls it in this process

@@ -21,6 +21,10 @@ an hour in.
     "scenario.road[1].curvature_1pm" = {start = 0, stop = 0.004, num = 5}   # or {start, stop, step}
     "controller.mpc.u_max_rad" = {low = 0.005, high = 0.02, samples = 4}    # seeded uniform samples
     faults = ["", "loss@12+0.3:message=IMU"]                    # `hil demo --fault` syntax; "" is none
+    a_lat = [0.0, 1.5, 3.0]                                     # a name without a dot: a variable
+
+    [derived]                   # path = arithmetic of the variables (simpleeval), per run
+    "scenario.road[1].curvature_1pm" = "a_lat / 30**2"
 
     [criteria]                  # name = a limit on one figure (hil/campaign/figures.py)
     lane = {figure = "max_eyL_error_m", max = 0.3}
@@ -28,7 +32,10 @@ an hour in.
 
 A path names a key of the scenario or of the controller's configuration,
 dotted, with ``[i]`` for an element of a list (``road``, ``speed``,
-``requests``, ``faults``). The controller starts from what ``hil demo`` gives
+``requests``, ``faults``). An axis named without a dot is a variable: it sets
+no key itself, and the ``[derived]`` keys are computed from the variables, so
+that one key can follow another (a bend's curvature from the speed and the
+lateral acceleration it should ask for). The controller starts from what ``hil demo`` gives
 the scenario (its vehicle, look-ahead and latencies); the ``[controller]``
 table and the controller axes go on top of that.
 """
@@ -57,7 +64,8 @@ from plant.scenario import load_scenario, scenario_from_dict, scenario_to_dict
 RUN_KINDS = ("closed_loop", "empty")
 MAX_RUNS = 10_000_000  #: a product past this is a typo, not a campaign
 MAX_TIME_LIMIT_S = 86_400.0
-_TOP = {"name", "time_limit_s", "seed", "run", "scenario", "controller", "axes", "criteria"}
+_TOP = {"name", "time_limit_s", "seed", "run", "scenario", "controller", "axes", "derived", "criteria"}
+_FUNCTIONS = {"sqrt": math.sqrt, "min": min, "max": max, "abs": abs, "round": round}
 _RANGE = {"start", "stop", "step", "num"}
 _SAMPLES = {"low", "high", "samples"}
 _PATH = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)")
@@ -116,6 +124,7 @@ class Campaign:
     scenario: dict
     controller: dict
     axes: tuple[Axis, ...]
+    derived: dict  #: path -> expression of the variables
     criteria: tuple[Criterion, ...]
     source: str = field(default="", compare=False)  #: the file's text, kept with the results
 
@@ -136,13 +145,17 @@ class Campaign:
     def _resolve(self, index: int, values: dict, version: str, derived: dict) -> RunSpec:
         scenario_doc = copy.deepcopy(self.scenario)
         controller_doc: dict = {}
-        for path, value in values.items():
+        where = ", ".join(f"{p} = {_show(v)}" for p, v in values.items()) or "the base"
+        variables = {p: v for p, v in values.items() if _is_variable(p)}
+        settings = {p: v for p, v in values.items() if not _is_variable(p)}
+        for path, expression in self.derived.items():
+            settings[path] = _evaluate(path, expression, variables, where)
+        for path, value in settings.items():
             if path == "faults":
                 scenario_doc["faults"] = _faults(value, path)
                 continue
             root, keys = _split(path)
             set_path(scenario_doc if root == "scenario" else controller_doc, keys, copy.deepcopy(value), path)
-        where = ", ".join(f"{p} = {_show(v)}" for p, v in values.items()) or "the base"
         try:
             scenario = scenario_from_dict(scenario_doc, self.scenario.get("name", "campaign"))
         except ConfigError as err:
@@ -200,13 +213,16 @@ def campaign_from_dict(doc: dict, base_dir: Path = Path("."), default_name: str 
     controller = _base_controller(_table(doc.get("controller", {}), "controller"), base_dir)
     rng = np.random.default_rng(seed)
     axes = tuple(_axis(p, v, rng) for p, v in _flatten(_table(doc.get("axes", {}), "axes"), "").items())
+    derived = _derived(_table(doc.get("derived", {}), "derived"), axes)
     criteria = tuple(_criterion(n, v) for n, v in _table(doc.get("criteria", {}), "criteria").items())
-    campaign = Campaign(name, time_limit_s, seed, kind, scenario, controller, axes, criteria)
+    campaign = Campaign(name, time_limit_s, seed, kind, scenario, controller, axes, derived, criteria)
     if campaign.n_runs > MAX_RUNS:
         raise ConfigError(f"the axes make {campaign.n_runs} runs, more than {MAX_RUNS}")
-    for axis in axes:  # each value alone on the base: the error names the axis and the value
+    # Each value of each axis, the other axes at their first: an error names the axis and the value.
+    first = {a.path: a.values[0] for a in axes}
+    for axis in axes:
         for value in axis.values:
-            campaign._resolve(0, {axis.path: value}, "", {})
+            campaign._resolve(0, {**first, axis.path: value}, "", {})
     return campaign
 
 
@@ -280,8 +296,10 @@ def _flatten(table: dict, prefix: str) -> dict:
 
 def _axis(path: str, spec, rng: np.random.Generator) -> Axis:
     where = f"axes.{path}"
-    if path != "faults":
+    if path != "faults" and not _is_variable(path):
         _split(path)  # names a scenario or controller key, well formed
+    elif _is_variable(path) and not path.isidentifier():
+        raise ConfigError(f"{where}: a variable's name is a plain identifier")
     if isinstance(spec, list):
         values = spec
     elif isinstance(spec, dict) and "values" in spec:
@@ -300,6 +318,35 @@ def _axis(path: str, spec, rng: np.random.Generator) -> Axis:
     if not values:
         raise ConfigError(f"{where} has no values")
     return Axis(path, tuple(values))
+
+
+def _is_variable(path: str) -> bool:
+    return "." not in path and path != "faults"
+
+
+def _derived(table: dict, axes: tuple[Axis, ...]) -> dict:
+    paths = {a.path for a in axes}
+    for path, expression in table.items():
+        if not isinstance(expression, str):
+            raise ConfigError(f"derived.{path} must be an expression in a string, got {expression!r}")
+        if path == "faults" or _is_variable(path):
+            raise ConfigError(f"derived.{path}: a derived key is a scenario. or controller. path")
+        _split(path)
+        if path in paths:
+            raise ConfigError(f"derived.{path} is an axis too: one or the other")
+    return dict(table)
+
+
+def _evaluate(path: str, expression: str, variables: dict, where: str):
+    from simpleeval import InvalidExpression, simple_eval
+
+    try:
+        value = simple_eval(expression, names=variables, functions=_FUNCTIONS)
+    except (InvalidExpression, SyntaxError, ArithmeticError, TypeError, ValueError) as err:
+        raise ConfigError(f"derived.{path} = {expression!r} at {where}: {err}") from None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError(f"derived.{path} = {expression!r} at {where} is {value!r}, not a finite number")
+    return value
 
 
 def _range(spec: dict, where: str) -> list:
