@@ -395,3 +395,10 @@ def test_the_command_line_runs_a_campaign_on_a_local_cluster(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "on a local cluster of 2 workers" in r.stdout and "3 runs in" in r.stdout
     assert json.loads((tmp_path / "out" / "columns.json").read_text())[0] == ["key", "string"]
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "campaigns").glob("*.toml")), ids=lambda p: p.name)
+def test_the_shipped_campaigns_load_and_resolve(path):
+    campaign = load_campaign(path)
+    runs, duplicates = distinct_runs(campaign)
+    assert runs and duplicates == 0 and campaign.criteria
