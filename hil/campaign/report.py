@@ -242,8 +242,7 @@ def _draw_share(path: Path, passed, row_levels, col_levels, row_name: str, col_n
     share = _share(passed, rows, len(row_labels), cols, len(col_labels))
     fig = _figure_of(min(16.0, 4.0 + 0.7 * len(col_labels)), min(14.0, 2.4 + 0.45 * len(row_labels)))
     ax = fig.add_subplot()
-    cmap = _colormap("RdYlGn")
-    cmap.set_bad("lightgrey")
+    cmap = _colormap("RdYlGn", bad="lightgrey")
     image = ax.imshow(np.ma.masked_invalid(share), cmap=cmap, vmin=0.0, vmax=1.0, aspect="auto")
     size = max(5.0, min(10.0, 120.0 / max(len(col_labels), len(row_labels))))
     for (r, c), v in np.ndenumerate(share):
@@ -267,13 +266,18 @@ def _draw_share(path: Path, passed, row_levels, col_levels, row_name: str, col_n
 
 
 def _histograms(results: _Results) -> tuple[str, list[Path]]:
-    shown, empty = [], []
+    shown, empty, left_out = [], [], {}
     for name in FIGURES:
         if name in results.table.column_names:
-            (shown if _finite(results.table.column(name)).size else empty).append(name)
+            values = _numbers(results.table.column(name))
+            (shown if np.isfinite(values).any() else empty).append(name)
+            left_out[name] = _left_out(values, results.table.num_rows)
     text = ["<h2>Distributions of the figures</h2>"]
     if empty:
-        text.append(f"<p>Without a finite value in any run: {_e(', '.join(empty))}.</p>")
+        text.append(f"<p>Without a finite value in any run: {_e(', '.join(_with(n, left_out[n]) for n in empty))}.</p>")
+    shown_left_out = [_with(n, left_out[n]) for n in shown if left_out[n]]
+    if shown_left_out:
+        text.append(f"<p>Not plotted: {_e('; '.join(shown_left_out))}.</p>")
     paths = []
     for i in range(0, len(shown), HISTOGRAMS_PER_IMAGE):
         path = results.folder / f"figures-{i // HISTOGRAMS_PER_IMAGE + 1}.png"
@@ -284,14 +288,13 @@ def _histograms(results: _Results) -> tuple[str, list[Path]]:
     return '<section id="figures">\n' + "\n".join(text) + "\n</section>", paths
 
 
+def _with(name: str, note: str) -> str:
+    return f"{name} ({note})" if note else name
+
+
 def _numbers(column: pa.ChunkedArray) -> np.ndarray:
     """The column's values as floats, a run without the figure left out."""
     return np.array([float(v) for v in column.to_pylist() if v is not None], dtype=float)
-
-
-def _finite(column: pa.ChunkedArray) -> np.ndarray:
-    values = _numbers(column)
-    return values[np.isfinite(values)]
 
 
 def _draw_histograms(path: Path, table: pa.Table, names: list[str]) -> None:
@@ -316,14 +319,19 @@ def _draw_histograms(path: Path, table: pa.Table, names: list[str]) -> None:
 
 def _histogram_title(name: str, values: np.ndarray, n_rows: int) -> str:
     unit = FIGURES[name].unit
-    left_out = [
-        f"{int(np.isinf(values).sum())} inf" if np.isinf(values).any() else "",
-        f"{int(np.isnan(values).sum())} NaN" if np.isnan(values).any() else "",
-        f"{n_rows - values.size} runs lack it" if values.size < n_rows else "",
-    ]
-    left_out = [s for s in left_out if s]
     title = f"{name} [{unit}]" if unit else name
-    return title + ("\n(not plotted: " + ", ".join(left_out) + ")" if left_out else "")
+    left_out = _left_out(values, n_rows)
+    return f"{title}\n(not plotted: {left_out})" if left_out else title
+
+
+def _left_out(values: np.ndarray, n_rows: int) -> str:
+    """What a histogram cannot show: infinities, NaN, and runs without the figure (not applicable, or an error)."""
+    counts = [
+        (int(np.isinf(values).sum()), "inf"),
+        (int(np.isnan(values).sum()), "NaN"),
+        (n_rows - values.size, "runs lack it"),
+    ]
+    return ", ".join(f"{n} {what}" for n, what in counts if n)
 
 
 def _bin_edges(finite: np.ndarray, kind: str):
@@ -525,10 +533,10 @@ def _figure_of(width_in: float, height_in: float):
     return Figure(figsize=(width_in, height_in), layout="constrained")
 
 
-def _colormap(name: str):
+def _colormap(name: str, bad: str):
     import matplotlib
 
-    return matplotlib.colormaps[name].copy()  # set_bad on the registered one would change it for everyone
+    return matplotlib.colormaps[name].with_extremes(bad=bad)  # a copy: the registered one stays as it is
 
 
 def _save(fig, path: Path) -> None:
