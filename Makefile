@@ -5,15 +5,25 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 OUT ?= out
 
-.PHONY: setup demo paper test test-host mutation clean
+.PHONY: setup browser demo paper test test-host mutation clean
 
-setup: $(VENV)/.installed
+setup: $(VENV)/.installed browser
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[plot,plant,sweep,test]'
 	touch $@
+
+# The report's test opens its page in a headless Chromium (tests/test_sweep_report.py):
+# installed with apt-get where we are root (CI, containers), else a note.
+browser:
+	@command -v chromium >/dev/null || command -v chromium-browser >/dev/null || \
+	if command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ]; then \
+		apt-get update -qq && apt-get install -y -qq chromium; \
+	else \
+		echo "note: no chromium here: install it (Debian: apt-get install chromium) for the report's browser test"; \
+	fi
 
 demo: setup
 	mkdir -p $(OUT)
