@@ -29,13 +29,15 @@ ROOT = Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 FAULT = "loss@1+0.3:message=IMU"
 
-#: Four short closed-loop runs; the ones with the IMU lost drop out of ACTIVE and fail.
+#: Four short closed-loop runs: at 15 m/s the lane change overshoots, and with the
+#: IMU lost the controller drops out of ACTIVE; only 30 m/s without the fault passes.
 REAL = f"""
 name = "tiny"
 time_limit_s = 60
 [scenario]
 base = "lane_change"
 duration_s = 3
+requests = [{{t_s = 0.5, target_m = -1.0, duration_s = 2.0}}]
 [axes]
 "scenario.speed[0].speed_mps" = [15, 30]
 faults = ["", "{FAULT}"]
@@ -87,7 +89,11 @@ def _command(page: str, key: str) -> list[str]:
 
 def test_the_page_names_every_failed_runs_replay_command(real):
     failed, page = _failed_rows(real), _page(real)
-    assert len(failed) == 2 and all(r["axis.faults"] == FAULT for r in failed)
+    assert [(r["axis.scenario.speed[0].speed_mps"], r["axis.faults"]) for r in failed] == [
+        (15, ""),
+        (15, FAULT),
+        (30, FAULT),
+    ]
     for row in failed:
         folder = (real / "report" / "failed" / row["key"]).resolve()
         expected = f"--scenario {folder}/scenario.toml --config {folder}/controller.toml"
@@ -106,7 +112,8 @@ def test_the_replay_files_are_the_runs_scenario_and_controller(real):
 
 
 def test_a_replayed_failed_run_gives_the_rows_lateral_error(real, tmp_path):
-    row = _failed_rows(real)[0]
+    row = next(r for r in _failed_rows(real) if r["axis.faults"] == FAULT)
+    assert row["max_eyL_error_m"] > 0.01  # a match that says something
     command = _command(_page(real), row["key"])
     summary = tmp_path / "summary.json"
     done = subprocess.run(
@@ -123,7 +130,7 @@ def test_a_replayed_failed_run_gives_the_rows_lateral_error(real, tmp_path):
 
 def test_the_header_counts_the_runs_and_names_the_criteria(real):
     page = _page(real)
-    for term, value in [("runs", "4 "), ("passed", "2"), ("failed", "2"), ("errors", "0 ")]:
+    for term, value in [("runs", "4 "), ("passed", "1"), ("failed", "3"), ("errors", "0 ")]:
         assert re.search(rf"<dt>{term}</dt><dd>{value}", page), term
     assert "<td>steady</td><td>dropouts</td><td>≤ 0</td>" in page
     assert "<td>lane</td><td>max_eyL_error_m</td><td>≤ 0.3 m</td>" in page
@@ -276,6 +283,14 @@ def test_a_missing_directory_is_a_user_error(tmp_path, capsys):
 def test_a_directory_without_results_is_a_user_error(tmp_path):
     with pytest.raises(UserError, match="holds no campaign results"):
         report.write_report(tmp_path)
+
+
+def test_a_row_cut_short_is_a_user_error_that_says_how_to_repair(real, tmp_path):
+    copy = shutil.copytree(real, tmp_path / "copy")
+    with open(copy / "results.csv", "a") as fh:
+        fh.write("0123456789abcdef,9,15")
+    with pytest.raises(UserError, match="--resume"):
+        report.write_report(copy)
 
 
 def test_results_without_rows_give_a_page_that_says_no_runs(tmp_path):

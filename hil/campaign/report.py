@@ -31,14 +31,15 @@ import pyarrow as pa
 from hil.campaign.figures import FIGURES
 from hil.campaign.run import OK
 from hil.campaign.spec import Axis, Campaign, Criterion, RunSpec, load_campaign
-from hil.campaign.store import CAMPAIGN_NAME, read_results
+from hil.campaign.store import CAMPAIGN_NAME, CSV_NAME, read_results
 from hil.errors import UserError
 
 REPORT_DIR, PAGE_NAME, FAILED_DIR = "report", "index.html", "failed"
 MAX_PAIRS = 15  #: pair images beyond this say little a reader would look at
 MAX_REPLAYS = 200  #: replay folders written, and listed on the page
 WORST = 10
-MAX_LEVELS = 30  #: an axis with more distinct numbers is cut into this many bins
+MAX_LEVELS = 30  #: an axis with more distinct numbers is cut into BINS bins
+BINS = 12
 HISTOGRAMS_PER_IMAGE = 12
 #: The figures the table of the worst runs shows beside the axes.
 KEY_FIGURES = ("max_eyL_error_m", "rms_eyL_error_m", "max_abs_steer_rad", "limit_violations", "faults_undetected")
@@ -67,7 +68,7 @@ def write_report(out: str | Path) -> list[Path]:
     out = Path(out)
     if not out.is_dir():
         raise UserError(f"{out}: no such directory (the --out of `hil sweep`)")
-    table = read_results(out)
+    table = _read(out)
     table = table.take(np.argsort(table.column("index").to_numpy(), kind="stable"))
     campaign, why = _campaign(out)
     results = _Results(out, _fresh_folder(out / REPORT_DIR), table, campaign, why)
@@ -80,6 +81,16 @@ def write_report(out: str | Path) -> list[Path]:
     page = results.folder / PAGE_NAME
     page.write_text(_page(f"Campaign {_name(results)}", "\n".join(sections)))
     return [page, *paths]
+
+
+def _read(out: Path) -> pa.Table:
+    try:
+        return read_results(out)
+    except pa.ArrowInvalid as err:
+        raise UserError(
+            f"{out / CSV_NAME} does not read: {err}. A campaign killed while it wrote a row leaves "
+            "that row cut short: `hil sweep CAMPAIGN.toml --out DIR --resume` drops it and goes on"
+        ) from None
 
 
 def _campaign(out: Path) -> tuple[Campaign | None, str]:
@@ -203,8 +214,8 @@ def _levels(column: pa.ChunkedArray) -> tuple[list[str], np.ndarray]:
 
 
 def _bins(values: np.ndarray) -> tuple[list[str], np.ndarray]:
-    edges = np.linspace(values.min(), values.max(), MAX_LEVELS + 1)
-    codes = np.clip(np.searchsorted(edges, values, side="right") - 1, 0, MAX_LEVELS - 1)
+    edges = np.linspace(values.min(), values.max(), BINS + 1)
+    codes = np.clip(np.searchsorted(edges, values, side="right") - 1, 0, BINS - 1)
     labels = [f"{_number(lo)}..{_number(hi)}" for lo, hi in zip(edges[:-1], edges[1:])]
     return labels, codes
 
@@ -240,11 +251,14 @@ def _draw_share(path: Path, passed, row_levels, col_levels, row_name: str, col_n
     col_labels, cols = col_levels
     row_labels, rows = row_levels if row_levels is not None else ([""], np.zeros_like(cols))
     share = _share(passed, rows, len(row_labels), cols, len(col_labels))
-    fig = _figure_of(min(16.0, 4.0 + 0.7 * len(col_labels)), min(14.0, 2.4 + 0.45 * len(row_labels)))
+    width_in, height_in = min(16.0, 4.0 + 0.7 * len(col_labels)), min(14.0, 2.4 + 0.45 * len(row_labels))
+    fig = _figure_of(width_in, height_in)
     ax = fig.add_subplot()
     cmap = _colormap("RdYlGn", bad="lightgrey")
     image = ax.imshow(np.ma.masked_invalid(share), cmap=cmap, vmin=0.0, vmax=1.0, aspect="auto")
-    size = max(5.0, min(10.0, 120.0 / max(len(col_labels), len(row_labels))))
+    # "0.00" across about two thirds of a cell, the plot being about two thirds of the figure
+    cell_pt = 72 * min(0.65 * width_in / len(col_labels) / 2.5, 0.65 * height_in / len(row_labels))
+    size = max(5.0, min(12.0, cell_pt * 0.6))
     for (r, c), v in np.ndenumerate(share):
         if np.isfinite(v):
             ax.text(c, r, f"{v:.2f}", ha="center", va="center", fontsize=size, color=_ink(cmap(v)))
@@ -308,8 +322,8 @@ def _draw_histograms(path: Path, table: pa.Table, names: list[str]) -> None:
         values = _numbers(table.column(name))
         finite = values[np.isfinite(values)]
         ax.hist(finite, bins=_bin_edges(finite, FIGURES[name].kind), color="tab:blue")
-        if FIGURES[name].kind != "float":
-            ax.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))
+        integer = FIGURES[name].kind != "float"
+        ax.xaxis.set_major_locator(MaxNLocator(nbins=4, integer=integer, min_n_ticks=1))
         ax.yaxis.set_major_locator(MaxNLocator(integer=True))
         ax.ticklabel_format(axis="x", useOffset=False)  # 1200 steps, not 0 and "+1.2e3"
         ax.set_title(_histogram_title(name, values, table.num_rows), fontsize=8)
@@ -337,9 +351,12 @@ def _left_out(values: np.ndarray, n_rows: int) -> str:
 def _bin_edges(finite: np.ndarray, kind: str):
     """Counts and flags get a bar per value; measured numbers up to 30 bins."""
     lo, hi = finite.min(), finite.max()
-    if lo == hi and kind == "float":  # one bar at the value, not matplotlib's unit range around it
-        half = max(abs(lo) * 0.05, 1e-12)
-        return np.array([lo - half, lo + half])
+    if kind == "float" and hi - lo <= 1e-9 * max(abs(lo), abs(hi)):
+        # One bar at the value: 0.0007 and 0.0007000000000000001 are one value, and
+        # matplotlib's bins over a span of 1e-19 draw nothing.
+        middle = (lo + hi) / 2
+        half = abs(middle) * 0.05 or 0.5
+        return np.array([middle - half, middle + half])
     if kind in ("int", "bool") and hi - lo <= 50:
         return np.arange(lo - 0.5, hi + 1.5)
     return int(min(30, max(5, math.sqrt(finite.size))))
@@ -480,9 +497,14 @@ def _definitions(items: list[tuple[str, str]]) -> str:
 
 
 def _html_table(head: list[str], rows: list[list]) -> str:
-    lines = ["<table>", "<tr>" + "".join(f"<th>{_e(h)}</th>" for h in head) + "</tr>"]
+    lines = ["<table>", "<tr>" + "".join(f"<th>{_breakable(h)}</th>" for h in head) + "</tr>"]
     lines += ["<tr>" + "".join(f"<td>{_e(c)}</td>" for c in row) + "</tr>" for row in rows]
     return "\n".join([*lines, "</table>"])
+
+
+def _breakable(name: str) -> str:
+    """A column name that may wrap after its dots and underscores, not only where it has none."""
+    return _e(name).replace("_", "_<wbr>").replace(".", ".<wbr>")
 
 
 def _figure(path: Path, alt: str, caption: str) -> str:
