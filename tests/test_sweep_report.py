@@ -255,6 +255,14 @@ def test_one_axis_gives_a_strip(tmp_path):
     assert not (out / "report" / "pass-share-02.png").exists()
 
 
+def test_a_run_whose_point_changed_since_gets_no_replay_files(tmp_path):
+    out = _axes_campaign(tmp_path, '"scenario.speed[0].speed_mps" = [10, 20, 30]')
+    (out / "campaign.toml").write_text((out / "campaign.toml").read_text().replace("30]", "35]"))
+    report.write_report(out)
+    assert "now gives this point the key" in _page(out)
+    assert not (out / "report" / "failed").exists()
+
+
 def test_no_axes_no_share_images(tmp_path):
     out = _axes_campaign(tmp_path, "")
     report.write_report(out)

@@ -387,7 +387,7 @@ def _worst_first(results: _Results) -> np.ndarray:
 
 
 def _worse_is_larger(value) -> float:
-    """NaN is the worst of errors (the loop gave up on numbers); none at all, the least."""
+    """A NaN error counts as the largest (the numbers gave out); a run without the figure, as the smallest."""
     if value is None:
         return -math.inf
     return math.inf if math.isnan(value) else float(value)
@@ -445,7 +445,10 @@ def _spec_of(campaign: Campaign, row: dict) -> tuple[RunSpec | None, str]:
         return None, f"index {row['index']} is beyond the campaign's {campaign.n_runs} points (changed since?)"
     point = np.unravel_index(row["index"], shape) if shape else ()
     one = replace(campaign, axes=tuple(Axis(a.path, (a.values[int(i)],)) for a, i in zip(campaign.axes, point)))
-    spec = one.runs()[0]
+    try:
+        spec = one.runs()[0]
+    except UserError as err:  # a ConfigError: the code that resolves it changed since the run
+        return None, f"{CAMPAIGN_NAME} no longer resolves this point: {err}"
     if spec.key != row["key"]:
         return None, (
             f"{CAMPAIGN_NAME} now gives this point the key {spec.key}: its values, "
