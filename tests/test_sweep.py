@@ -233,9 +233,12 @@ def test_a_run_that_raises_and_one_that_hangs_are_rows_and_the_campaign_complete
     t0 = time.monotonic()
     with cluster(2, None) as client:
         tally = run_campaign(campaign, tmp_path, client=client, run=raising_or_hanging, progress=False, grace_s=2.0)
-        # the hung run's worker was restarted: both workers take work again
-        assert client.submit(sum, [1, 2], pure=False).result(timeout=60) == 3
-        assert len(client.nthreads()) == 2
+        # the hung run's worker was restarted, and the run went nowhere else: both workers take work again
+        workers = list(client.nthreads())
+        assert len(workers) == 2
+        checks = [client.submit(sum, [1, i], workers=[w], allow_other_workers=False, pure=False) for i, w in
+                  enumerate(workers)]  # fmt: skip
+        assert [f.result(timeout=60) for f in checks] == [1, 2]
     assert time.monotonic() - t0 < 90
     rows = read_results(tmp_path).sort_by("index").to_pylist()
     assert [r["status"] for r in rows] == ["ok", "error", "timeout", "ok"]
@@ -308,7 +311,7 @@ def write_campaign(path: Path, doc: dict) -> Path:
     [
         (["sweep", "missing.toml", "--out", "x"], "missing.toml: no such file"),
         (["sweep", "report"], "which results directory"),
-        (["sweep", "report", "/nonexistent/dir"], "holds no campaign results"),
+        (["sweep", "report", "/nonexistent/dir"], "/nonexistent/dir: no such directory"),
         (["sweep", "c.toml"], "--out DIR is required"),
         (["sweep", "c.toml", "--out", "o", "--workers", "2", "--scheduler", "tcp://127.0.0.1:1"], "exclude each other"),
         (["sweep", "c.toml", "--out", "o", "--workers", "-1"], "--workers must be in"),

@@ -309,16 +309,27 @@ def test_results_without_rows_give_a_page_that_says_no_runs(tmp_path):
     assert 'id="no-runs"' in _page(tmp_path)
 
 
-def test_a_campaign_that_no_longer_loads_still_gets_its_page(tmp_path):
-    """A base scenario relative to where the campaign once was does not resolve beside the results."""
+def _relative_base_campaign(tmp_path) -> Path:
     src = tmp_path / "src"
     src.mkdir()
-    base = src / "base.toml"
-    base.write_text('name = "based"\nduration_s = 3\n')
+    (src / "base.toml").write_text('name = "based"\nduration_s = 3\n')
     axes = '"scenario.speed[0].speed_mps" = [10, 20]'
     text = f'name = "moved"\nrun = "empty"\n[scenario]\nbase = "base.toml"\n[axes]\n{axes}\n'
     text += '[criteria]\nlane = {figure = "max_eyL_error_m", max = 0.1}\n'
-    out = _sweep(tmp_path, text, run=_made_up_by_index)
+    return _sweep(tmp_path, text, run=_made_up_by_index)
+
+
+def test_a_base_scenario_relative_to_the_campaign_file_resolves_beside_the_results(tmp_path):
+    out = _relative_base_campaign(tmp_path)
+    report.write_report(out)
+    assert "hil demo --in-process" in _page(out)
+    assert any((out / "report" / "failed").glob("*/scenario.toml"))
+
+
+def test_a_campaign_that_no_longer_loads_still_gets_its_page(tmp_path):
+    """The base scenario the campaign named is gone since the run."""
+    out = _relative_base_campaign(tmp_path)
+    (tmp_path / "src" / "base.toml").unlink()
     report.write_report(out)
     page = _page(out)
     assert "does not load" in page and "base.toml" in page and "no replay files" in page.lower()

@@ -28,6 +28,7 @@ from hil.errors import UserError
 log = logging.getLogger(__name__)
 
 POLL_S = 0.5  #: how often the engine looks for runs past their time
+CANCEL_S = 10.0  #: the longest wait for the scheduler to drop a cancelled run
 
 
 @dataclass
@@ -187,19 +188,26 @@ def _collect(future, spec: RunSpec) -> dict:
 
 
 def _hung(client, future, spec: RunSpec) -> dict:
-    """A run that never came back: cancel it, and restart the worker that holds it."""
+    """A run that never came back: cancel it, and restart the worker that holds it.
+
+    The cancel must have reached the scheduler before the worker goes:
+    restarted under a task the scheduler still knows, the worker would hand the
+    run to another one, to hang there. ``cancel`` only sends a message, so the
+    scheduler is asked until it no longer lists the run."""
     holders = [w for w, keys in client.processing().items() if future.key in keys]
     client.cancel(future)
+    deadline = time.monotonic() + CANCEL_S
+    while time.monotonic() < deadline and any(future.key in keys for keys in client.processing().values()):
+        time.sleep(0.05)
     if holders:
         try:
             client.restart_workers(holders, timeout=60)
         except Exception as err:  # a worker without a nanny cannot be restarted: it keeps the stuck thread
             log.warning("could not restart %s after a hung run: %s", ", ".join(holders), err)
-    waited = spec.time_limit_s
     return {
         "key": spec.key,
         "status": TIMEOUT,
-        "error": f"no answer well past its time limit of {waited:g} s: cancelled, its worker restarted",
+        "error": f"no answer well past its time limit of {spec.time_limit_s:g} s: cancelled, its worker restarted",
         "figures": {},
     }
 

@@ -30,8 +30,8 @@ import pyarrow as pa
 
 from hil.campaign.figures import FIGURES
 from hil.campaign.run import OK
-from hil.campaign.spec import Axis, Campaign, Criterion, RunSpec, load_campaign
-from hil.campaign.store import CAMPAIGN_NAME, CSV_NAME, read_results
+from hil.campaign.spec import Axis, Campaign, Criterion, RunSpec
+from hil.campaign.store import CAMPAIGN_NAME, CSV_NAME, load_stored_campaign, read_results
 from hil.errors import UserError
 
 REPORT_DIR, PAGE_NAME, FAILED_DIR = "report", "index.html", "failed"
@@ -95,7 +95,7 @@ def _read(out: Path) -> pa.Table:
 
 def _campaign(out: Path) -> tuple[Campaign | None, str]:
     try:
-        return load_campaign(out / CAMPAIGN_NAME), ""
+        return load_stored_campaign(out), ""
     except (UserError, OSError) as err:  # a ConfigError is a UserError
         return None, f"{out / CAMPAIGN_NAME} does not load: {err}"
 

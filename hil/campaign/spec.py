@@ -127,6 +127,7 @@ class Campaign:
     derived: dict  #: path -> expression of the variables
     criteria: tuple[Criterion, ...]
     source: str = field(default="", compare=False)  #: the file's text, kept with the results
+    base_dir: Path = field(default=Path("."), compare=False)  #: where its relative paths start
 
     @property
     def n_runs(self) -> int:
@@ -185,16 +186,14 @@ def package_version() -> str:
         return "0+unknown"
 
 
-def load_campaign(path: str | Path) -> Campaign:
-    path = Path(path)
-    campaign = load_toml(path, lambda doc: campaign_from_dict(doc, path.parent, path.stem))
-    return _with_source(campaign, path.read_text())
-
-
-def _with_source(campaign: Campaign, text: str) -> Campaign:
+def load_campaign(path: str | Path, base_dir: Path | None = None) -> Campaign:
+    """A campaign file; its relative paths start at ``base_dir`` (default: the file's folder)."""
     from dataclasses import replace
 
-    return replace(campaign, source=text)
+    path = Path(path)
+    base = (base_dir or path.parent).resolve()
+    campaign = load_toml(path, lambda doc: campaign_from_dict(doc, base, path.stem))
+    return replace(campaign, source=path.read_text(), base_dir=base)
 
 
 def campaign_from_dict(doc: dict, base_dir: Path = Path("."), default_name: str = "campaign") -> Campaign:

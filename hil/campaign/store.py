@@ -2,6 +2,7 @@
 campaign loses at most the runs in flight:
 
     DIR/campaign.toml            the campaign file, as given
+    DIR/campaign.json            where its relative paths start (its own folder)
     DIR/columns.json             the columns and their types
     DIR/results.csv              one row per run, appended and flushed as each finishes
     DIR/results.parquet/part-*   the same rows as Parquet, a part every FLUSH_ROWS rows
@@ -31,7 +32,8 @@ from hil.errors import UserError
 
 FLUSH_ROWS = 500
 FLUSH_S = 30.0
-CSV_NAME, PARQUET_NAME, COLUMNS_NAME, CAMPAIGN_NAME = "results.csv", "results.parquet", "columns.json", "campaign.toml"
+CSV_NAME, PARQUET_NAME, COLUMNS_NAME = "results.csv", "results.parquet", "columns.json"
+CAMPAIGN_NAME, ORIGIN_NAME = "campaign.toml", "campaign.json"
 _TYPES = {"string": pa.string(), "int": pa.int64(), "float": pa.float64(), "bool": pa.bool_()}
 
 
@@ -85,6 +87,7 @@ class Results:
                 )
         (self.out / COLUMNS_NAME).write_text(json.dumps(self.columns) + "\n")
         (self.out / CAMPAIGN_NAME).write_text(campaign.source)
+        (self.out / ORIGIN_NAME).write_text(json.dumps({"base_dir": str(Path(campaign.base_dir).resolve())}) + "\n")
         self.keys = repair(self.out) if have else set()
         new = not (self.out / CSV_NAME).exists()
         self._csv = open(self.out / CSV_NAME, "a", newline="")
@@ -116,6 +119,17 @@ class Results:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def load_stored_campaign(out: Path) -> Campaign:
+    """The campaign a results directory was made by, its relative paths
+    (a base scenario file) resolved where the original file was."""
+    from hil.campaign.spec import load_campaign
+
+    base = None
+    if (Path(out) / ORIGIN_NAME).exists():
+        base = Path(json.loads((Path(out) / ORIGIN_NAME).read_text())["base_dir"])
+    return load_campaign(Path(out) / CAMPAIGN_NAME, base)
 
 
 def read_results(out: Path) -> pa.Table:

@@ -78,8 +78,10 @@ def _report(args: argparse.Namespace) -> int:
         raise UserError("hil sweep report DIR: which results directory?")
     from hil.campaign.report import write_report
 
-    for path in write_report(args.dir):
-        print(f"wrote {path}")
+    page, *files = write_report(args.dir)
+    images = [p for p in files if p.suffix == ".png"]
+    replays = len(files) - len(images)
+    print(f"wrote {page}, {len(images)} images and {replays // 2} failed runs' files to replay them")
     return 0
 
 
