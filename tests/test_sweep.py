@@ -46,6 +46,11 @@ def small(**extra) -> dict:
     return doc
 
 
+def exit_status(rows: list[dict]) -> int:
+    """What `hil sweep` exits with on these results."""
+    return 0 if all(r["passed"] for r in rows) else 1
+
+
 def deterministic(table) -> list[dict]:
     cols = [c for c in table.column_names if c not in FIGURES or FIGURES[c].deterministic]
     return table.select(cols).sort_by("index").to_pylist()
@@ -353,7 +358,7 @@ def test_a_campaign_through_a_real_dask_scheduler_and_two_workers(serial, tmp_pa
             )
         r = hil("sweep", str(campaign), "--out", str(tmp_path / "out"), "--scheduler", address, "--no-progress",
                 timeout=300)  # fmt: skip
-        assert r.returncode == 0, r.stdout + r.stderr
+        assert r.returncode == exit_status(serial), r.stdout + r.stderr
         assert f"on {address}" in r.stdout
     finally:
         for p in reversed(procs):
@@ -384,7 +389,7 @@ def test_a_killed_campaign_resumes_to_the_results_of_an_uninterrupted_one(serial
     before = read_results(out).num_rows
     assert 1 <= before < 4, "the kill came too late to test a resume"
     r = hil("sweep", str(campaign), "--out", str(out), "--workers", "0", "--resume", "--no-progress", timeout=300)
-    assert r.returncode == 0, r.stderr
+    assert r.returncode == exit_status(serial), r.stderr
     assert f"{4 - before} runs in" in r.stdout and f"{before} already done" in r.stdout
     assert deterministic(read_results(out)) == serial
     import pyarrow.parquet as pq
@@ -404,4 +409,48 @@ def test_the_command_line_runs_a_campaign_on_a_local_cluster(tmp_path):
 def test_the_shipped_campaigns_load_and_resolve(path):
     campaign = load_campaign(path)
     runs, duplicates = distinct_runs(campaign)
-    assert runs and duplicates == 0 and campaign.criteria
+    assert runs and duplicates == 0 and (campaign.criteria or campaign.kind == "empty")
+
+
+def test_the_exit_status_says_whether_every_run_passed(tmp_path):
+    doc = {"scenario": {"duration_s": 1.0}, "axes": {"scenario.seed": [1, 2]}}
+    good = write_campaign(tmp_path / "good.toml", {**doc, "criteria": {"c": {"figure": "steps", "min": 100}}})
+    bad = write_campaign(tmp_path / "bad.toml", {**doc, "criteria": {"c": {"figure": "steps", "min": 101}}})
+    r = hil("sweep", str(good), "--out", str(tmp_path / "g"), "--workers", "0", timeout=300)
+    assert r.returncode == 0 and "2 of 2 runs passed" in r.stdout, r.stdout + r.stderr
+    r = hil("sweep", str(bad), "--out", str(tmp_path / "b"), "--workers", "0", timeout=300)
+    assert r.returncode == 1 and "0 of 2 runs passed" in r.stdout, r.stdout + r.stderr
+
+
+class FakeClient:
+    def __init__(self, versions):
+        self.versions = versions
+
+    def run(self, function):
+        if isinstance(self.versions, Exception):
+            raise self.versions
+        return self.versions
+
+
+def test_workers_at_another_version_or_without_hil_are_refused_before_a_run():
+    from hil.campaign.engine import check_workers
+    from hil.campaign.spec import package_version
+
+    check_workers(FakeClient({"tcp://a:1": package_version()}))
+    with pytest.raises(UserError, match="tcp://b:1 has 0.0.1"):
+        check_workers(FakeClient({"tcp://a:1": package_version(), "tcp://b:1": "0.0.1"}))
+    with pytest.raises(UserError, match="cannot run hil: ModuleNotFoundError"):
+        check_workers(FakeClient(ModuleNotFoundError("No module named 'hil'")))
+
+
+def test_a_finished_campaign_leaves_one_parquet_part(tmp_path, monkeypatch):
+    import hil.campaign.store as store
+
+    monkeypatch.setattr(store, "FLUSH_ROWS", 2)
+    run_campaign(campaign_from_dict({"run": "empty", "axes": {"scenario.seed": [1, 2, 3, 4, 5]}}), tmp_path,
+                 progress=False)  # fmt: skip
+    parts = list((tmp_path / PARQUET_NAME).iterdir())
+    assert [p.name for p in parts] == ["part-00000.parquet"]
+    import pyarrow.parquet as pq
+
+    assert sorted(pq.read_table(parts[0]).column("axis.scenario.seed").to_pylist()) == [1, 2, 3, 4, 5]

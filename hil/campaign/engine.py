@@ -92,6 +92,8 @@ def run_campaign(
     """Run what ``out`` lacks of ``campaign``: on ``client`` (a
     ``distributed.Client``), or one after another in this process if None."""
     runs, duplicates = distinct_runs(campaign)
+    if client is not None:
+        check_workers(client)
     t0 = time.perf_counter()
     with Results(out, campaign, resume) as results:
         todo = [s for s in runs if s.key not in results.keys]
@@ -210,6 +212,18 @@ def _hung(client, future, spec: RunSpec) -> dict:
         "error": f"no answer well past its time limit of {spec.time_limit_s:g} s: cancelled, its worker restarted",
         "figures": {},
     }
+
+
+def check_workers(client) -> None:
+    """Every worker runs the package at the client's version, or the campaign does not start."""
+    try:
+        versions = client.run(package_version)
+    except Exception as err:  # the workers cannot import hil at all
+        raise UserError(f"the Dask workers cannot run hil: {type(err).__name__}: {err}") from None
+    wrong = {w: v for w, v in versions.items() if v != package_version()}
+    if wrong:
+        listed = ", ".join(f"{w} has {v}" for w, v in sorted(wrong.items()))
+        raise UserError(f"the Dask workers must run hil {package_version()}, as this client does: {listed}")
 
 
 def _threads(client, wait_for_one: bool) -> int:

@@ -6,7 +6,8 @@ campaign loses at most the runs in flight:
     DIR/columns.json             the columns and their types
     DIR/results.csv              one row per run, appended and flushed as each finishes
     DIR/results.parquet/part-*   the same rows as Parquet, a part every FLUSH_ROWS rows
-                                 or FLUSH_S seconds, each written whole (temp file, rename)
+                                 or FLUSH_S seconds, each written whole (temp file, rename),
+                                 made one part when the campaign ends
 
 The CSV is the journal: opening the directory again puts every row that it has
 and the Parquet parts lack into a new part (a campaign killed between two
@@ -113,6 +114,7 @@ class Results:
     def close(self) -> None:
         self.flush()
         self._csv.close()
+        _compact(self.out)
 
     def __enter__(self) -> Results:
         return self
@@ -178,6 +180,21 @@ def _drop_cut_line(path: Path) -> None:
     if data and not data.endswith(b"\n"):
         with open(path, "r+b") as fh:
             fh.truncate(data.rfind(b"\n") + 1)
+
+
+def _compact(out: Path) -> None:
+    """One part for a finished (or stopped) campaign instead of one per flush.
+    A kill in the middle leaves the CSV journal, from which a resume repairs."""
+    folder = out / PARQUET_NAME
+    parts = sorted(folder.glob("part-*.parquet")) if folder.exists() else []
+    if len(parts) < 2:
+        return
+    table = pa.concat_tables(pq.read_table(p) for p in parts)
+    tmp = folder / ".compact.tmp"
+    pq.write_table(table, tmp)
+    for p in parts:
+        p.unlink()
+    os.replace(tmp, folder / "part-00000.parquet")
 
 
 def _write_part(out: Path, table: pa.Table) -> None:

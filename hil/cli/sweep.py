@@ -3,7 +3,8 @@
     hil sweep CAMPAIGN.toml --out DIR [--workers N | --scheduler ADDRESS] [--resume]
     hil sweep report DIR
 
-The campaign file is described in hil/campaign/spec.py and the README.
+Exit status: 0 when every run in DIR passed, 1 when one failed or raised, 2 on a
+user error. The campaign file is described in hil/campaign/spec.py and the README.
 """
 
 from __future__ import annotations
@@ -20,7 +21,10 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         "sweep",
         help="run a campaign of closed-loop runs on Dask; `hil sweep report DIR` writes its report",
         description=__doc__.splitlines()[0],
-        epilog="`hil sweep report DIR` writes DIR/report/index.html and its images from the results in DIR.",
+        epilog=(
+            "`hil sweep report DIR` writes DIR/report/index.html and its images from the results in DIR. "
+            "Exit status: 0 when every run in DIR passed, 1 when one failed or raised, 2 on a user error."
+        ),
     )
     p.add_argument("campaign", metavar="CAMPAIGN.toml|report", help="the campaign file, or `report`")
     p.add_argument("dir", nargs="?", type=Path, metavar="DIR", help="with `report`: the results directory")
@@ -50,6 +54,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--workers and --scheduler exclude each other: a scheduler has its own workers")
     from hil.campaign.engine import cluster, quiet_runs, run_campaign
     from hil.campaign.spec import load_campaign
+    from hil.campaign.store import read_results
     from hil.paths import make_output_dir
 
     campaign = load_campaign(args.campaign)
@@ -69,8 +74,10 @@ def run(args: argparse.Namespace) -> int:
             print(f"on {where}")
             tally = run_campaign(campaign, args.out, client=client, resume=args.resume, progress=not args.no_progress)
     print(tally.line)
-    print(f"report: hil sweep report {args.out}")
-    return 0
+    rows = read_results(args.out)
+    bad = rows.num_rows - sum(rows.column("passed").to_pylist())
+    print(f"results: {rows.num_rows - bad} of {rows.num_rows} runs passed; report: hil sweep report {args.out}")
+    return 1 if bad else 0
 
 
 def _report(args: argparse.Namespace) -> int:
