@@ -127,8 +127,8 @@ def test_derived_keys_follow_the_variables():
 @pytest.mark.parametrize(
     "axes, derived, words",
     [
-        ({"v": [10]}, {"scenario.speed[0].speed_mps": "w"}, "'w' is not defined"),
-        ({"v": [10]}, {"scenario.speed[0].speed_mps": "__import__('os')"}, "not defined"),
+        ({"v": [10]}, {"scenario.speed[0].speed_mps": "v + w"}, "'w' is not defined"),
+        ({"v": [10]}, {"scenario.speed[0].speed_mps": "v + __import__('os')"}, "not defined"),
         ({"v": [10]}, {"scenario.speed[0].speed_mps": "v /"}, "derived.scenario.speed[0].speed_mps"),
         ({"v": [100, 0]}, {"scenario.road[0].curvature_1pm": "1 / v"}, "at v = 0"),
         ({"v": [10]}, {"scenario.speed[0].speed_mps": 10}, "must be an expression in a string"),
@@ -136,6 +136,7 @@ def test_derived_keys_follow_the_variables():
         ({"scenario.seed": [1]}, {"scenario.seed": "2"}, "is an axis too"),
         ({"v": [1000]}, {"scenario.speed[0].speed_mps": "v"}, "speed[0].speed_mps must be in"),
         ({"v-1": [1]}, {}, "plain identifier"),
+        ({"v": [1, 2], "w": [1]}, {"scenario.seed": "v"}, "axes.w is a variable no [derived] key uses"),
     ],
 )
 def test_a_bad_derived_key_is_an_error_naming_it(axes, derived, words):
@@ -454,3 +455,16 @@ def test_a_finished_campaign_leaves_one_parquet_part(tmp_path, monkeypatch):
     import pyarrow.parquet as pq
 
     assert sorted(pq.read_table(parts[0]).column("axis.scenario.seed").to_pylist()) == [1, 2, 3, 4, 5]
+
+
+def junk_figures(spec, calls=[]):  # noqa: B006
+    return {"key": spec.key, "status": "ok", "error": "", "figures": {"steps": "many", "wall_s": None, "other": 1}}
+
+
+def test_mixed_axis_values_and_junk_figures_are_stored_not_a_crash(tmp_path):
+    faults = ["", ["loss@1+0.1", "delay@2+0.1:value=2"]]
+    doc = {"run": "empty", "axes": {"faults": faults}, "criteria": {"s": {"figure": "steps", "max": 5}}}
+    run_campaign(campaign_from_dict(doc), tmp_path, run=junk_figures, progress=False)
+    rows = read_results(tmp_path).sort_by("index").to_pylist()
+    assert [r["axis.faults"] for r in rows] == ["", '["loss@1+0.1", "delay@2+0.1:value=2"]']
+    assert all(r["steps"] is None and r["pass.s"] for r in rows)  # a figure that is not there passes

@@ -22,7 +22,8 @@ from pathlib import Path
 
 from hil.campaign.run import ERROR, OK, TIMEOUT, run_one
 from hil.campaign.spec import Campaign, RunSpec, package_version
-from hil.campaign.store import Results, axis_cell
+from hil.campaign.figures import FIGURES
+from hil.campaign.store import Results, axis_cell, columns_of, figure_cell
 from hil.errors import UserError
 
 log = logging.getLogger(__name__)
@@ -71,9 +72,10 @@ def judge(campaign: Campaign, spec: RunSpec, result: dict) -> dict:
     if status == OK and version != package_version():
         status, error = ERROR, f"the worker runs hil {version}, the campaign {package_version()}"
     row = {"key": spec.key, "index": spec.index, "status": status, "error": error, "version": version}
-    row.update({f"axis.{p}": axis_cell(v) for p, v in spec.axes.items()})
-    row.update(figures)
-    verdicts = {c.name: status == OK and c.passes(figures.get(c.figure)) for c in campaign.criteria}
+    kinds = dict(columns_of(campaign))
+    row.update({f"axis.{p}": axis_cell(v, kinds[f"axis.{p}"]) for p, v in spec.axes.items()})
+    row.update({n: figure_cell(n, v) for n, v in figures.items() if n in FIGURES})
+    verdicts = {c.name: status == OK and c.passes(row.get(c.figure)) for c in campaign.criteria}
     row.update({f"pass.{n}": ok for n, ok in verdicts.items()})
     row["passed"] = status == OK and all(verdicts.values())
     return row

@@ -42,6 +42,7 @@ table and the controller axes go on top of that.
 
 from __future__ import annotations
 
+import ast
 import copy
 import hashlib
 import itertools
@@ -325,6 +326,7 @@ def _is_variable(path: str) -> bool:
 
 def _derived(table: dict, axes: tuple[Axis, ...]) -> dict:
     paths = {a.path for a in axes}
+    used: set[str] = set()
     for path, expression in table.items():
         if not isinstance(expression, str):
             raise ConfigError(f"derived.{path} must be an expression in a string, got {expression!r}")
@@ -333,6 +335,13 @@ def _derived(table: dict, axes: tuple[Axis, ...]) -> dict:
         _split(path)
         if path in paths:
             raise ConfigError(f"derived.{path} is an axis too: one or the other")
+        try:
+            used |= {n.id for n in ast.walk(ast.parse(expression, mode="eval")) if isinstance(n, ast.Name)}
+        except SyntaxError as err:
+            raise ConfigError(f"derived.{path} = {expression!r}: {err.msg}") from None
+    for axis in axes:  # its values would all make the same run
+        if _is_variable(axis.path) and axis.path not in used:
+            raise ConfigError(f"axes.{axis.path} is a variable no [derived] key uses: it would change nothing")
     return dict(table)
 
 

@@ -59,11 +59,27 @@ def _axis_type(values) -> str:
     return "string"  # strings as they are, lists and tables as JSON
 
 
-def axis_cell(value) -> object:
-    """An axis value as its column holds it."""
-    if isinstance(value, (bool, int, float, str)):
+def axis_cell(value, kind: str) -> object:
+    """An axis value as its column (of ``kind``, :func:`columns_of`) holds it:
+    in a string column a number is its text, a list or table its JSON."""
+    if kind != "string":
         return value
-    return json.dumps(value, sort_keys=True)
+    return value if isinstance(value, str) else json.dumps(value, sort_keys=True)
+
+
+def figure_cell(name: str, value) -> object:
+    """A figure as its column holds it; None where the run gave nothing usable."""
+    kind = FIGURES[name].kind
+    try:
+        if value is None:
+            return None
+        if kind == "bool":
+            return bool(value)
+        if kind == "int":
+            return int(value)
+        return float(value)
+    except (TypeError, ValueError, OverflowError):  # a run function of the user's own returned junk
+        return None
 
 
 class Results:
