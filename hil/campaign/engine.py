@@ -20,9 +20,9 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+from hil.campaign.figures import FIGURES
 from hil.campaign.run import ERROR, OK, TIMEOUT, run_one
 from hil.campaign.spec import Campaign, RunSpec, package_version
-from hil.campaign.figures import FIGURES
 from hil.campaign.store import Results, axis_cell, columns_of, figure_cell
 from hil.errors import UserError
 
