@@ -10,6 +10,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from hil.config.settings import ControllerConfig, load_config
+from hil.errors import UserError
 from hil.runtime import realtime
 from hil.runtime.service import Service
 from hil.supervisor.controller import Controller, warm_up
@@ -29,6 +30,11 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--channel", help="python-can channel, overrides [bus] channel")
     p.add_argument("--lockstep", action="store_true", help="take time and ticks from the plant's SIM_STEP frames")
     p.add_argument("--max-cycles", type=int, help="stop after this many control cycles")
+    p.add_argument(
+        "--allow-failing-check",
+        action="store_true",
+        help="start even if the stability check (hil check) fails; a WARNING then (also: [check] allow_failing)",
+    )
     p.set_defaults(func=run)
 
 
@@ -43,10 +49,35 @@ def with_bus(config: ControllerConfig, interface: str | None, channel: str | Non
     return replace(config, bus=bus)
 
 
+def _check_stability(config: ControllerConfig, allow: bool) -> None:
+    """Refuse, before anything steers, a configuration that ``hil check`` fails."""
+    import time
+
+    from hil.tools.check import CheckFailed, startup_check
+
+    t0 = time.perf_counter()
+    try:
+        results = startup_check(config)
+    except CheckFailed as err:
+        if not allow:
+            raise UserError(
+                f"the configuration fails the stability check {err}; `hil check` shows every speed "
+                "(--allow-failing-check or [check] allow_failing = true to start anyway)"
+            ) from None
+        log.warning("starting although the configuration fails the stability check %s", err)
+        return
+    speeds = ", ".join(f"{r.speed_mps:g}" for r in results)
+    log.info("stability check passed at %s m/s in %.1f s", speeds, time.perf_counter() - t0)
+
+
 def run(args: argparse.Namespace) -> int:
     config = load_config(args.config) if args.config is not None else ControllerConfig()
     config = with_bus(config, args.interface, args.channel)
     logging.getLogger().setLevel(config.log_level.upper())
+    if args.lockstep:  # an emulator steps the time: nothing real steers (hil check says how it would)
+        log.info("lock-step: no stability check at start-up")
+    else:
+        _check_stability(config, allow=args.allow_failing_check or config.check.allow_failing)
     controller = Controller(config)
     warm_up(controller)
     realtime.apply(config.realtime)

@@ -101,6 +101,15 @@ REALTIME_BOUNDS = {
 
 
 @dataclass(frozen=True)
+class CheckConfig:
+    """The stability check of ``hil check``, which ``hil run`` makes at start-up."""
+
+    #: Start even where the check fails (a WARNING at every start): for a
+    #: configuration being developed, never for a car on a road.
+    allow_failing: bool = False
+
+
+@dataclass(frozen=True)
 class ControllerConfig:
     bus: dict[str, Any] | None = None  #: keyword arguments of ``can.Bus``; None: python-can's own config
     dbc: Path = DEFAULT_DBC
@@ -111,6 +120,7 @@ class ControllerConfig:
     estimator: EstimatorConfig = EstimatorConfig()
     timing: TimingConfig = TimingConfig()
     realtime: RealtimeConfig = RealtimeConfig()
+    check: CheckConfig = CheckConfig()
     log_level: str = "info"
 
     def __post_init__(self) -> None:
@@ -136,6 +146,7 @@ _MPC_KINDS = {
     "solver": dict,
 }
 _REALTIME_KINDS = kinds_of(RealtimeConfig)
+_CHECK_KINDS = kinds_of(CheckConfig)
 _TABLES = {
     "vehicle": _VEHICLE_KINDS,
     "mpc": _MPC_KINDS,
@@ -144,6 +155,7 @@ _TABLES = {
     "estimator": _ESTIMATOR_KINDS,
     "timing": _TIMING_KINDS,
     "realtime": _REALTIME_KINDS,
+    "check": _CHECK_KINDS,
 }
 _TOP_KINDS = {"dbc": str, "lookahead_m": float, "log_level": str}
 _TOP_KEYS = {*_TOP_KINDS, "bus", *(t for t in _TABLES if "." not in t)}
@@ -211,6 +223,7 @@ def config_from_dict(doc: dict, base_dir: Path = Path(".")) -> ControllerConfig:
             estimator=_build(EstimatorConfig, doc.get("estimator", {}), "estimator", _ESTIMATOR_KINDS),
             timing=timing,
             realtime=_build(RealtimeConfig, doc.get("realtime", {}), "realtime", _REALTIME_KINDS),
+            check=_build(CheckConfig, doc.get("check", {}), "check", _CHECK_KINDS),
             log_level=_typed(doc.get("log_level", "info"), str, "log_level"),
         )
     except ConfigError:
@@ -251,6 +264,7 @@ def dump_config(config: ControllerConfig) -> str:
         "estimator": changed_keys(config.estimator, default.estimator, _ESTIMATOR_KINDS),
         "timing": changed_keys(config.timing, default.timing, _TIMING_KINDS),
         "realtime": changed_keys(config.realtime, default.realtime, _REALTIME_KINDS),
+        "check": changed_keys(config.check, default.check, _CHECK_KINDS),
     }
     for table, values in tables.items():
         if values:

@@ -26,6 +26,8 @@ class Experiment:
     dt_s: float = PAPER_TC_S
     duration_s: float = PAPER_DURATION_S
     profile: LateralProfile = PAPER_LANE_CHANGE
+    curvature_1pm: float = 0.0  #: of the road, from the start: psi_dot_d = Vx kappa
+    x0: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  #: the state at t = 0
 
 
 PAPER_EXPERIMENT = Experiment()
@@ -88,13 +90,14 @@ def simulate(
     cycle_s = np.zeros(n_steps) if clock_ns is not None else None
     status: list[QpStatus] = []
     relaxed = np.zeros(n_steps, dtype=bool)
-    x = np.zeros(4)
+    x = np.array(experiment.x0, dtype=float)
     u_prev = 0.0
+    psi_dot_d = experiment.vx_mps * experiment.curvature_1pm
     policy = Receding(horizon)  # the controller's own
     for k in range(n_steps):
         preview = experiment.profile.outputs(t[k] + preview_offsets, experiment.vx_mps, experiment.lookahead_m)
         t0 = clock_ns() if clock_ns is not None else 0
-        sol = mpc.solve(x, u_prev, preview)
+        sol = mpc.solve(x, u_prev, preview, psi_dot_d)
         if cycle_s is not None:
             cycle_s[k] = (clock_ns() - t0) * 1e-9
         u = limit_steer(policy.input(sol, u_prev), u_prev, config.u_max_rad, config.du_max_rad)
@@ -102,7 +105,7 @@ def simulate(
         status.append(sol.status)
         relaxed[k] = sol.relaxed
         iters[k], solve_s[k] = sol.iterations, sol.solve_time_s
-        x = plant.step(x, u)
+        x = plant.step(x, u, psi_dot_d)
         u_prev = u
     return Trajectory(
         t=t,
