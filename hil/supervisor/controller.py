@@ -201,7 +201,8 @@ class Controller:
         probe = self._probe
         probe.stage("validity")
 
-        solved = cannot_follow = qp_failed = False
+        solved = qp_failed = False
+        cannot_follow = ""
         u_req = self.output.last.angle_rad
         if cam is not None and imu is not None and speed is not None:
             op = self.schedule.at(speed.speed_mps)
@@ -228,8 +229,11 @@ class Controller:
                 self.stats.solve_time_s, self.stats.iterations = sol.solve_time_s, sol.iterations
                 u_req = self.receding.input(sol, u_prev)
                 solved, qp_failed = sol.ok, not sol.ok
-                cannot_follow = sol.ok and sol.output_slack > SLACK_REPORTED
+                slack = sol.ok and sol.output_slack > SLACK_REPORTED
+                cannot_follow = self.requests.following(t_s, u_req, preview[0, 0] - x0[0], slack)
                 self.stats.fallbacks += qp_failed
+        if not solved:
+            self.requests.not_steering()
 
         self.requests.report(t_ns * 1e-9, cannot_follow)
         mode = self.supervisor.update(

@@ -1,7 +1,8 @@
 """LAT_REQUEST turned into the reference the MPC previews: each new request
 shaped to what the steer limits can do (:mod:`hil.control.shaping`), a refused
 one tried again as the planner repeats it, and ``CTRL_STATUS.Limited`` while
-the limits cannot follow. Pure: time comes in as an argument."""
+the limits cannot follow (a shaped or refused request, a steer saturated too
+long, a car too far off its reference): the take-over request of an HMI. Pure: time comes in as an argument."""
 
 from __future__ import annotations
 
@@ -17,6 +18,15 @@ from hil.wire.frames import LatRequest
 
 log = logging.getLogger(__name__)
 
+#: The steer at its angle limit this long: the road or the request asks for
+#: more than the limits give. The paper's own lane change saturates for 1.5 s
+#: and is followed within 0.1 m (`hil paper`): that is no reason to call the driver.
+SATURATED_S = 2.0
+#: The car this far from its reference (the estimated e_yL against the next
+#: point of the preview): it is not following, whatever the reason.
+TRACKING_ERROR_M = 1.0
+SATURATION_SHARE = 0.999  #: |steer| at this share of the limit counts as at it
+
 
 class LateralRequests:
     def __init__(self, vehicle: VehicleParams, limits: SteerLimits, min_speed_mps: float) -> None:
@@ -27,7 +37,8 @@ class LateralRequests:
         self._request: LatRequest | None = None  #: the last one acted on, as received
         self._shaped_until_s = -math.inf
         self._refused = False
-        self._cannot_follow = False
+        self._cannot_follow = ""  #: why the plan cannot follow, while it cannot
+        self._saturated_since_s: float | None = None
         self.limited = False  #: CTRL_STATUS.Limited
 
     def take(self, request: LatRequest, t_s: float, speed_mps: float | None, curvature_1pm: float) -> None:
@@ -58,13 +69,34 @@ class LateralRequests:
         """The output references at the times ``t_s`` (see :meth:`TargetFollower.outputs`)."""
         return self.target.outputs(t_s, speed_mps, lookahead_m)
 
-    def report(self, t_s: float, cannot_follow: bool) -> bool:
+    def following(self, t_s: float, steer_rad: float, tracking_error_m: float, slack: bool) -> str:
+        """Why the car cannot follow at ``t_s`` ("" if it can): the plan leaves
+        its output limits (``slack``), the steer has stayed at its limit for
+        ``SATURATED_S``, or the car is ``TRACKING_ERROR_M`` off its reference."""
+        if abs(steer_rad) >= SATURATION_SHARE * self.limits.angle_rad:
+            if self._saturated_since_s is None:
+                self._saturated_since_s = t_s
+        else:
+            self._saturated_since_s = None
+        if slack:
+            return "the steer limits cannot keep the output limits: the plan leaves them"
+        if self._saturated_since_s is not None and t_s - self._saturated_since_s >= SATURATED_S:
+            return f"the steer has been at its limit for {SATURATED_S:g} s"
+        if abs(tracking_error_m) >= TRACKING_ERROR_M:
+            return f"the car is {abs(tracking_error_m):.2f} m off its reference"
+        return ""
+
+    def not_steering(self) -> None:
+        """No plan this cycle: the saturation clock starts again with the next."""
+        self._saturated_since_s = None
+
+    def report(self, t_s: float, cannot_follow: str) -> bool:
         """``CTRL_STATUS.Limited`` at ``t_s``: a request refused or shaped (while
-        its manoeuvre lasts), or a plan that must leave its output limits
-        (``cannot_follow``). Logged once per episode."""
-        limited = self._refused or t_s < self._shaped_until_s or cannot_follow
+        its manoeuvre lasts), or the car cannot follow (``cannot_follow``, its
+        reason). Logged once per episode."""
+        limited = self._refused or t_s < self._shaped_until_s or bool(cannot_follow)
         if cannot_follow and not self._cannot_follow:
-            log.warning("the steer limits cannot keep the output limits: the plan leaves them")
+            log.warning("cannot follow: %s", cannot_follow)
         self._cannot_follow = cannot_follow
         if limited != self.limited:
             log.log(logging.WARNING if limited else logging.INFO, "limited %s", "on" if limited else "off")

@@ -1,0 +1,63 @@
+"""CTRL_STATUS.Limited when the car cannot follow: a steer held at its limit,
+a car far off its reference. The HMI's take-over request."""
+
+import logging
+
+from hil.control.shaping import SteerLimits
+from hil.control.vehicle import SEDAN
+from hil.supervisor.requests import SATURATED_S, TRACKING_ERROR_M, LateralRequests
+from hil.tools.pairing import run_pair
+from plant.road import Segment
+from plant.scenario import BUILTIN, Scenario
+
+LIMITS = SteerLimits(0.007, 0.07, 4.0)
+
+
+def requests() -> LateralRequests:
+    return LateralRequests(SEDAN, LIMITS, 5.0)
+
+
+def test_a_steer_at_its_limit_for_the_set_time_is_a_reason_and_a_shorter_one_is_not():
+    r = requests()
+    t = 0.0
+    while t < SATURATED_S - 0.011:
+        assert r.following(t, 0.007, 0.0, False) == ""
+        t += 0.01
+    assert r.following(t + 0.02, -0.007, 0.0, False) == f"the steer has been at its limit for {SATURATED_S:g} s"
+    r.following(t + 0.03, 0.006, 0.0, False)  # off the limit: the clock starts again
+    assert r.following(t + 0.04, 0.007, 0.0, False) == ""
+    r.not_steering()
+    assert r.following(t + SATURATED_S + 0.03, 0.007, 0.0, False) == ""
+
+
+def test_a_car_off_its_reference_or_a_plan_out_of_its_limits_is_a_reason():
+    r = requests()
+    assert r.following(0.0, 0.0, TRACKING_ERROR_M * 0.99, False) == ""
+    assert "1.00 m off its reference" in r.following(0.0, 0.0, -TRACKING_ERROR_M, False)
+    assert "output limits" in r.following(0.0, 0.0, 0.0, True)
+
+
+def test_reported_once_per_episode(caplog):
+    r = requests()
+    with caplog.at_level(logging.WARNING, logger="hil.supervisor.requests"):
+        for k in range(10):
+            assert r.report(k * 0.01, "the car is 1.20 m off its reference")
+        assert not r.report(0.1, "")
+        assert r.report(0.11, "the car is 1.30 m off its reference")
+    said = [m for m in caplog.messages if m.startswith("cannot follow")]
+    assert said == [f"cannot follow: the car is {e} m off its reference" for e in ("1.20", "1.30")]
+
+
+def test_a_bend_the_limits_cannot_hold_sets_limited_and_the_papers_lane_change_does_not(caplog):
+    # R = 100 m at 20 m/s needs about 0.03 rad of steer; the paper's limit is 0.007.
+    bend = Scenario(
+        "tight_bend", duration_s=6.0, road=(Segment(40.0, 0.0), Segment(2000.0, 0.01)), speed=((0.0, 20.0),)
+    )
+    with caplog.at_level(logging.WARNING, logger="hil.supervisor.requests"):
+        summary, emulator, _ = run_pair(bend, "takeover-bend")
+    log = emulator.record.status_log
+    first = min(k for k, (_, _, limited) in log.items() if limited)
+    assert 200 <= first <= 350, first  # the bend starts at step 200 (40 m at 20 m/s): flagged within 1.5 s
+    assert sum("cannot follow" in m for m in caplog.messages) >= 1
+    summary, _, _ = run_pair(BUILTIN["lane_change"], "takeover-paper")
+    assert summary["controller"]["limited_cycles"] == 0
