@@ -395,6 +395,21 @@ def test_a_shaped_request_is_flagged_while_its_manoeuvre_lasts():
     rig.feed(F.LatRequest(3.5, 2.0))  # stretched to about 3.5 s at 30 m/s
     flags = []
     for _ in range(400):
+        # the camera sees a car that follows its reference (else it is "off its reference", flagged too)
+        follow = rig.ctl.requests.outputs(np.array([rig.t * 1e-9]), 30.0, rig.ctl.config.lookahead_m)[0, 0]
+        rig.lane = F.CameraLane(follow, 0.0, 0.0, F.LaneQuality.HIGH)
         rig.step()
         flags.append(rig.codec.decode(*rig.ctl.status(100, False)).record.limited)
     assert all(flags[:340]) and not any(flags[360:])
+
+
+def test_a_car_that_does_not_follow_a_shaped_request_stays_flagged_after_it():
+    rig = Rig()
+    rig.lane = F.CameraLane(0.0, 0.0, 0.0, F.LaneQuality.HIGH)
+    rig.run(30)
+    rig.feed(F.LatRequest(3.5, 2.0))
+    flags = []
+    for _ in range(400):  # the camera says the car stays where it was: 3.5 m off at the end
+        rig.step()
+        flags.append(rig.codec.decode(*rig.ctl.status(100, False)).record.limited)
+    assert all(flags[:340]) and all(flags[360:])
