@@ -3,6 +3,7 @@ scheduler, runs that raise or hang, results that survive a kill, --resume."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -317,6 +318,7 @@ def write_campaign(path: Path, doc: dict) -> Path:
     [
         (["sweep", "missing.toml", "--out", "x"], "missing.toml: no such file"),
         (["sweep", "report"], "which results directory"),
+        (["sweep", "report", "o", "--out", "x"], "takes no --out"),
         (["sweep", "report", "/nonexistent/dir"], "/nonexistent/dir: no such directory"),
         (["sweep", "c.toml"], "--out DIR is required"),
         (["sweep", "c.toml", "--out", "o", "--workers", "2", "--scheduler", "tcp://127.0.0.1:1"], "exclude each other"),
@@ -337,8 +339,9 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_a_campaign_through_a_real_dask_scheduler_and_two_workers(serial, tmp_path):
-    campaign = write_campaign(tmp_path / "c.toml", small())
+@contextlib.contextmanager
+def dask_processes(workers: int = 2):
+    """A real `dask scheduler` and `dask worker` processes on 127.0.0.1: the address, and the scheduler's process."""
     address = f"tcp://127.0.0.1:{_free_port()}"
     bin_dir = Path(sys.executable).parent
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -350,26 +353,82 @@ def test_a_campaign_through_a_real_dask_scheduler_and_two_workers(serial, tmp_pa
         )
     ]
     try:
-        for _ in range(2):
+        for _ in range(workers):
             procs.append(
                 subprocess.Popen(
                     [bin_dir / "dask", "worker", address, "--nworkers", "1", "--nthreads", "1", "--no-dashboard"],
                     **common,
                 )
             )
-        r = hil("sweep", str(campaign), "--out", str(tmp_path / "out"), "--scheduler", address, "--no-progress",
-                timeout=300)  # fmt: skip
-        assert r.returncode == exit_status(serial), r.stdout + r.stderr
-        assert f"on {address}" in r.stdout
+        yield address, procs[0]
     finally:
         for p in reversed(procs):
-            os.killpg(p.pid, signal.SIGTERM)
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGTERM)
         for p in procs:
             try:
                 p.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 os.killpg(p.pid, signal.SIGKILL)
+
+
+def test_a_campaign_through_a_real_dask_scheduler_and_two_workers(serial, tmp_path):
+    campaign = write_campaign(tmp_path / "c.toml", small())
+    with dask_processes() as (address, _):
+        r = hil("sweep", str(campaign), "--out", str(tmp_path / "out"), "--scheduler", address, "--no-progress",
+                timeout=300)  # fmt: skip
+    assert r.returncode == exit_status(serial), r.stdout + r.stderr
+    assert f"on {address}" in r.stdout
     assert deterministic(read_results(tmp_path / "out")) == serial
+
+
+def test_a_scheduler_lost_mid_campaign_is_an_error_and_the_runs_done_are_kept(tmp_path):
+    doc = {"scenario": {"duration_s": 8.0}, "axes": {"scenario.seed": {"start": 1, "stop": 10, "step": 1}}}
+    campaign = write_campaign(tmp_path / "c.toml", doc)
+    out = tmp_path / "out"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    with dask_processes() as (address, scheduler):
+        cmd = [sys.executable, "-m", "hil", "sweep", str(campaign), "--out", str(out), "--scheduler", address,
+               "--no-progress"]  # fmt: skip
+        p = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and p.poll() is None:  # kill the scheduler after the first row
+            if (out / CSV_NAME).exists() and (out / CSV_NAME).read_text().count("\n") >= 2:
+                break
+            time.sleep(0.05)
+        os.killpg(scheduler.pid, signal.SIGKILL)
+        _, stderr = p.communicate(timeout=120)
+    assert p.returncode == 2, stderr
+    assert "error: lost the Dask scheduler" in stderr and "--resume" in stderr and "Traceback" not in stderr
+    done = read_results(out).num_rows
+    assert 1 <= done < 10
+    r = hil("sweep", str(campaign), "--out", str(out), "--workers", "0", "--resume", "--no-progress", timeout=300)
+    assert r.returncode == 0 and f"{done} already done" in r.stdout, r.stdout + r.stderr
+    assert sorted(read_results(out).column("axis.scenario.seed").to_pylist()) == list(range(1, 11))
+
+
+def test_ctrl_c_on_a_local_cluster_stops_cleanly_and_keeps_the_rows(tmp_path):
+    doc = {"scenario": {"duration_s": 8.0}, "axes": {"scenario.seed": {"start": 1, "stop": 20, "step": 1}}}
+    campaign = write_campaign(tmp_path / "c.toml", doc)
+    out = tmp_path / "out"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    cmd = [sys.executable, "-m", "hil", "sweep", str(campaign), "--out", str(out), "--workers", "2", "--no-progress"]
+    p = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                         start_new_session=True)  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and p.poll() is None:
+            if (out / CSV_NAME).exists() and (out / CSV_NAME).read_text().count("\n") >= 2:
+                break
+            time.sleep(0.05)
+        os.killpg(p.pid, signal.SIGINT)  # what Ctrl-C in a terminal does: every process of the group
+        output, _ = p.communicate(timeout=120)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)
+    assert p.returncode == 130 and "error: interrupted" in output, output
+    assert "Traceback" not in output and "KeyboardInterrupt" not in output, output
+    assert 1 <= read_results(out).num_rows < 20
 
 
 def test_a_killed_campaign_resumes_to_the_results_of_an_uninterrupted_one(serial, tmp_path):

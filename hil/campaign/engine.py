@@ -11,9 +11,12 @@ kills the thread that hangs), and it becomes a row with its error.
 
 from __future__ import annotations
 
+import asyncio
+import concurrent.futures
 import contextlib
 import logging
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -22,7 +25,7 @@ from pathlib import Path
 
 from hil.campaign.figures import FIGURES
 from hil.campaign.run import ERROR, OK, TIMEOUT, run_one
-from hil.campaign.spec import Campaign, RunSpec, package_version
+from hil.campaign.spec import Campaign, RunSpec, package_version, verdicts
 from hil.campaign.store import Results, axis_cell, columns_of, figure_cell
 from hil.errors import UserError
 
@@ -75,9 +78,9 @@ def judge(campaign: Campaign, spec: RunSpec, result: dict) -> dict:
     kinds = dict(columns_of(campaign))
     row.update({f"axis.{p}": axis_cell(v, kinds[f"axis.{p}"]) for p, v in spec.axes.items()})
     row.update({n: figure_cell(n, v) for n, v in figures.items() if n in FIGURES})
-    verdicts = {c.name: status == OK and c.passes(row.get(c.figure)) for c in campaign.criteria}
-    row.update({f"pass.{n}": ok for n, ok in verdicts.items()})
-    row["passed"] = status == OK and all(verdicts.values())
+    judged = verdicts(campaign.criteria, status == OK, row.get)
+    row.update({f"pass.{n}": ok for n, ok in judged.items()})
+    row["passed"] = status == OK and all(judged.values())
     return row
 
 
@@ -164,26 +167,39 @@ def _on_cluster(todo: list[RunSpec], run, client, grace_s: float | None) -> Iter
     queue = list(reversed(todo))
     pending: dict = {}  # future -> (spec, deadline)
     while queue or pending:
-        window = _threads(client, wait_for_one=not pending)
-        while queue and len(pending) < window:
-            spec = queue.pop()
-            future = client.submit(_worker_run, run, spec, key=f"hil-run-{spec.key}-{time.time_ns()}", pure=False)
-            limit = spec.time_limit_s + (grace_s if grace_s is not None else 30.0 + 0.25 * spec.time_limit_s)
-            pending[future] = (spec, time.monotonic() + limit)
-        with contextlib.suppress(TimeoutError):
-            wait(list(pending), timeout=POLL_S, return_when="FIRST_COMPLETED")
+        try:
+            window = _threads(client, wait_for_one=not pending)
+            while queue and len(pending) < window:
+                spec = queue.pop()
+                future = client.submit(_worker_run, run, spec, key=f"hil-run-{spec.key}-{time.time_ns()}", pure=False)
+                limit = spec.time_limit_s + (grace_s if grace_s is not None else 30.0 + 0.25 * spec.time_limit_s)
+                pending[future] = (spec, time.monotonic() + limit)
+            with contextlib.suppress(TimeoutError):
+                wait(list(pending), timeout=POLL_S, return_when="FIRST_COMPLETED")
+        except (OSError, asyncio.CancelledError, concurrent.futures.CancelledError) as err:  # the scheduler, gone
+            raise _lost(client, err) from None
         for future in [f for f in pending if f.done()]:
             spec, _ = pending.pop(future)
-            yield spec, _collect(future, spec)
+            yield spec, _collect(future, spec, client)
         now = time.monotonic()
         for future in [f for f, (_, deadline) in pending.items() if now > deadline]:
             spec, _ = pending.pop(future)
             yield spec, _hung(client, future, spec)
 
 
-def _collect(future, spec: RunSpec) -> dict:
+def _lost(client, err: BaseException) -> UserError:
+    where = getattr(client.scheduler, "address", "the scheduler")
+    return UserError(
+        f"lost the Dask scheduler ({where}: {type(err).__name__} {err}); the runs done are in the results: "
+        "--resume goes on with a scheduler again"
+    )
+
+
+def _collect(future, spec: RunSpec, client) -> dict:
     if future.status == "finished":
         return future.result()
+    if future.status == "cancelled":  # not by us (a hung run is popped before): the scheduler went away
+        raise _lost(client, asyncio.CancelledError("the run was cancelled"))
     try:
         future.result()
     except Exception as err:  # the worker died under it (KilledWorker), or it was lost
@@ -260,6 +276,23 @@ def _quiet_plugin():
 
 
 @contextlib.contextmanager
+def _spawned_deaf_to_ctrl_c():
+    """Worker processes started in here ignore SIGINT (an ignored signal stays
+    ignored across exec, and Python then installs no handler for it): Ctrl-C in
+    the terminal reaches every process of its group, and the client alone should
+    stop, closing the cluster, instead of each worker printing a traceback."""
+    try:
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    except ValueError:  # not the main thread: leave it
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+@contextlib.contextmanager
 def cluster(workers: int | None, scheduler: str | None):
     """A Dask client: to the scheduler at ``scheduler``, else to a LocalCluster
     of ``workers`` processes of one thread (default: one per core)."""
@@ -275,11 +308,10 @@ def cluster(workers: int | None, scheduler: str | None):
             yield client
         return
     n = workers or os.cpu_count() or 1
-    with (
-        LocalCluster(
+    with _spawned_deaf_to_ctrl_c():
+        local = LocalCluster(
             n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=logging.ERROR
-        ) as local,
-        Client(local) as client,
-    ):
+        )
+    with local, Client(local) as client:
         client.register_plugin(_quiet_plugin(), name="hil-quiet-runs")
         yield client

@@ -31,7 +31,7 @@ import pyarrow as pa
 from hil.campaign.figures import FIGURES
 from hil.campaign.run import OK
 from hil.campaign.spec import Axis, Campaign, Criterion, RunSpec
-from hil.campaign.store import CAMPAIGN_NAME, CSV_NAME, load_stored_campaign, read_results
+from hil.campaign.store import CAMPAIGN_NAME, load_stored_campaign, read_results
 from hil.errors import UserError
 
 REPORT_DIR, PAGE_NAME, FAILED_DIR = "report", "index.html", "failed"
@@ -68,29 +68,20 @@ def write_report(out: str | Path) -> list[Path]:
     out = Path(out)
     if not out.is_dir():
         raise UserError(f"{out}: no such directory (the --out of `hil sweep`)")
-    table = _read(out)
+    table = read_results(out)
     table = table.take(np.argsort(table.column("index").to_numpy(), kind="stable"))
     campaign, why = _campaign(out)
     results = _Results(out, _fresh_folder(out / REPORT_DIR), table, campaign, why)
     sections, paths = [_header(results)], []
     if table.num_rows:
-        for section in (_heatmaps, _histograms, _worst, _replays):
-            text, written = section(results)
-            sections.append(text)
-            paths += written
+        with _plain_text():
+            for section in (_heatmaps, _histograms, _worst, _replays):
+                text, written = section(results)
+                sections.append(text)
+                paths += written
     page = results.folder / PAGE_NAME
     page.write_text(_page(f"Campaign {_name(results)}", "\n".join(sections)))
     return [page, *paths]
-
-
-def _read(out: Path) -> pa.Table:
-    try:
-        return read_results(out)
-    except pa.ArrowInvalid as err:
-        raise UserError(
-            f"{out / CSV_NAME} does not read: {err}. A campaign killed while it wrote a row leaves "
-            "that row cut short: `hil sweep CAMPAIGN.toml --out DIR --resume` drops it and goes on"
-        ) from None
 
 
 def _campaign(out: Path) -> tuple[Campaign | None, str]:
@@ -547,6 +538,15 @@ def _page(title: str, body: str) -> str:
         f'<!DOCTYPE html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n<title>{_e(title)}</title>\n'
         f"<style>{_STYLE}</style>\n</head>\n<body>\n{body}\n<script>{_COUNT_IMAGES}</script>\n</body>\n</html>\n"
     )
+
+
+def _plain_text():
+    """Labels as they are: an axis value with a ``$`` in it is text, not a formula for mathtext."""
+    try:
+        import matplotlib
+    except ImportError as err:
+        raise UserError("the report needs matplotlib: pip install 'hil[sweep]'") from err
+    return matplotlib.rc_context({"text.parse_math": False})
 
 
 def _figure_of(width_in: float, height_in: float):

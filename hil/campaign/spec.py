@@ -63,7 +63,9 @@ from plant.faults import parse_fault
 from plant.scenario import load_scenario, scenario_from_dict, scenario_to_dict
 
 RUN_KINDS = ("closed_loop", "empty")
-MAX_RUNS = 10_000_000  #: a product past this is a typo, not a campaign
+#: A product past this is a typo, not a campaign: each run resolved takes about
+#: 3.5 KB and 0.5 ms before the first starts (README, "Campaigns").
+MAX_RUNS = 1_000_000
 MAX_TIME_LIMIT_S = 86_400.0
 _TOP = {"name", "time_limit_s", "seed", "run", "scenario", "controller", "axes", "derived", "criteria"}
 _FUNCTIONS = {"sqrt": math.sqrt, "min": min, "max": max, "abs": abs, "round": round}
@@ -91,6 +93,12 @@ class Criterion:
     def describe(self) -> str:
         parts = [f">= {self.min:g}" if self.min is not None else "", f"<= {self.max:g}" if self.max is not None else ""]
         return f"{self.figure} " + " and ".join(p for p in parts if p)
+
+
+def verdicts(criteria, ok: bool, figure_of) -> dict[str, bool]:
+    """Each criterion's verdict on a run: only a run that finished (``ok``) can
+    pass; ``figure_of(name)`` gives its figures."""
+    return {c.name: ok and c.passes(figure_of(c.figure)) for c in criteria}
 
 
 @dataclass(frozen=True)
@@ -287,10 +295,13 @@ def _flatten(table: dict, prefix: str) -> dict:
     out = {}
     for k, v in table.items():
         path = f"{prefix}.{k}" if prefix else k
-        if isinstance(v, dict) and not (set(v) & (_RANGE | _SAMPLES | {"values"})):
-            out.update(_flatten(v, path))
-        else:
-            out[path] = v
+        found = (
+            _flatten(v, path) if isinstance(v, dict) and not (set(v) & (_RANGE | _SAMPLES | {"values"})) else {path: v}
+        )
+        for p, spec in found.items():
+            if p in out:  # "a.b" = [...] and a.b = [...] are two keys to TOML, one path to us
+                raise ConfigError(f"axes.{p} is given twice (once as a quoted key, once dotted)")
+            out[p] = spec
     return out
 
 
@@ -337,8 +348,10 @@ def _derived(table: dict, axes: tuple[Axis, ...]) -> dict:
             raise ConfigError(f"derived.{path} is an axis too: one or the other")
         try:
             used |= {n.id for n in ast.walk(ast.parse(expression, mode="eval")) if isinstance(n, ast.Name)}
-        except SyntaxError as err:
-            raise ConfigError(f"derived.{path} = {expression!r}: {err.msg}") from None
+        except (SyntaxError, RecursionError, ValueError, MemoryError) as err:
+            raise ConfigError(
+                f"derived.{path} = {expression[:80]!r}: not an expression ({type(err).__name__})"
+            ) from None
     for axis in axes:  # its values would all make the same run
         if _is_variable(axis.path) and axis.path not in used:
             raise ConfigError(f"axes.{axis.path} is a variable no [derived] key uses: it would change nothing")
@@ -346,13 +359,14 @@ def _derived(table: dict, axes: tuple[Axis, ...]) -> dict:
 
 
 def _evaluate(path: str, expression: str, variables: dict, where: str):
-    from simpleeval import InvalidExpression, simple_eval
+    from simpleeval import simple_eval
 
     try:
         value = simple_eval(expression, names=variables, functions=_FUNCTIONS)
-    except (InvalidExpression, SyntaxError, ArithmeticError, TypeError, ValueError) as err:
-        raise ConfigError(f"derived.{path} = {expression!r} at {where}: {err}") from None
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        finite = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    except (Exception, RecursionError) as err:  # whatever the expression does wrong is the file's mistake
+        raise ConfigError(f"derived.{path} = {expression!r} at {where}: {type(err).__name__}: {err}") from None
+    if not finite:
         raise ConfigError(f"derived.{path} = {expression!r} at {where} is {value!r}, not a finite number")
     return value
 
@@ -368,15 +382,17 @@ def _range(spec: dict, where: str) -> list:
         if isinstance(num, bool) or not isinstance(num, int) or not 1 <= num <= MAX_RUNS:
             raise ConfigError(f"{where}.num must be an integer in 1..{MAX_RUNS}, got {num!r}")
         values = np.linspace(start, stop, num)
+        integers = integers and bool(np.all(values == np.round(values)))
     else:
         step = _number(spec["step"], f"{where}.step", -1e12, 1e12)
         if step == 0 or (stop - start) / step < 0:
             raise ConfigError(f"{where}.step must be non-zero and go from start towards stop")
-        n = math.floor((stop - start) / step + 1e-9) + 1  # stop included when a step lands on it
-        if n > MAX_RUNS:
-            raise ConfigError(f"{where} has {n} values, more than {MAX_RUNS}")
+        count = (stop - start) / step + 1e-9
+        if count >= MAX_RUNS:
+            raise ConfigError(f"{where} has more than {MAX_RUNS} values")
+        n = math.floor(count) + 1  # stop included when a step lands on it
         values = start + step * np.arange(n)
-    if integers and "num" not in spec:
+    if integers:
         return [int(round(v)) for v in values]
     return [round(float(v), 12) for v in values]  # 0.1 * 3 is 0.30000000000000004
 
@@ -402,7 +418,7 @@ def _criterion(name: str, spec) -> Criterion:
         raise ConfigError(f"{where} must be a table {{figure, min and/or max}}")
     check_keys(spec, {"figure", "min", "max"}, where)
     figure = spec.get("figure")
-    if figure not in FIGURES:
+    if not isinstance(figure, str) or figure not in FIGURES:
         raise ConfigError(f"{where}.figure must be one of {', '.join(FIGURES)}, got {figure!r}")
     if "min" not in spec and "max" not in spec:
         raise ConfigError(f"{where} needs min or max")

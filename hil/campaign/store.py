@@ -7,11 +7,12 @@ campaign loses at most the runs in flight:
     DIR/results.csv              one row per run, appended and flushed as each finishes
     DIR/results.parquet/part-*   the same rows as Parquet, a part every FLUSH_ROWS rows
                                  or FLUSH_S seconds, each written whole (temp file, rename),
-                                 made one part when the campaign ends
+                                 made one part of every run when the campaign ends
 
-The CSV is the journal: opening the directory again puts every row that it has
-and the Parquet parts lack into a new part (a campaign killed between two
-parts), and drops a last line cut short by the kill.
+The CSV is the journal: a resume drops a last line cut short by a kill, judges
+the rows again by the campaign's criteria (their limits may have changed), and
+makes the Parquet folder anew from it. A run appears once per attempt in the
+CSV; readers take its last row.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import csv
 import json
 import math
 import os
+import shutil
 import time
 from pathlib import Path
 
@@ -34,7 +36,7 @@ from hil.errors import UserError
 FLUSH_ROWS = 500
 FLUSH_S = 30.0
 CSV_NAME, PARQUET_NAME, COLUMNS_NAME = "results.csv", "results.parquet", "columns.json"
-CAMPAIGN_NAME, ORIGIN_NAME = "campaign.toml", "campaign.json"
+CAMPAIGN_NAME, ORIGIN_NAME, LOCK_NAME = "campaign.toml", "campaign.json", ".lock"
 _TYPES = {"string": pa.string(), "int": pa.int64(), "float": pa.float64(), "bool": pa.bool_()}
 
 
@@ -83,7 +85,8 @@ def figure_cell(name: str, value) -> object:
 
 
 class Results:
-    """The results directory of one campaign, open for appending."""
+    """The results directory of one campaign, open for appending; one campaign
+    at a time holds it (a lock file, released when the process ends)."""
 
     def __init__(self, out: Path, campaign: Campaign, resume: bool) -> None:
         self.out = Path(out)
@@ -95,28 +98,32 @@ class Results:
         if have and not resume:
             raise UserError(f"{self.out} already holds results: --resume to go on with them, or another --out")
         self.out.mkdir(parents=True, exist_ok=True)
-        if have:
-            stored = json.loads((self.out / COLUMNS_NAME).read_text()) if (self.out / COLUMNS_NAME).exists() else None
-            if stored is None or [tuple(c) for c in stored] != self.columns:
-                raise UserError(
-                    f"{self.out} holds the results of a campaign with other axes or criteria: "
-                    "resume only the same campaign (values may change, axes and criteria not), or use another --out"
-                )
+        self._lock = _lock(self.out)
+        if have and _stored_columns(self.out) != self.columns:
+            raise UserError(
+                f"{self.out} holds the results of a campaign with other axes or criteria: resume only the same "
+                "campaign (axis values and criteria limits may change, axes and criterion names not), or another --out"
+            )
         (self.out / COLUMNS_NAME).write_text(json.dumps(self.columns) + "\n")
         (self.out / CAMPAIGN_NAME).write_text(campaign.source)
         (self.out / ORIGIN_NAME).write_text(json.dumps({"base_dir": str(Path(campaign.base_dir).resolve())}) + "\n")
-        self.keys = repair(self.out) if have else set()
-        new = not (self.out / CSV_NAME).exists()
+        #: keys of the runs that finished: a run that raised or timed out runs again on a resume
+        self.keys: set[str] = set()
+        if have:
+            table = repair(self.out, campaign)
+            self.keys = {k for k, st in zip(table.column("key").to_pylist(), table.column("status").to_pylist())
+                         if st == "ok"}  # fmt: skip
         self._csv = open(self.out / CSV_NAME, "a", newline="")
         self._writer = csv.writer(self._csv)
-        if new:
+        if self._csv.tell() == 0:
             self._writer.writerow([n for n, _ in self.columns])
             self._csv.flush()
 
     def append(self, row: dict) -> None:
         self._writer.writerow([_csv_cell(row.get(n)) for n, _ in self.columns])
         self._csv.flush()  # in the kernel's hands now: a killed process loses nothing written
-        self.keys.add(row["key"])
+        if row.get("status") == "ok":
+            self.keys.add(row["key"])
         self._pending.append(row)
         if len(self._pending) >= FLUSH_ROWS or time.monotonic() - self._last_flush >= FLUSH_S:
             self.flush()
@@ -130,7 +137,8 @@ class Results:
     def close(self) -> None:
         self.flush()
         self._csv.close()
-        _compact(self.out)
+        _rebuild_parquet(self.out, _read_csv(self.out))  # one part, the journal's rows, each key once
+        self._lock.close()
 
     def __enter__(self) -> Results:
         return self
@@ -139,55 +147,125 @@ class Results:
         self.close()
 
 
+def _lock(out: Path):
+    """Hold ``out`` for this process: two campaigns appending to one journal would interleave their rows."""
+    import fcntl
+
+    fh = open(out / LOCK_NAME, "w")
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fh.close()
+        raise UserError(f"{out} is in use by another `hil sweep`: wait for it, or use another --out") from None
+    return fh
+
+
 def load_stored_campaign(out: Path) -> Campaign:
     """The campaign a results directory was made by, its relative paths
     (a base scenario file) resolved where the original file was."""
     from hil.campaign.spec import load_campaign
 
     base = None
-    if (Path(out) / ORIGIN_NAME).exists():
-        base = Path(json.loads((Path(out) / ORIGIN_NAME).read_text())["base_dir"])
+    origin = Path(out) / ORIGIN_NAME
+    if origin.exists():
+        try:
+            base = Path(json.loads(origin.read_text())["base_dir"])
+        except (ValueError, KeyError, TypeError):
+            base = None  # then relative to the results: the report says what does not resolve
     return load_campaign(Path(out) / CAMPAIGN_NAME, base)
 
 
 def read_results(out: Path) -> pa.Table:
-    """Every row of a results directory, typed (the CSV journal, so that a
-    campaign killed between two Parquet parts is read whole too)."""
+    """Every run of a results directory, typed, each key once (its last row:
+    a run retried on a resume replaces the one that failed). From the CSV
+    journal, so that a campaign killed between two Parquet parts is read whole too."""
     out = Path(out)
     if not (out / CSV_NAME).exists() or not (out / COLUMNS_NAME).exists():
         raise UserError(f"{out} holds no campaign results (no {CSV_NAME} and {COLUMNS_NAME})")
     return _read_csv(out)
 
 
-def repair(out: Path) -> set[str]:
-    """Bring the Parquet parts level with the CSV journal; the keys of every row."""
+def repair(out: Path, campaign: Campaign | None = None) -> pa.Table:
+    """After a kill, or before a resume: drop a line the kill cut, judge the
+    rows by ``campaign``'s criteria (their limits may have changed), and make
+    the Parquet folder the journal's rows again. The rows, each key once."""
     _drop_cut_line(out / CSV_NAME)
-    rows = _read_csv(out)
-    keys = rows.column("key").to_pylist()
-    parts = sorted((out / PARQUET_NAME).glob("part-*.parquet")) if (out / PARQUET_NAME).exists() else []
-    stored: set[str] = set()
-    for part in parts:
-        stored.update(pq.read_table(part, columns=["key"]).column("key").to_pylist())
-    missing = [i for i, k in enumerate(keys) if k not in stored]
-    if missing:
-        _write_part(out, rows.take(missing))
-    return set(keys)
+    table = _read_csv(out)
+    if campaign is not None and campaign.criteria:
+        table = _rejudge(out, table, campaign)
+    _rebuild_parquet(out, table)
+    return table
+
+
+def _rejudge(out: Path, table: pa.Table, campaign: Campaign) -> pa.Table:
+    from hil.campaign.spec import verdicts
+
+    rows = table.to_pylist()
+    changed = False
+    for row in rows:
+        judged = verdicts(campaign.criteria, row["status"] == "ok", row.get)
+        new = {f"pass.{n}": ok for n, ok in judged.items()}
+        new["passed"] = row["status"] == "ok" and all(judged.values())
+        changed |= any(row[k] != v for k, v in new.items())
+        row.update(new)
+    if not changed:
+        return table
+    columns = [tuple(c) for c in json.loads((out / COLUMNS_NAME).read_text())]
+    tmp = out / f".{CSV_NAME}.tmp"
+    with open(tmp, "w", newline="") as fh:  # the journal rewritten whole, then swapped in
+        writer = csv.writer(fh)
+        writer.writerow([n for n, _ in columns])
+        for row in rows:
+            writer.writerow([_csv_cell(row.get(n)) for n, _ in columns])
+    os.replace(tmp, out / CSV_NAME)
+    return pa.Table.from_pylist(rows, schema=table.schema)
+
+
+def _stored_columns(out: Path) -> list[tuple[str, str]]:
+    path = out / COLUMNS_NAME
+    try:
+        stored = json.loads(path.read_text())
+        columns = [(str(n), str(t)) for n, t in stored]
+        if not all(t in _TYPES for _, t in columns):
+            raise ValueError("unknown column type")
+        return columns
+    except (OSError, ValueError, TypeError) as err:
+        raise UserError(f"{path} is damaged ({err}): the results cannot be read; use another --out") from None
 
 
 def _read_csv(out: Path) -> pa.Table:
-    columns = [tuple(c) for c in json.loads((out / COLUMNS_NAME).read_text())]
+    columns = _stored_columns(out)
     types = {n: _TYPES[t] for n, t in columns}
-    table = pa_csv.read_csv(
-        out / CSV_NAME,
-        convert_options=pa_csv.ConvertOptions(
-            column_types=types,
-            null_values=[""],
-            true_values=["true"],
-            false_values=["false"],
-            strings_can_be_null=False,
-        ),
-    )
-    return table.select([n for n, _ in columns]).cast(pa.schema([(n, types[n]) for n, _ in columns]))
+    schema = pa.schema([(n, types[n]) for n, _ in columns])
+    path = out / CSV_NAME
+    if path.stat().st_size == 0:  # killed before its header was written
+        return schema.empty_table()
+    try:
+        table = pa_csv.read_csv(
+            path,
+            convert_options=pa_csv.ConvertOptions(
+                column_types=types,
+                null_values=[""],
+                true_values=["true"],
+                false_values=["false"],
+                strings_can_be_null=False,
+            ),
+        )
+        table = table.select([n for n, _ in columns]).cast(schema)
+    except (pa.ArrowInvalid, KeyError) as err:
+        raise UserError(
+            f"{path} does not read ({err}). A line cut by a kill is dropped by `hil sweep ... --resume`; "
+            "other damage (two campaigns writing one directory?) needs another --out"
+        ) from None
+    return _last_per_key(table)
+
+
+def _last_per_key(table: pa.Table) -> pa.Table:
+    keys = table.column("key").to_pylist()
+    last = {k: i for i, k in enumerate(keys)}
+    if len(last) == len(keys):
+        return table
+    return table.take(sorted(last.values()))
 
 
 def _drop_cut_line(path: Path) -> None:
@@ -198,29 +276,35 @@ def _drop_cut_line(path: Path) -> None:
             fh.truncate(data.rfind(b"\n") + 1)
 
 
-def _compact(out: Path) -> None:
-    """One part for a finished (or stopped) campaign instead of one per flush.
-    A kill in the middle leaves the CSV journal, from which a resume repairs."""
-    folder = out / PARQUET_NAME
-    parts = sorted(folder.glob("part-*.parquet")) if folder.exists() else []
-    if len(parts) < 2:
-        return
-    table = pa.concat_tables(pq.read_table(p) for p in parts)
-    tmp = folder / ".compact.tmp"
-    pq.write_table(table, tmp)
-    for p in parts:
-        p.unlink()
-    os.replace(tmp, folder / "part-00000.parquet")
+def _parts(folder: Path) -> list[Path]:
+    return sorted(folder.glob("part-*.parquet")) if folder.exists() else []
 
 
 def _write_part(out: Path, table: pa.Table) -> None:
+    """A new part, numbered after the last (never over one): a reader never sees half a part."""
     folder = out / PARQUET_NAME
     folder.mkdir(exist_ok=True)
-    n = len(list(folder.glob("part-*.parquet")))
+    parts = _parts(folder)
+    n = int(parts[-1].stem.split("-")[1]) + 1 if parts else 0
     final = folder / f"part-{n:05d}.parquet"
     tmp = folder / f".{final.name}.tmp"
     pq.write_table(table, tmp)
-    os.replace(tmp, final)  # a reader never sees half a part
+    os.replace(tmp, final)
+
+
+def _rebuild_parquet(out: Path, table: pa.Table) -> None:
+    """The Parquet folder made anew from ``table``, as one part: written beside
+    the old folder and swapped in. A kill in between leaves the old folder or
+    none, never a mix; the next repair makes it again from the journal."""
+    folder, new, old = out / PARQUET_NAME, out / f".{PARQUET_NAME}.new", out / f".{PARQUET_NAME}.old"
+    shutil.rmtree(new, ignore_errors=True)
+    new.mkdir()
+    pq.write_table(table, new / "part-00000.parquet")
+    shutil.rmtree(old, ignore_errors=True)
+    if folder.exists():
+        os.replace(folder, old)
+    os.replace(new, folder)
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def _csv_cell(value) -> str:

@@ -33,7 +33,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         "--workers",
         type=int,
         metavar="N",
-        help="worker processes of the embedded local cluster (default: one per core; 0: serially in this process)",
+        help="worker processes of the embedded local cluster (default: one per core; 0: serially in this "
+        "process, where a run stuck outside its loop is not stopped)",
     )
     p.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler, e.g. tcp://HOST:8786")
     p.add_argument("--resume", action="store_true", help="go on with the results in DIR: run only what they lack")
@@ -43,6 +44,10 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.campaign == "report":
+        extra = [o for o, v in (("--out", args.out), ("--workers", args.workers), ("--scheduler", args.scheduler),
+                                ("--resume", args.resume)) if v not in (None, False)]  # fmt: skip
+        if extra:
+            raise UserError(f"hil sweep report DIR takes no {', '.join(extra)}: the results directory is DIR")
         return _report(args)
     if args.dir is not None:
         raise UserError(f"unexpected argument {args.dir}: the results directory goes after --out")
@@ -61,7 +66,9 @@ def run(args: argparse.Namespace) -> int:
     if not (args.resume and args.out.is_dir()):
         make_output_dir(args.out, "--out")
     quiet_runs()  # their log lines would tear the progress bar apart
-    print(f"campaign {campaign.name}: {campaign.n_runs} runs, results in {args.out}")
+    print(f"campaign {campaign.name}: {campaign.n_runs} runs, results in {args.out}", flush=True)
+    if campaign.n_runs > 10_000:  # resolving them takes a while (about 0.5 ms a run) before the first starts
+        print(f"resolving and checking {campaign.n_runs} runs ...", flush=True)
     if args.workers == 0:
         tally = run_campaign(campaign, args.out, resume=args.resume, progress=not args.no_progress)
     else:
@@ -93,7 +100,19 @@ def _report(args: argparse.Namespace) -> int:
 
 
 def _quiet_dask() -> None:
-    """Dask logs every worker's start and stop at INFO, each of its loggers set on its own."""
+    """Dask logs every worker's start and stop at INFO, each of its loggers set
+    on its own; and its errors (a scheduler gone) with a traceback each, where
+    the message says it and ``error:`` says what to do."""
     for name in list(logging.root.manager.loggerDict):
         if name == "distributed" or name.startswith("distributed."):
             logging.getLogger(name).setLevel(logging.WARNING)
+    for handler in logging.getLogger().handlers:
+        if not any(isinstance(f, _NoDaskTracebacks) for f in handler.filters):
+            handler.addFilter(_NoDaskTracebacks())
+
+
+class _NoDaskTracebacks(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.name.startswith("distributed"):
+            record.exc_info, record.exc_text = None, None
+        return True
