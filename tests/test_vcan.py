@@ -124,8 +124,11 @@ def test_garbage_on_the_bus_does_not_disturb_the_loop(vcan0, tmp_path):
     assert summary["rms_eyL_error_m"] < 0.01
 
 
-# Random IDs, lengths and payloads, and our own IDs with bad CRCs: bursts of 10
-# frames every 10 ms (1000 frames/s, an eighth of a 500 kbit/s bus). In the VM
+# Random IDs, lengths and payloads, and our own IDs with bad CRCs (made sure of:
+# a random CRC is right one time in 256, and in the VM's minutes of wall time a
+# forged frame with a right CRC and a fitting counter once got through and moved
+# the car, rms 0.12 m, with the host loaded): bursts of 10 frames every 10 ms
+# (1000 frames/s, an eighth of a 500 kbit/s bus). In the VM
 # Python runs about 20 times slower than on the host: at 2000 frames/s, with the
 # host's cores busy as well, the kernel once dropped a SIM_STEP from the
 # controller's full receive queue (one lost command). A flood beyond the bus's
@@ -133,15 +136,25 @@ def test_garbage_on_the_bus_does_not_disturb_the_loop(vcan0, tmp_path):
 # the controller under 2000 random frames a period.
 FLOOD = """
 import random, sys, time, can
+from hil.wire import e2e
+from hil.wire.matrix import CanMatrix
+ours = {e.frame_id: e.data_id for e in CanMatrix().by_name.values()}
 bus = can.Bus(interface="socketcan", channel=sys.argv[1])
 rng = random.Random(7)
-ids = [0x100, 0x120, 0x130, 0x140, 0x150, 0x180, 0x7F0]
 while True:
     for _ in range(10):
-        fid = rng.choice(ids) if rng.random() < 0.5 else rng.randrange(0x800)
-        data = bytes(rng.randrange(256) for _ in range(rng.randrange(9)))
+        if rng.random() < 0.5:  # one of our IDs, 8 bytes, and never the right CRC by chance
+            fid = rng.choice(sorted(ours))
+            data = bytearray(rng.randrange(256) for _ in range(8))
+            if e2e.crc_ok(data, ours[fid]):
+                data[0] ^= 0x01
+        else:
+            fid = rng.randrange(0x800)
+            if fid in ours:
+                continue
+            data = bytes(rng.randrange(256) for _ in range(rng.randrange(9)))
         try:
-            bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+            bus.send(can.Message(arbitration_id=fid, data=bytes(data), is_extended_id=False))
         except can.CanError:
             pass
     time.sleep(0.01)
