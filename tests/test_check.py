@@ -76,3 +76,21 @@ def test_hil_run_refuses_a_diverging_configuration_unless_told_and_then_warns(tm
     assert r.returncode == 0 and "WARNING" in r.stderr and "stability check" in r.stderr
     r = hil("run", *bus)  # the default: checked, and it passes
     assert r.returncode == 0 and "stability check passed at 5, 17, 28, 40 m/s" in r.stderr
+
+
+def test_the_envelope_campaign_drives_the_envelope_hil_check_takes_its_corners_from():
+    """One definition (hil/control/envelope.py): the campaign file is held to it."""
+    from hil.campaign.spec import load_campaign
+    from hil.control.envelope import ENVELOPE, tightest_curvature
+
+    campaign = load_campaign(ROOT / "campaigns" / "envelope.toml")
+    axes = {a.path: a.values for a in campaign.axes}
+    assert min(axes["v"]) == ENVELOPE.speed_min_mps and max(axes["v"]) == ENVELOPE.speed_max_mps
+    assert set(axes["scenario.requests[0].duration_s"]) == set(ENVELOPE.lane_change_s)
+    assert {s * 10 for s in axes["scenario.camera.latency_steps"]} == {1e3 * t for t in ENVELOPE.camera_latency_s}
+    assert set(axes["scenario.model"]) == {"linear", "nonlinear"}
+    runs = campaign.runs()
+    assert {abs(r.scenario["requests"][0]["target_m"]) for r in runs} == {ENVELOPE.lane_change_m}
+    for r in runs:  # the tightest bend at each speed is the envelope's
+        if r.axes["bend"] == 1.0:
+            assert r.scenario["road"][1]["curvature_1pm"] == pytest.approx(tightest_curvature(r.axes["v"]))

@@ -3,7 +3,7 @@
 At each speed of the schedule: the spectral radius of the MPC's unconstrained
 closed loop (hil/control/stability.py), the actuator dead time it tolerates,
 and three constrained closed-loop runs on the linear model from the
-envelope's worst corners, through the real MPC, its limits and the controller's
+envelope's worst corners (hil/control/envelope.py), through the real MPC, its limits and the controller's
 request shaping:
 
     offset       the car 1.5 m off the lane centre, heading 0.05 rad further away
@@ -25,19 +25,14 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from hil.config.settings import ControllerConfig
+from hil.control.envelope import ENVELOPE, tightest_curvature
 from hil.control.mpc import MpcConfig
 from hil.control.reference import LateralProfile, Manoeuvre
 from hil.control.shaping import SteerLimits, road_angle, shape
 from hil.control.stability import closed_loop, spectral_radius, tolerated_dead_steps, unconstrained_law
 from hil.tools.closed_loop import Experiment, build_mpc, simulate
 
-#: The envelope's corners (issue "Stable wherever it may drive", item 1).
-OFFSET_M = 1.5
-HEADING_RAD = 0.05
-A_LAT_MAX_MPS2 = 3.0
 BEND_STEER_SHARE = 0.9  #: the tightest bend takes at most this share of the angle limit
-LANE_CHANGE_M = 3.5
-LANE_CHANGE_S = 3.0
 
 RHO_MAX = 1.0 - 1e-6  #: a spectral radius at 1 is an integrator left open, not convergence
 DIVERGED_M = 3.5  #: beyond its reference by a lane's width: the car has left the road
@@ -129,7 +124,11 @@ def check_speed(config: ControllerConfig, speed_mps: float) -> SpeedCheck:
     law = unconstrained_law(mpc.qp)
     rho = spectral_radius(closed_loop(model, law))
     corners = (
-        _run("offset", replace(base, x0=(OFFSET_M, 0.0, HEADING_RAD, 0.0), duration_s=SETTLE_S), mpc_config),
+        _run(
+            "offset",
+            replace(base, x0=(ENVELOPE.offset_m, 0.0, ENVELOPE.heading_rad, 0.0), duration_s=SETTLE_S),
+            mpc_config,
+        ),  # fmt: skip
         _run("bend", replace(base, curvature_1pm=_tightest_bend(config, speed_mps), duration_s=SETTLE_S), mpc_config),
         _lane_change(base, config),
     )
@@ -143,7 +142,7 @@ def check(config: ControllerConfig, speeds=None) -> list[SpeedCheck]:
 
 def _tightest_bend(config: ControllerConfig, speed_mps: float) -> float:
     by_steer = BEND_STEER_SHARE * config.mpc.u_max_rad / road_angle(config.vehicle, speed_mps, 1.0)
-    return min(A_LAT_MAX_MPS2 / speed_mps**2, by_steer)
+    return min(tightest_curvature(speed_mps), by_steer)
 
 
 def _limits(mpc: MpcConfig) -> SteerLimits:
@@ -151,7 +150,8 @@ def _limits(mpc: MpcConfig) -> SteerLimits:
 
 
 def _lane_change(base: Experiment, config: ControllerConfig) -> Corner:
-    shaped = shape(LANE_CHANGE_M, LANE_CHANGE_S, 0.0, base.vx_mps, 0.0, config.vehicle, _limits(config.mpc))
+    quickest = ENVELOPE.lane_change_s[0]
+    shaped = shape(ENVELOPE.lane_change_m, quickest, 0.0, base.vx_mps, 0.0, config.vehicle, _limits(config.mpc))
     if shaped.refused:
         return Corner("lane_change", math.inf, math.inf, 0.0, "refused: the limits cannot follow it")
     start = 1.0
