@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from hil.control.presets import DEFAULT_PRESET
+from hil.control.presets import PRESETS as MPC_PRESETS
 from hil.control.reference import TargetFollower
 from hil.control.vehicle import PRESETS
 from hil.wire.codec import Codec
@@ -18,7 +20,7 @@ from hil.wire.matrix import CanMatrix
 from plant.eps import Eps
 from plant.faults import FaultInjector
 from plant.record import RunRecord
-from plant.report import fault_report
+from plant.report import TOLERANCE_RAD, fault_report
 from plant.road import Road
 from plant.scenario import Scenario
 from plant.sensors import Camera, ImuModel
@@ -39,6 +41,7 @@ class Emulator:
             self.vehicle = LinearVehicle(PRESETS[scenario.vehicle], scenario.lookahead_m, self.dt, road, v0)
         else:
             self.vehicle = NonlinearVehicle(self.dt, road, v0)
+        self.vehicle.place(scenario.initial_offset_m, scenario.initial_heading_rad)
         self.eps = Eps(scenario.eps, matrix["EPS_CMD"].cycle_ns, self.dt)
         rng = np.random.default_rng(scenario.seed)
         self.camera = Camera(scenario.camera, scenario.lookahead_m, rng)
@@ -49,6 +52,10 @@ class Emulator:
         self._target = (0.0, 1.0)
         self.k = 0
         self.record = RunRecord(keep_series, keep_log=keep_series or bool(scenario.faults))
+        # Until told the controller's own (hil/tools/pairing.py), commands are
+        # judged by the default preset's limits for this vehicle.
+        mpc, vehicle = MPC_PRESETS[DEFAULT_PRESET], PRESETS[scenario.vehicle]
+        self.record.watch_limits(lambda v: mpc.angle_limit_at(vehicle, v), mpc.du_max_rad, TOLERANCE_RAD)
         self.last_command: SteerCommand | None = None
 
     @property
@@ -106,7 +113,7 @@ class Emulator:
             self.eps.on_command(decoded, self.t_ns)
             if decoded.ok:
                 self.last_command = decoded.record
-                self.record.command(self.k, decoded.record, decoded.counter)
+                self.record.command(self.k, decoded.record, decoded.counter, self.scenario.speed_at(self.k * self.dt))
                 return "EPS_CMD"
         elif decoded.name == "CTRL_STATUS" and decoded.ok:
             self.record.status(decoded.record)

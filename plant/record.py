@@ -6,6 +6,7 @@ the plant node) tell it what happened; nothing here changes the run."""
 from __future__ import annotations
 
 import csv
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +38,9 @@ class RunRecord:
         self.max_abs_steer_rad = 0.0
         self.max_steer_step_rad = 0.0  #: between active commands of consecutive steps
         self.limit_violations = 0  #: commands beyond the limits given to :meth:`watch_limits`
-        self._limits: tuple[float, float] | None = None
+        #: (step, {"angle_rad" or "step_rad": value, "limit": "angle" or "rate"}) of each
+        self.violation_log: list[tuple[int, dict]] = []
+        self._limits: tuple[Callable[[float], float], float, float] | None = None
         self._previous: tuple[int, SteerCommand] | None = None
         self.cycle_us: list[int] = []  #: as the controller reports them in CTRL_STATUS
         self.response_us: list[int] = []  #: lock-step: from SIM_STEP sent to EPS_CMD received, as seen here
@@ -46,15 +49,20 @@ class RunRecord:
         self.active_status_frames = 0  #: CTRL_STATUS frames that said ACTIVE
         self.dropouts = 0  #: times the controller left ACTIVE after it had been
         self._was_active = False
+        self._limited = False  #: the last CTRL_STATUS said Limited
         self._misses_wire: int | None = None
+        #: The largest |error| while the controller did not say Limited: off
+        #: the reference without telling the driver it cannot follow.
+        self.max_unflagged_error_m = 0.0
+        self.final_error_m = 0.0  #: |error| at the last step
         self._command_step = 0
         self._err_sq = 0.0  # running figures, so a run without a kept series still has its summary
         self._err_max = 0.0
 
-    def watch_limits(self, u_max_rad: float, du_max_rad: float, tolerance_rad: float) -> None:
-        """Count every active command beyond ``u_max_rad``, or a step beyond
-        ``du_max_rad`` from the previous step's, by more than ``tolerance_rad``."""
-        self._limits = (u_max_rad + tolerance_rad, du_max_rad + tolerance_rad)
+    def watch_limits(self, angle_limit: Callable[[float], float], du_max_rad: float, tolerance_rad: float) -> None:
+        """Count every active command beyond ``angle_limit(speed)``, or a step
+        beyond ``du_max_rad`` from the previous step's, by more than ``tolerance_rad``."""
+        self._limits = (angle_limit, du_max_rad + tolerance_rad, tolerance_rad)
 
     # -- what happened ----------------------------------------------------------
 
@@ -64,8 +72,8 @@ class RunRecord:
     def received(self) -> None:
         self.frames_received += 1
 
-    def command(self, step: int, command: SteerCommand, counter: int) -> None:
-        """A valid EPS_CMD arrived in ``step``."""
+    def command(self, step: int, command: SteerCommand, counter: int, speed_mps: float) -> None:
+        """A valid EPS_CMD arrived in ``step``, the car at ``speed_mps``."""
         self.commands_received += 1
         if self._keep_log:
             self.command_log[step] = command
@@ -79,7 +87,15 @@ class RunRecord:
                 step_rad = abs(command.angle_rad - previous[1].angle_rad)
                 self.max_steer_step_rad = max(self.max_steer_step_rad, step_rad)
             if self._limits is not None:
-                self.limit_violations += abs(command.angle_rad) > self._limits[0] or step_rad > self._limits[1]
+                angle_limit, step_limit, tolerance = self._limits
+                beyond = False
+                if abs(command.angle_rad) > angle_limit(speed_mps) + tolerance:
+                    self.violation_log.append((step, {"angle_rad": command.angle_rad, "limit": "angle"}))
+                    beyond = True
+                if step_rad > step_limit:
+                    self.violation_log.append((step, {"step_rad": step_rad, "limit": "rate"}))
+                    beyond = True
+                self.limit_violations += beyond
         self._previous = (step, command)
 
     def status(self, status: ControllerStatus) -> None:
@@ -87,6 +103,7 @@ class RunRecord:
         if self._keep_log:
             self.status_log[self._command_step] = (int(status.state), status.reason, status.limited)
         self.limited_cycles += status.limited
+        self._limited = bool(status.limited)
         active = status.state == ControllerState.ACTIVE
         self.active_status_frames += active
         self.dropouts += self._was_active and not active
@@ -109,6 +126,9 @@ class RunRecord:
         err = row[2] - row[1]
         self._err_sq += err * err
         self._err_max = max(self._err_max, abs(err))
+        self.final_error_m = abs(err)
+        if not self._limited:
+            self.max_unflagged_error_m = max(self.max_unflagged_error_m, abs(err))
         if self._keep_series:
             self.rows.append(row)
 

@@ -3,12 +3,8 @@ the safe command came, what was sent meanwhile, and how control came back."""
 
 from __future__ import annotations
 
-from hil.control.presets import PAPER_CASES
 from hil.wire.frames import ControllerState
 
-#: The limits every command must respect (the paper's, as the controller's defaults).
-U_MAX_RAD = PAPER_CASES["A"].u_max_rad
-DU_MAX_RAD = PAPER_CASES["A"].du_max_rad
 TOLERANCE_RAD = 1.5e-6  # one step of EPS_CMD's resolution, plus rounding
 TAIL_S = 2.0  # observed after the fault ends, for recovery
 
@@ -26,18 +22,14 @@ def fault_report(fault, record, steps: int, dt: float) -> dict:
     commands = [(k, record.command_log[k]) for k in range(start, last) if k in record.command_log]
     angles = [abs(c.angle_rad) for _, c in commands if c.active]
     rates = []
-    violations = []
     previous = record.command_log.get(start - 1)
     prev_k = start - 1
     for k, c in commands:
-        if c.active and abs(c.angle_rad) > U_MAX_RAD + TOLERANCE_RAD:
-            violations.append({"t_s": round(k * dt, 3), "angle_rad": c.angle_rad, "limit": "angle"})
         if c.active and previous is not None and previous.active and k == prev_k + 1:
-            rate = abs(c.angle_rad - previous.angle_rad)
-            rates.append(rate)
-            if rate > DU_MAX_RAD + TOLERANCE_RAD:
-                violations.append({"t_s": round(k * dt, 3), "step_rad": rate, "limit": "rate"})
+            rates.append(abs(c.angle_rad - previous.angle_rad))
         previous, prev_k = c, k
+    # Judged by the record against the limits it watches (the controller's).
+    violations = [{"t_s": round(k * dt, 3), **what} for k, what in record.violation_log if start <= k < last]
     recovered = next((k for k in range(end, last) if k in status and status[k][0] == ControllerState.ACTIVE), None)
     through_ready = None
     if recovered is not None:

@@ -46,6 +46,8 @@ MAX_ROAD_M = MAX_DURATION_S * MAX_SPEED_MPS
 MAX_LOOKAHEAD_M = 50.0  # the controller's bound (hil/config.py)
 MAX_TARGET_M = 10.0
 MIN_REQUEST_S, MAX_REQUEST_S = 0.01, 60.0
+#: The camera's ranges (CAM_LANE: LatOffsetLA +-10 m, HeadingErr +-0.6 rad), with room for the look-ahead.
+MAX_INITIAL_OFFSET_M, MAX_INITIAL_HEADING_RAD = 5.0, 0.3
 
 
 @dataclass(frozen=True)
@@ -63,6 +65,10 @@ class Scenario:
     vehicle: str = "sedan"
     lookahead_m: float = 10.0
     seed: int = 1
+    #: Where the car starts: its offset from the lane centre (positive to the
+    #: left) and its heading to the road (positive to the left), at rest in yaw.
+    initial_offset_m: float = 0.0
+    initial_heading_rad: float = 0.0
     road: tuple[Segment, ...] = STRAIGHT
     speed: tuple[tuple[float, float], ...] = ((0.0, 30.0),)  #: (t_s, speed_mps), piecewise linear
     requests: tuple[Request, ...] = ()
@@ -81,6 +87,14 @@ class Scenario:
         try:
             bounds.number("lookahead_m", self.lookahead_m, 0.0, MAX_LOOKAHEAD_M, "m")
             self._check_seed()
+            bounds.number("initial_offset_m", self.initial_offset_m, -MAX_INITIAL_OFFSET_M, MAX_INITIAL_OFFSET_M, "m")
+            bounds.number(
+                "initial_heading_rad",
+                self.initial_heading_rad,
+                -MAX_INITIAL_HEADING_RAD,
+                MAX_INITIAL_HEADING_RAD,
+                "rad",
+            )
             self._check_road()
             self._check_speed()
             self._check_requests()
@@ -234,7 +248,16 @@ def _segments(rows: list[dict]) -> list[Segment]:
 
 def scenario_from_dict(doc: dict, default_name: str) -> Scenario:
     check_keys(doc, _TOP, "")
-    kinds = {"name": str, "duration_s": float, "model": str, "vehicle": str, "lookahead_m": float, "seed": int}
+    kinds = {
+        "name": str,
+        "duration_s": float,
+        "model": str,
+        "vehicle": str,
+        "lookahead_m": float,
+        "seed": int,
+        "initial_offset_m": float,
+        "initial_heading_rad": float,
+    }
     values = {k: typed(doc[k], kinds[k], k) for k in kinds if k in doc}
     values.setdefault("name", default_name)
     try:
@@ -272,6 +295,8 @@ def scenario_to_dict(scenario: Scenario) -> dict:
         "vehicle": scenario.vehicle,
         "lookahead_m": scenario.lookahead_m,
         "seed": scenario.seed,
+        "initial_offset_m": scenario.initial_offset_m,
+        "initial_heading_rad": scenario.initial_heading_rad,
         "road": [dataclasses.asdict(s) for s in scenario.road],
         "speed": [{"t_s": t, "speed_mps": v} for t, v in scenario.speed],
         "requests": [dataclasses.asdict(r) for r in scenario.requests],

@@ -44,6 +44,12 @@ class LinearVehicle:
         self._models: dict[float, tuple] = {}
         self._xdot = np.zeros(4)
 
+    def place(self, offset_m: float, heading_rad: float) -> None:
+        """Start ``offset_m`` left of the lane centre, heading ``heading_rad`` to
+        the left of the road, without sideslip (``v_y = 0``)."""
+        e_y, e_psi = -offset_m, -heading_rad  # desired minus actual
+        self.x = np.array([e_y + self.L * e_psi, self.speed * e_psi, e_psi, 0.0])
+
     def _model(self, speed: float):
         key = round(speed, 2)
         if key not in self._models:
@@ -82,6 +88,11 @@ class NonlinearVehicle:
         self.dt, self.road, self.substeps = dt_s, road, substeps
         self.s = 0.0
         self._deriv = [0.0] * 9
+
+    def place(self, offset_m: float, heading_rad: float) -> None:
+        """Start ``offset_m`` left of the road's start, heading ``heading_rad`` to
+        its left (the road starts at the origin along +X)."""
+        self.x[1], self.x[4] = offset_m, heading_rad
 
     def _rhs(self, x, accel):
         return self._f(list(x), [0.0, accel], self.p)

@@ -7,6 +7,7 @@ import pytest
 from hil.config.settings import ControllerConfig, TimingConfig
 from hil.control.estimator import EstimatorConfig
 from hil.control.model import discretise, lateral_error_model
+from hil.control.presets import PAPER_CASES
 from hil.control.vehicle import SEDAN
 from hil.supervisor.controller import Controller
 from hil.wire import frames as F
@@ -56,7 +57,8 @@ class ControllerRig:
     opened unless ``gate`` is given."""
 
     def __init__(self, *, timing=None, validity=None, solver=None, gate=(100.0, 100.0, 100.0), speed_mps=30.0):
-        base = ControllerConfig()
+        # The supervisor's tests count in the paper's limits (0.007 rad, 0.0007 rad a cycle).
+        base = replace(ControllerConfig(), mpc=PAPER_CASES["A"])
         # A small speed grid around the rig's speed: quick to build, the same MPC at 30 m/s.
         grid = dict(speed_min_mps=speed_mps - 2.0, speed_max_mps=speed_mps + 2.0)
         mpc = base.mpc if solver is None else replace(base.mpc, solver=replace(base.mpc.solver, **solver))

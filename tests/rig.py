@@ -5,6 +5,7 @@ from dataclasses import replace
 
 from hil.config.settings import ControllerConfig, TimingConfig
 from hil.control.estimator import EstimatorConfig
+from hil.control.presets import PAPER_CASES
 from hil.supervisor.controller import Controller
 from hil.wire import frames as F
 from hil.wire.codec import Codec
@@ -20,7 +21,10 @@ class Rig:
         # The rig's camera does not answer the steering (the world is not simulated),
         # which the estimator's innovation gate would rightly call implausible.
         no_gate = EstimatorConfig(innovation_gate=(100.0, 100.0, 100.0))
-        config = replace(ControllerConfig(), timing=replace(TimingConfig(), **timing), estimator=no_gate)
+        # Counted in the paper's limits (0.007 rad, 0.0007 rad a cycle) and its horizon.
+        config = replace(
+            ControllerConfig(), mpc=PAPER_CASES["A"], timing=replace(TimingConfig(), **timing), estimator=no_gate
+        )
         self.ctl = Controller(config)
         self.codec = Codec(self.ctl.matrix)  # the senders' side, with their own counters
         self.k = 0

@@ -10,16 +10,17 @@ from pathlib import Path
 import pytest
 
 from hil.config.settings import ControllerConfig
+from hil.control.presets import PAPER_CASES
 from hil.tools.check import CheckFailed, check_speed, startup_check, startup_speeds
 
 ROOT = Path(__file__).resolve().parents[1]
 #: The paper's preset with a steer limit a real car needs, and the paper's rate
 #: limit (0.07 rad/s): measured, the car ends 100 m and more off the road.
-DIVERGING = "[mpc]\nu_max_rad = 0.1\n"
+DIVERGING = '[mpc]\npreset = "A"\nu_max_rad = 0.1\n'
 
 
 def diverging() -> ControllerConfig:
-    return replace(ControllerConfig(), mpc=replace(ControllerConfig().mpc, u_max_rad=0.1))
+    return replace(ControllerConfig(), mpc=replace(PAPER_CASES["A"], u_max_rad=0.1))
 
 
 def hil(*args, timeout=300) -> subprocess.CompletedProcess:

@@ -5,7 +5,7 @@ import pytest
 
 from hil.config.settings import ConfigError, ControllerConfig, config_from_dict, load_config
 from hil.control.prediction import Horizon
-from hil.control.presets import PAPER_CASES
+from hil.control.presets import PRESETS
 
 DOCKER_CONFIG = Path(__file__).resolve().parents[1] / "docker" / "hil.toml"
 
@@ -13,7 +13,7 @@ DOCKER_CONFIG = Path(__file__).resolve().parents[1] / "docker" / "hil.toml"
 def test_the_gateway_configuration_loads():
     config = load_config(DOCKER_CONFIG)
     assert config.bus == {"interface": "socketcan", "channel": "vcan0"}
-    assert config.mpc == PAPER_CASES["A"]
+    assert config.mpc == PRESETS["road"] == ControllerConfig().mpc
     assert str(config.dbc) == "/app/dbc/hil.dbc"
 
 
@@ -43,7 +43,7 @@ def test_relative_dbc_path_is_relative_to_the_file(tmp_path):
         ({"mpc": {"solver": {"tolerance": 1}}}, "unknown key 'mpc.solver.tolerance'"),
         ({"vehicle": {"mass_kg": "heavy"}}, "vehicle.mass_kg must be a number"),
         ({"vehicle": {"mass_kg": -1.0}}, r"vehicle.mass_kg must be in 100..50000"),
-        ({"mpc": {"preset": "Z"}}, "mpc.preset must be one of A, B, C, A_terminal"),
+        ({"mpc": {"preset": "Z"}}, "mpc.preset must be one of road, A, B, C, A_terminal"),
         ({"mpc": {"np1": 0}}, r"\[mpc\] horizon np1 must be >= 1"),
         ({"mpc": {"r": -5.0}}, r"mpc.r must be in 0.001..1e\+06"),
         ({"mpc": {"q_diag": [1, 2]}}, "mpc.q_diag must have 3 entries"),

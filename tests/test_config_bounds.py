@@ -35,6 +35,9 @@ def _document(table: str, key: str, value) -> dict:
     return doc
 
 
+TABLES_BY_NAME = {t: b for t, b, _ in TABLES}
+
+
 def _beyond(bound, side: int):
     step = 1 if bound.integer else max(abs(bound.hi if side > 0 else bound.lo) * 1e-3, 1e-9)
     return bound.hi + step if side > 0 else bound.lo - step
@@ -45,6 +48,7 @@ CASES = [
     for table, bounds, _ in TABLES
     for key in bounds
     for side in (-1, 1)
+    if side < 0 or math.isfinite(bounds[key].hi)  # nothing is above an unbounded side
 ]
 
 
@@ -65,6 +69,8 @@ def test_a_value_beyond_its_bound_is_refused_naming_the_key(table, key, side):
 def test_a_non_finite_value_is_refused_naming_the_key(table, key, bad):
     if table == "mpc" and key == "dt_s":
         pytest.skip("not a key of the file")
+    if bad == math.inf and math.isinf(TABLES_BY_NAME[table][key].hi):
+        pytest.skip("inf is this key's 'no limit'")
     bounds, defaults = next((b, d) for t, b, d in TABLES if t == table)
     default = getattr(defaults, key, None)
     value = [bad, *default[1:]] if isinstance(default, tuple) else bad
@@ -93,7 +99,8 @@ def test_every_bounded_key_is_a_field_of_its_table():
         ({"timing": {"speed_step_mps": math.inf}}, r"timing.speed_step_mps must be in"),
         ({"timing": {"camera_late_ms": 1e6}}, r"timing.camera_late_ms must be"),
         ({"mpc": {"u_max_rad": 0.6}}, r"mpc.u_max_rad must be in"),
-        ({"mpc": {"du_max_rad": 0.05}}, r"mpc.du_max_rad must not exceed mpc.u_max_rad"),
+        ({"mpc": {"preset": "A", "rate_max_rps": 5.0}}, r"mpc.rate_max_rps allows 0.05 rad per period, more than"),
+        ({"mpc": {"du_max_rad": 0.0007}}, r"mpc.du_max_rad is now mpc.rate_max_rps"),
         ({"mpc": {"np1": 1000}}, r"at most 40 points"),
         ({"mpc": {"np2": 40, "nn": 20}}, r"at most 40 points, the QP's variables, and 500 steps"),
         ({"mpc": {"y_max": [20.0, 0.3, 0.3]}}, r"mpc.y_max: the e_yL limit must be within \+-10"),

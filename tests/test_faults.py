@@ -9,6 +9,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from hil.config.settings import ControllerConfig
+from hil.control.vehicle import SEDAN
 from hil.runtime.service import Service
 from hil.supervisor.controller import Controller, warm_up
 from hil.tools.pairing import controller_config_for, run_in_process
@@ -17,7 +19,7 @@ from hil.wire.frames import ControllerState
 from plant.emulator import Emulator
 from plant.faults import Fault, parse_fault
 from plant.node import PlantNode
-from plant.report import DU_MAX_RAD, TOLERANCE_RAD, U_MAX_RAD
+from plant.report import TOLERANCE_RAD
 from plant.scenario import load_scenario
 
 PERIOD_S = 0.01
@@ -41,8 +43,9 @@ def run(faults, duration=None, channel="faults"):
 def assert_commands_safe(summary):
     for report in summary["faults"]:
         assert report["limit_violations"] == []
-        assert report["max_abs_steer_rad"] <= U_MAX_RAD + TOLERANCE_RAD
-        assert report["max_steer_step_rad"] <= DU_MAX_RAD + TOLERANCE_RAD
+        mpc = ControllerConfig().mpc  # the run's, on the lane change's sedan at 30 m/s
+        assert report["max_abs_steer_rad"] <= mpc.angle_limit_at(SEDAN, 30.0) + TOLERANCE_RAD
+        assert report["max_steer_step_rad"] <= mpc.du_max_rad + TOLERANCE_RAD
     assert summary["frames"]["lost_commands"] == 0  # neither side stopped answering
 
 

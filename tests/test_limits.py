@@ -19,7 +19,11 @@ U_MAX, DU_MAX = 0.007, 0.0007
         (-0.0071, -0.0068, -0.007),
         (0.02, 0.0069, 0.007),
         (0.0, 0.007, 0.0063),  # ramp out at the rate limit
-        (0.0, 0.01, 0.007),  # a previous command beyond the angle limit: the angle limit wins
+        # A previous command beyond the angle limit (one that tightened with
+        # speed): brought inside at the rate limit, never in one step.
+        (0.0, 0.01, 0.0093),
+        (0.02, 0.01, 0.0093),
+        (-0.02, -0.0075, -0.007),
     ],
 )
 def test_steer_limits_at_their_boundaries(u, u_prev, expected):

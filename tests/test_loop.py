@@ -14,7 +14,9 @@ from plant.scenario import load_scenario
 @pytest.fixture(scope="module")
 def lane_change_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")
-    return run_in_process(load_scenario("lane_change"), out, channel="test-loop-1")
+    scenario = load_scenario("lane_change")
+    config = replace(controller_config_for(scenario), mpc=PAPER_CASES["A"])  # the paper's, to compare with it
+    return run_in_process(scenario, out, channel="test-loop-1", config=config)
 
 
 def test_linear_lockstep_matches_hil_paper_case_a(lane_change_run):

@@ -302,7 +302,7 @@ def test_shifted_plan_reads_the_input_in_force():
         (dict(q_diag=(1.0, -2.0, 1.0)), r"mpc.q_diag must be in 0..1e\+06"),
         (dict(y_min=(4.0, -0.3, -0.3)), "mpc.y_min must be below mpc.y_max"),
         (dict(u_max_rad=0.0), "mpc.u_max_rad must be in"),
-        (dict(du_max_rad=math.nan), "mpc.du_max_rad must be in"),
+        (dict(rate_max_rps=math.nan), "mpc.rate_max_rps must be in"),
         (dict(dt_s=-0.01), "mpc.dt_s must be in"),
     ],
 )

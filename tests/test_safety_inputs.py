@@ -337,7 +337,7 @@ def test_a_steer_limit_beyond_eps_cmd_is_refused(tmp_path):
         "SG_ EPS_CMD_SteerAngleReq : 16|20@1- (1E-006,0) [-0.1|0.1]",
     )
     dbc.write_text(text)
-    config = replace(ControllerConfig(), dbc=dbc, mpc=replace(ControllerConfig().mpc, u_max_rad=0.2, du_max_rad=0.001))
+    config = replace(ControllerConfig(), dbc=dbc, mpc=replace(ControllerConfig().mpc, u_max_rad=0.2, rate_max_rps=0.1))
     with pytest.raises(ConfigError, match=r"mpc.u_max_rad = 0.2 is beyond EPS_CMD's range of \+-0.1 rad"):
         Controller(config)
 

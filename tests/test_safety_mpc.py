@@ -30,7 +30,8 @@ def test_defaults_are_the_papers_case():
     c = MpcConfig(horizon=H_A)
     assert c.q_diag == (50.0, 13.0, 1.0) and c.r == 200.0
     assert c.y_min == (-4.0, -0.3, -0.3) and c.y_max == (4.0, 0.3, 0.3)
-    assert (c.u_max_rad, c.du_max_rad, c.dt_s, c.terminal) == (0.007, 0.0007, 0.01, False)
+    assert (c.u_max_rad, c.rate_max_rps, c.dt_s, c.terminal) == (0.007, 0.07, 0.01, False)
+    assert c.du_max_rad == pytest.approx(0.0007) and c.a_lat_max_mps2 == math.inf
     assert c.solver == SolverSettings()
 
 

@@ -13,7 +13,6 @@ from hil.control.shaping import (
     PEAK_JERK_PER_M,
     SteerLimits,
     shape,
-    steer_per_accel,
 )
 from hil.control.vehicle import SEDAN
 from hil.tools.pairing import run_pair
@@ -24,7 +23,7 @@ PAPER = SteerLimits(angle_rad=0.007, rate_rps=0.07, offset_m=4.0)
 
 
 def peak_angle(span, duration, speed):
-    return steer_per_accel(SEDAN, speed) * PEAK_ACCEL_PER_M * abs(span) / duration**2
+    return SEDAN.steer_per_accel(speed) * PEAK_ACCEL_PER_M * abs(span) / duration**2
 
 
 def test_the_papers_lane_changes_are_followed_as_asked():
@@ -44,7 +43,7 @@ def test_a_request_too_fast_for_the_angle_limit_is_stretched_to_just_fit():
 def test_a_request_too_fast_for_the_rate_limit_is_stretched_to_just_fit():
     slow_rate = PAPER._replace(angle_rad=0.5, rate_rps=0.01)
     shaped = shape(3.5, 1.0, 0.0, 30.0, 0.0, SEDAN, slow_rate)
-    rate = steer_per_accel(SEDAN, 30.0) * PEAK_JERK_PER_M * 3.5 / shaped.duration_s**3
+    rate = SEDAN.steer_per_accel(30.0) * PEAK_JERK_PER_M * 3.5 / shaped.duration_s**3
     assert shaped.limited and rate == pytest.approx(0.01)
 
 

@@ -22,6 +22,10 @@ class Figure(NamedTuple):
 FIGURES: dict[str, Figure] = {
     "rms_eyL_error_m": Figure("float", "m", "RMS lateral error at the look-ahead point against the reference"),
     "max_eyL_error_m": Figure("float", "m", "largest lateral error at the look-ahead point"),
+    "max_unflagged_eyL_error_m": Figure(
+        "float", "m", "largest lateral error while CTRL_STATUS did not say Limited (off without telling)"
+    ),
+    "final_eyL_error_m": Figure("float", "m", "lateral error at the end of the run"),
     "max_abs_steer_rad": Figure("float", "rad", "largest steer angle commanded"),
     "max_steer_step_rad": Figure("float", "rad", "largest change of the command from one period to the next"),
     "limit_violations": Figure("int", "", "commands beyond the configured angle or rate limit"),
@@ -53,6 +57,8 @@ def figures_of(summary: dict, record, steps: int) -> dict:
     return {
         "rms_eyL_error_m": summary["rms_eyL_error_m"],
         "max_eyL_error_m": max_err,
+        "max_unflagged_eyL_error_m": record.max_unflagged_error_m,
+        "final_eyL_error_m": record.final_error_m,
         "max_abs_steer_rad": summary["max_abs_steer_rad"],
         "max_steer_step_rad": record.max_steer_step_rad,
         "limit_violations": record.limit_violations,

@@ -19,7 +19,7 @@ from typing import Any
 from hil.control.estimator import EstimatorConfig
 from hil.control.mpc import MpcConfig
 from hil.control.prediction import Horizon
-from hil.control.presets import PAPER_CASES, PAPER_LOOKAHEAD_M
+from hil.control.presets import DEFAULT_PRESET, PAPER_LOOKAHEAD_M, PRESETS
 from hil.control.qp import SolverSettings
 from hil.control.vehicle import SEDAN, VehicleParams
 from hil.inputs.validity import ValidityConfig
@@ -115,7 +115,7 @@ class ControllerConfig:
     dbc: Path = DEFAULT_DBC
     vehicle: VehicleParams = SEDAN
     lookahead_m: float = PAPER_LOOKAHEAD_M
-    mpc: MpcConfig = PAPER_CASES["A"]
+    mpc: MpcConfig = PRESETS[DEFAULT_PRESET]
     validity: ValidityConfig = ValidityConfig()
     estimator: EstimatorConfig = EstimatorConfig()
     timing: TimingConfig = TimingConfig()
@@ -165,11 +165,13 @@ _BUS_VALUE_TYPES = (str, int, float, bool)
 def _mpc(table: dict, period_ms: float) -> MpcConfig:
     if not isinstance(table, dict):
         raise ConfigError("mpc must be a table")
+    if "du_max_rad" in table:  # the paper's notation, and this file's before the rate was physical
+        raise ConfigError("mpc.du_max_rad is now mpc.rate_max_rps, in rad/s: du_max_rad divided by the period")
     _check_keys(table, _MPC_KINDS, "mpc")
-    preset = table.get("preset", "A")
-    if preset not in PAPER_CASES:
-        raise ConfigError(f"mpc.preset must be one of {', '.join(PAPER_CASES)}, got {preset!r}")
-    base = PAPER_CASES[preset]
+    preset = table.get("preset", DEFAULT_PRESET)
+    if preset not in PRESETS:
+        raise ConfigError(f"mpc.preset must be one of {', '.join(PRESETS)}, got {preset!r}")
+    base = PRESETS[preset]
     horizon = base.horizon
     if any(k in table for k in ("np1", "np2", "nn")):
         try:
@@ -245,7 +247,7 @@ def config_keys() -> dict[str, set[str]]:
 
 def dump_config(config: ControllerConfig) -> str:
     """``config`` as a file for ``hil run --config``: every key that differs
-    from the defaults (the mpc table: from its preset A), so that loading it
+    from the defaults (the mpc table: from the default preset), so that loading it
     gives ``config`` again."""
     default = ControllerConfig()
     lines = [f"{k} = {toml_value(v)}" for k, v in changed_keys(config, default, ("lookahead_m", "log_level")).items()]

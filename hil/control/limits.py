@@ -8,6 +8,9 @@ import math
 def limit_steer(u_rad: float, u_prev_rad: float, u_max_rad: float, du_max_rad: float) -> float:
     """Clamp a steer request to ``|u| <= u_max`` and ``|u - u_prev| <= du_max``.
 
+    Where both cannot hold, the rate limit wins: a previous command beyond an
+    angle limit that has just tightened (with speed, by the lateral-acceleration
+    limit) is brought inside it at the rate limit, never in one step.
     A non-finite request holds the previous command, so no NaN or Inf ever
     leaves; a non-finite previous command is treated as 0 (centre).
     """
@@ -15,5 +18,5 @@ def limit_steer(u_rad: float, u_prev_rad: float, u_max_rad: float, du_max_rad: f
         u_prev_rad = 0.0
     if not math.isfinite(u_rad):
         u_rad = u_prev_rad
-    u = min(max(u_rad, u_prev_rad - du_max_rad), u_prev_rad + du_max_rad)
-    return min(max(u, -u_max_rad), u_max_rad)
+    u = min(max(u_rad, -u_max_rad), u_max_rad)
+    return min(max(u, u_prev_rad - du_max_rad), u_prev_rad + du_max_rad)

@@ -27,6 +27,7 @@ import numpy as np
 from hil.control.model import N_OUTPUTS, N_STATES
 from hil.control.prediction import Horizon, LiftedPrediction
 from hil.control.qp import DenseQp, QpResult, QpSnapshot, QpStatus, SolverSettings
+from hil.control.vehicle import VehicleParams
 from hil.tables import Bound, ConfigError, check_bounds
 
 
@@ -49,7 +50,8 @@ MPC_BOUNDS = {
     "q_diag": Bound(0.0, 1e6, "weights on e_yL, e_psi, psi_dot"),
     "r": Bound(1e-3, 1e6, "weight on the increments; it keeps H positive definite"),
     "u_max_rad": Bound(1e-4, 0.5, "rad; also within EPS_CMD's range"),
-    "du_max_rad": Bound(1e-6, 0.1, "rad per period"),
+    "rate_max_rps": Bound(1e-4, 10.0, "rad/s of road-wheel angle"),
+    "a_lat_max_mps2": Bound(0.1, math.inf, "m/s^2; inf: no limit"),
     "dt_s": Bound(1e-3, 0.1, "s"),
 }
 
@@ -63,8 +65,11 @@ class MpcConfig:
     r: float = 200.0  #: weight on each input increment, 1/rad^2
     y_min: tuple[float, float, float] = (-4.0, -0.3, -0.3)  #: m, rad, rad/s
     y_max: tuple[float, float, float] = (4.0, 0.3, 0.3)
-    u_max_rad: float = 0.007  #: |steer| limit
-    du_max_rad: float = 0.0007  #: |steer increment| limit per planned move
+    u_max_rad: float = 0.007  #: |road-wheel angle| limit, rad
+    rate_max_rps: float = 0.07  #: |road-wheel angle rate| limit, rad/s (the paper's 0.0007 rad per 10 ms)
+    #: Lateral-acceleration limit, m/s^2: it tightens the angle limit as speed
+    #: grows, through the steady-state yaw gain (:meth:`at_speed`); inf: none.
+    a_lat_max_mps2: float = math.inf
     terminal: bool = False  #: y at the last predicted point equals the reference (sec. 3.4)
     dt_s: float = 0.01  #: ``Tc``
     solver: SolverSettings = SolverSettings()
@@ -84,13 +89,32 @@ class MpcConfig:
                         f"or {'-' if side < 0 else ''}inf, got {value!r}"
                     )
         if self.du_max_rad > self.u_max_rad:
-            raise ConfigError(f"mpc.du_max_rad must not exceed mpc.u_max_rad, got {self.du_max_rad!r}")
+            raise ConfigError(
+                f"mpc.rate_max_rps allows {self.du_max_rad:g} rad per period, more than mpc.u_max_rad = "
+                f"{self.u_max_rad:g}: at most {self.u_max_rad / self.dt_s:g} rad/s"
+            )
         h = self.horizon
         if h.n_points > MAX_POINTS or h.span_steps > MAX_SPAN_STEPS:
             raise ConfigError(
                 f"mpc: a horizon of {h.n_points} points over {h.span_steps} steps is too large "
                 f"(at most {MAX_POINTS} points, the QP's variables, and {MAX_SPAN_STEPS} steps)"
             )
+
+    @property
+    def du_max_rad(self) -> float:
+        """The rate limit as the paper writes it: the largest step per period ``Tc``."""
+        return self.rate_max_rps * self.dt_s
+
+    def angle_limit_at(self, vehicle: VehicleParams, speed_mps: float) -> float:
+        """The road-wheel angle limit at ``speed_mps``: ``u_max_rad``, or less
+        where that angle would ask more than ``a_lat_max_mps2`` in steady state."""
+        return min(self.u_max_rad, self.a_lat_max_mps2 * vehicle.steer_per_accel(speed_mps))
+
+    def at_speed(self, vehicle: VehicleParams, speed_mps: float) -> MpcConfig:
+        """This configuration with its angle limit scheduled for ``speed_mps``:
+        what the MPC of that operating point is built with."""
+        u_max = self.angle_limit_at(vehicle, speed_mps)
+        return self if u_max == self.u_max_rad else replace(self, u_max_rad=u_max)
 
     @property
     def horizon_s(self) -> float:

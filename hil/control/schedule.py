@@ -23,6 +23,11 @@ class OperatingPoint:
     gain: np.ndarray  #: steady-state Kalman gain
     mpc: Mpc
 
+    @property
+    def u_max_rad(self) -> float:
+        """The angle limit at this speed (the configured one, or tighter by the lateral-acceleration limit)."""
+        return self.mpc.qp.config.u_max_rad
+
 
 class SpeedSchedule:
     def __init__(
@@ -38,12 +43,17 @@ class SpeedSchedule:
         n = int(round((speed_max_mps - speed_min_mps) / speed_step_mps)) + 1
         self.speeds = speed_min_mps + speed_step_mps * np.arange(n)
         self._min, self._step = speed_min_mps, speed_step_mps
-        self.points = tuple(self._build(vehicle, float(v), lookahead_m, mpc, estimator) for v in self.speeds)
+        self.points = tuple(
+            self._build(vehicle, float(v), lookahead_m, mpc, estimator, speed_step_mps) for v in self.speeds
+        )
 
     @staticmethod
-    def _build(vehicle, speed, lookahead_m, mpc_config, est_config) -> OperatingPoint:
+    def _build(vehicle, speed, lookahead_m, mpc_config, est_config, step) -> OperatingPoint:
         model = discretise(lateral_error_model(vehicle, speed, lookahead_m), mpc_config.dt_s)
-        mpc = Mpc(condense(lift(model, mpc_config.horizon), mpc_config))
+        # The angle limit of the fastest speed this point serves: within the
+        # lateral-acceleration limit wherever in its cell the car is.
+        limited = mpc_config.at_speed(vehicle, speed + 0.5 * step)
+        mpc = Mpc(condense(lift(model, mpc_config.horizon), limited))
         return OperatingPoint(speed, model, steady_state_gain(model, est_config), mpc)
 
     def at(self, speed_mps: float) -> OperatingPoint:

@@ -68,17 +68,6 @@ class Shaped(NamedTuple):
     why: str  #: what was changed, for the log; empty when nothing was
 
 
-def steer_per_accel(vehicle: VehicleParams, speed_mps: float) -> float:
-    """``k(V) = l / V^2 + K_us``: steady-state road-wheel angle per m/s^2 of
-    lateral acceleration, rad s^2/m."""
-    return vehicle.wheelbase_m / speed_mps**2 + vehicle.understeer_gradient_rad_per_mps2
-
-
-def road_angle(vehicle: VehicleParams, speed_mps: float, curvature_1pm: float) -> float:
-    """Steady-state road-wheel angle that holds a bend of ``curvature_1pm``, rad."""
-    return abs(curvature_1pm) * (vehicle.wheelbase_m + vehicle.understeer_gradient_rad_per_mps2 * speed_mps**2)
-
-
 def min_duration_s(span_m: float, k: float, free_angle_rad: float, rate_rps: float) -> float:
     """The shortest quintic of ``span_m`` whose peak angle and rate fit."""
     span = abs(span_m)
@@ -107,9 +96,9 @@ def shape(
     span = offset_m - start_m
     if span == 0.0:
         return Shaped(offset_m, duration_s, bool(why), False, "; ".join(why))
-    free = limits.angle_rad - road_angle(vehicle, speed_mps, curvature_1pm)
+    free = limits.angle_rad - vehicle.road_angle(speed_mps, curvature_1pm)
     shortest = (
-        min_duration_s(span, steer_per_accel(vehicle, speed_mps), free, limits.rate_rps)
+        min_duration_s(span, vehicle.steer_per_accel(speed_mps), free, limits.rate_rps)
         if free >= MIN_FREE_ANGLE_SHARE * limits.angle_rad
         else math.inf
     )

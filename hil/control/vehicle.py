@@ -35,6 +35,15 @@ class VehicleParams:
         m, lf, lr = self.mass_kg, self.lf_m, self.lr_m
         return m / self.wheelbase_m * (lr / (2 * self.cf_n_per_rad) - lf / (2 * self.cr_n_per_rad))
 
+    def steer_per_accel(self, speed_mps: float) -> float:
+        """``k(V) = l / V^2 + K_us``: the steady-state road-wheel angle per m/s^2
+        of lateral acceleration, rad s^2/m (Rajamani 2006, eq. 3.15)."""
+        return self.wheelbase_m / speed_mps**2 + self.understeer_gradient_rad_per_mps2
+
+    def road_angle(self, speed_mps: float, curvature_1pm: float) -> float:
+        """The steady-state |road-wheel angle| that holds a bend of ``curvature_1pm``, rad."""
+        return abs(curvature_1pm) * (self.wheelbase_m + self.understeer_gradient_rad_per_mps2 * speed_mps**2)
+
 
 #: Physical ranges from a small car to a heavy truck: beyond them the model's
 #: numbers (and PIQP's) are no longer those of a vehicle.

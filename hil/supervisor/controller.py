@@ -112,10 +112,12 @@ class Controller:
             float(self.schedule.speeds[-1]) + 0.5 * timing.speed_step_mps,
         )
         mpc = config.mpc
-        limits = SteerLimits(mpc.u_max_rad, mpc.du_max_rad / period_s, min(-mpc.y_min[0], mpc.y_max[0]))
+        # Until a speed is known, the tightest angle limit of the schedule.
+        u_max = min(point.u_max_rad for point in self.schedule.points)
+        limits = SteerLimits(u_max, mpc.rate_max_rps, min(-mpc.y_min[0], mpc.y_max[0]))
         self.requests = LateralRequests(config.vehicle, limits, self._speed_range[0])
         self.steps = StepClock(self.codec, config.validity.max_delta_counter)
-        self.output = SteerOutput(mpc.u_max_rad, mpc.du_max_rad, self._period_ns)
+        self.output = SteerOutput(u_max, mpc.du_max_rad, self._period_ns)
         self.supervisor = Supervisor(timing.ready_cycles, timing.hold_cycles)
         self.receding = Receding(mpc.horizon)
         self.stats = CycleStats()
@@ -206,6 +208,7 @@ class Controller:
         u_req = self.output.last.angle_rad
         if cam is not None and imu is not None and speed is not None:
             op = self.schedule.at(speed.speed_mps)
+            self._angle_limit(op.u_max_rad)
             psi_dot_d = op.speed_mps * cam.curvature_1pm
             camera = (cam.lat_offset_m, cam.heading_err_rad) if self._camera_new else None
             x0 = self.estimator.update(op.model, op.gain, camera, imu.yaw_rate_rps, psi_dot_d)
@@ -240,6 +243,13 @@ class Controller:
             Tick(reason, qp_failed, self._no_plan(qp_failed), REASON_QP_FALLBACK, self.output.last.angle_rad)
         )
         return self._send(self._command_for(mode, u_req, eps), solved, t_ns)
+
+    def _angle_limit(self, u_max_rad: float) -> None:
+        """The angle limit of the speed in use, for the output and the request
+        shaping alike (the MPC of that speed was built with it)."""
+        if u_max_rad != self.output.u_max:
+            self.output.u_max = u_max_rad
+            self.requests.limits = self.requests.limits._replace(angle_rad=u_max_rad)
 
     def _no_plan(self, qp_failed: bool) -> bool:
         """Nothing to steer by: no plan was ever made, or this tick has none

@@ -28,7 +28,7 @@ from hil.config.settings import ControllerConfig
 from hil.control.envelope import ENVELOPE, tightest_curvature
 from hil.control.mpc import MpcConfig
 from hil.control.reference import LateralProfile, Manoeuvre
-from hil.control.shaping import SteerLimits, road_angle, shape
+from hil.control.shaping import SteerLimits, shape
 from hil.control.stability import closed_loop, spectral_radius, tolerated_dead_steps, unconstrained_law
 from hil.tools.closed_loop import Experiment, build_mpc, simulate
 
@@ -141,17 +141,21 @@ def check(config: ControllerConfig, speeds=None) -> list[SpeedCheck]:
 
 
 def _tightest_bend(config: ControllerConfig, speed_mps: float) -> float:
-    by_steer = BEND_STEER_SHARE * config.mpc.u_max_rad / road_angle(config.vehicle, speed_mps, 1.0)
+    u_max = config.mpc.angle_limit_at(config.vehicle, speed_mps)
+    by_steer = BEND_STEER_SHARE * u_max / config.vehicle.road_angle(speed_mps, 1.0)
     return min(tightest_curvature(speed_mps), by_steer)
 
 
-def _limits(mpc: MpcConfig) -> SteerLimits:
-    return SteerLimits(mpc.u_max_rad, mpc.du_max_rad / mpc.dt_s, min(abs(mpc.y_min[0]), abs(mpc.y_max[0])))
+def _limits(config: ControllerConfig, speed_mps: float) -> SteerLimits:
+    mpc = config.mpc
+    u_max = mpc.angle_limit_at(config.vehicle, speed_mps)
+    return SteerLimits(u_max, mpc.rate_max_rps, min(abs(mpc.y_min[0]), abs(mpc.y_max[0])))
 
 
 def _lane_change(base: Experiment, config: ControllerConfig) -> Corner:
     quickest = ENVELOPE.lane_change_s[0]
-    shaped = shape(ENVELOPE.lane_change_m, quickest, 0.0, base.vx_mps, 0.0, config.vehicle, _limits(config.mpc))
+    limits = _limits(config, base.vx_mps)
+    shaped = shape(ENVELOPE.lane_change_m, quickest, 0.0, base.vx_mps, 0.0, config.vehicle, limits)
     if shaped.refused:
         return Corner("lane_change", math.inf, math.inf, 0.0, "refused: the limits cannot follow it")
     start = 1.0

@@ -76,6 +76,7 @@ def simulate(
     """
     if abs(config.dt_s - experiment.dt_s) > 1e-12:
         raise ValueError("the MPC sample time must equal the experiment's")
+    config = config.at_speed(experiment.vehicle, experiment.vx_mps)
     mpc, plant = build_mpc(experiment, config)
     horizon = config.horizon
     n_steps = int(round(experiment.duration_s / experiment.dt_s))

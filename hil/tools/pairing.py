@@ -72,8 +72,12 @@ def run_pair(
     thread.start()
     logger = open_log(log_path, channel) if log_path is not None else None
     emulator = Emulator(scenario, controller.matrix, keep_series=keep_series)
-    # Commands are counted against the limits the controller was configured with.
-    emulator.record.watch_limits(config.mpc.u_max_rad, config.mpc.du_max_rad, LIMIT_TOLERANCE_RAD)
+    # Commands are counted against the limits the controller was configured
+    # with, the angle limit at the car's speed.
+    mpc, vehicle = config.mpc, config.vehicle
+    emulator.record.watch_limits(
+        lambda speed_mps: mpc.angle_limit_at(vehicle, speed_mps), mpc.du_max_rad, LIMIT_TOLERANCE_RAD
+    )
     try:
         summary = PlantNode(emulator, plant_bus, lockstep=lockstep, logger=logger).run(stop)
     finally:
