@@ -57,6 +57,7 @@ class Emulator:
         mpc, vehicle = MPC_PRESETS[DEFAULT_PRESET], PRESETS[scenario.vehicle]
         self.record.watch_limits(lambda v: mpc.angle_limit_at(vehicle, v), mpc.du_max_rad, TOLERANCE_RAD)
         self.last_command: SteerCommand | None = None
+        self._speed_sent = v0  #: the speed of the last VEH_SPEED
 
     @property
     def t_ns(self) -> int:
@@ -81,6 +82,7 @@ class Emulator:
         records = [("IMU", self.imu.measure(pose))]
         if self.k % 2 == 0:  # VEH_SPEED is a 20 ms message
             records.append(("VEH_SPEED", VehicleSpeed(pose.speed_mps)))
+            self._speed_sent = pose.speed_mps
         self.injector.apply_eps(self.eps, t_s)
         records.append(("EPS_STATUS", self.eps.status()))
         target = self._lat_request(t_s)
@@ -113,7 +115,8 @@ class Emulator:
             self.eps.on_command(decoded, self.t_ns)
             if decoded.ok:
                 self.last_command = decoded.record
-                self.record.command(self.k, decoded.record, decoded.counter, self.scenario.speed_at(self.k * self.dt))
+                # Judged at the speed the controller was told: its limits follow what it knows.
+                self.record.command(self.k, decoded.record, decoded.counter, self._speed_sent)
                 return "EPS_CMD"
         elif decoded.name == "CTRL_STATUS" and decoded.ok:
             self.record.status(decoded.record)

@@ -55,6 +55,8 @@ class RunRecord:
         #: the reference without telling the driver it cannot follow.
         self.max_unflagged_error_m = 0.0
         self.final_error_m = 0.0  #: |error| at the last step
+        #: The largest |error| of the centre of gravity (not the look-ahead point): the car in its lane.
+        self.max_cg_error_m = 0.0
         self._command_step = 0
         self._err_sq = 0.0  # running figures, so a run without a kept series still has its summary
         self._err_max = 0.0
@@ -126,9 +128,10 @@ class RunRecord:
         err = row[2] - row[1]
         self._err_sq += err * err
         self._err_max = max(self._err_max, abs(err))
-        self.final_error_m = abs(err)
+        self.final_error_m = float(abs(err))
+        self.max_cg_error_m = max(self.max_cg_error_m, float(abs(row[2] - row[3])))
         if not self._limited:
-            self.max_unflagged_error_m = max(self.max_unflagged_error_m, abs(err))
+            self.max_unflagged_error_m = max(self.max_unflagged_error_m, float(abs(err)))
         if self._keep_series:
             self.rows.append(row)
 

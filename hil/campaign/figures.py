@@ -26,6 +26,7 @@ FIGURES: dict[str, Figure] = {
         "float", "m", "largest lateral error while CTRL_STATUS did not say Limited (off without telling)"
     ),
     "final_eyL_error_m": Figure("float", "m", "lateral error at the end of the run"),
+    "max_cg_error_m": Figure("float", "m", "largest lateral error of the centre of gravity: the car in its lane"),
     "max_abs_steer_rad": Figure("float", "rad", "largest steer angle commanded"),
     "max_steer_step_rad": Figure("float", "rad", "largest change of the command from one period to the next"),
     "limit_violations": Figure("int", "", "commands beyond the configured angle or rate limit"),
@@ -33,7 +34,11 @@ FIGURES: dict[str, Figure] = {
     "limited_cycles": Figure("int", "", "cycles whose CTRL_STATUS said a request was shaped or refused"),
     "active_fraction": Figure("float", "", "share of CTRL_STATUS frames that said ACTIVE"),
     "dropouts": Figure("int", "", "times the controller left ACTIVE"),
-    "diverged": Figure("bool", "", f"the lateral error passed {DIVERGED_M:g} m"),
+    "diverged": Figure(
+        "bool",
+        "",
+        f"the lateral error passed {DIVERGED_M:g} m without the controller saying Limited, or ended beyond it",
+    ),
     "faults": Figure("int", "", "faults injected"),
     "faults_undetected": Figure("int", "", "faults no CTRL_STATUS reason reported"),
     "max_detection_latency_s": Figure("float", "s", "slowest detection of a fault (inf: one was not detected)"),
@@ -59,6 +64,7 @@ def figures_of(summary: dict, record, steps: int) -> dict:
         "max_eyL_error_m": max_err,
         "max_unflagged_eyL_error_m": record.max_unflagged_error_m,
         "final_eyL_error_m": record.final_error_m,
+        "max_cg_error_m": record.max_cg_error_m,
         "max_abs_steer_rad": summary["max_abs_steer_rad"],
         "max_steer_step_rad": record.max_steer_step_rad,
         "limit_violations": record.limit_violations,
@@ -66,7 +72,12 @@ def figures_of(summary: dict, record, steps: int) -> dict:
         "limited_cycles": summary["controller"]["limited_cycles"],
         "active_fraction": record.active_status_frames / status_frames if status_frames else 0.0,
         "dropouts": record.dropouts,
-        "diverged": not math.isfinite(max_err) or max_err > DIVERGED_M,
+        # Against the request as asked: a request the controller stretched (and
+        # said so) may lag it by the whole lane change. Off the road is off
+        # without warning, or still off at the end.
+        "diverged": bool(
+            not math.isfinite(max_err) or record.max_unflagged_error_m > DIVERGED_M or record.final_error_m > DIVERGED_M
+        ),
         "faults": len(reports),
         "faults_undetected": sum(not r["detected"] for r in reports),
         "max_detection_latency_s": _slowest(reports, "detection_latency_s"),

@@ -41,12 +41,16 @@ PAPER_CASES: dict[str, MpcConfig] = {
 #: keeps the car within 1.7 m of the envelope's tightest bend entered without
 #: a transition curve (measured with `hil check`: 0.1 rad/s left it 4.5 m off
 #: at 8 m/s), and enough for a 3.5 m lane change in 3 s from 10 m/s up
-#: (hil/control/shaping.py stretches the slower ones). The lateral acceleration: 3 m/s^2, UN Regulation 79's limit for
-#: lane keeping (ACSF category B1) and ISO 11270's; it takes the angle limit
-#: down to 0.015 rad at 40 m/s.
+#: (hil/control/shaping.py stretches the slower ones). The lateral
+#: acceleration: 3.5 m/s^2. The envelope's bends go to 3 m/s^2 (UN Regulation
+#: 79's limit for lane keeping, ACSF category B1, and ISO 11270's); the limit
+#: lies above it so that the tightest of them leaves the controller room to
+#: correct an error, as the steady-state angle it gives is a model's (and that
+#: of its speed cell's fastest speed). It takes the angle limit down to 0.018
+#: rad at 40 m/s.
 ROAD_U_MAX_RAD = 0.25
 ROAD_RATE_MAX_RPS = 0.2
-ROAD_A_LAT_MAX_MPS2 = 3.0
+ROAD_A_LAT_MAX_MPS2 = 3.5
 
 #: The default: chosen by measurement over the operating envelope (README,
 #: "Stability"). The paper's argument carried further: 16 decision variables

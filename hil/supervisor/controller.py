@@ -23,6 +23,7 @@ import numpy as np
 from hil.config.settings import ControllerConfig
 from hil.control.estimator import LateralEstimator
 from hil.control.limits import limit_steer
+from hil.control.model import MIN_SPEED_MPS
 from hil.control.mpc import Receding
 from hil.control.schedule import SpeedSchedule
 from hil.control.shaping import SteerLimits
@@ -107,9 +108,13 @@ class Controller:
         period_s = timing.period_ms / 1e3
         self._period_ns = int(round(timing.period_ms * 1e6))
         self._offsets_s = config.mpc.horizon.output_offsets * period_s
+        # Each grid point serves half a step either side: a car held at the
+        # schedule's lowest speed dips below it in a bend (measured: 4.98 m/s
+        # at 5), and must not be let go there.
+        half = 0.5 * timing.speed_step_mps
         self._speed_range = (
-            float(self.schedule.speeds[0]),
-            float(self.schedule.speeds[-1]) + 0.5 * timing.speed_step_mps,
+            max(float(self.schedule.speeds[0]) - half, MIN_SPEED_MPS),
+            float(self.schedule.speeds[-1]) + half,
         )
         mpc = config.mpc
         # Until a speed is known, the tightest angle limit of the schedule.
