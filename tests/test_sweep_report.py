@@ -389,3 +389,25 @@ def test_a_headless_browser_screenshot_is_not_blank(real, tmp_path):
     assert pixels.shape[:2] == (2000, 1280)
     assert np.std(pixels[..., :3]) > 0.05
     assert len(np.unique(pixels[..., :3].reshape(-1, 3), axis=0)) > 50  # text, colours: a page, not a fill
+
+
+def test_where_reports_only_the_runs_at_an_axis_value_into_its_own_folder(synthetic):
+    out = synthetic[0]
+    page, *_ = report.write_report(out, {"scenario.speed[0].speed_mps": "30"})
+    assert page == out / "report-scenario.speed_0_.speed_mps=30" / "index.html"
+    text = page.read_text()
+    assert "only the runs with" in text and "scenario.speed[0].speed_mps = 30" in text
+    assert re.search(r"<dt>runs</dt><dd>4\b", text), "the 4 runs at 30 m/s, not the 12"
+    assert (out / "report" / "index.html").exists()  # the whole campaign's report is left alone
+    with pytest.raises(UserError, match=r"--where speed: no such axis; the axes are scenario.speed\[0\]"):
+        report.write_report(out, {"speed": "30"})
+    with pytest.raises(UserError, match="no run has those values"):
+        report.write_report(out, {"scenario.speed[0].speed_mps": "31"})
+
+
+def test_where_on_the_command_line(synthetic, capsys):
+    out = synthetic[0]
+    assert main(["sweep", "report", str(out), "--where", "scenario.camera.latency_steps=1"]) == 0
+    assert "report-scenario.camera.latency_steps=1" in capsys.readouterr().out
+    assert main(["sweep", "report", str(out), "--where", "latency"]) == 2
+    assert "error: --where latency: give AXIS=VALUE" in capsys.readouterr().err

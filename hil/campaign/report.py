@@ -18,6 +18,7 @@ from __future__ import annotations
 import html
 import itertools
 import math
+import re
 import shlex
 import shutil
 import tomllib
@@ -54,6 +55,7 @@ class _Results:
     table: pa.Table
     campaign: Campaign | None
     why_no_campaign: str
+    where: str = ""  #: the rows' selection, as the user gave it; empty: every row
 
     @property
     def axes(self) -> list[str]:
@@ -63,15 +65,23 @@ class _Results:
         return self.table.column(name).to_pylist()
 
 
-def write_report(out: str | Path) -> list[Path]:
-    """Write ``out/report/index.html`` and what it shows; the paths written, the page first."""
+def write_report(out: str | Path, where: dict[str, str] | None = None) -> list[Path]:
+    """Write ``out/report/index.html`` and what it shows; the paths written, the page first.
+
+    ``where`` (axis -> value, as ``hil sweep report DIR --where AXIS=VALUE``)
+    reports only the runs at those values, into ``out/report-AXIS=VALUE``."""
     out = Path(out)
     if not out.is_dir():
         raise UserError(f"{out}: no such directory (the --out of `hil sweep`)")
     table = read_results(out)
     table = table.take(np.argsort(table.column("index").to_numpy(), kind="stable"))
+    folder, selection = REPORT_DIR, ""
+    if where:
+        table = _select(table, where)
+        selection = ", ".join(f"{k} = {v}" for k, v in where.items())
+        folder += "-" + "-".join(re.sub(r"[^\w.=-]", "_", f"{k}={v}") for k, v in where.items())
     campaign, why = _campaign(out)
-    results = _Results(out, _fresh_folder(out / REPORT_DIR), table, campaign, why)
+    results = _Results(out, _fresh_folder(out / folder), table, campaign, why, selection)
     sections, paths = [_header(results)], []
     if table.num_rows:
         with _plain_text():
@@ -82,6 +92,30 @@ def write_report(out: str | Path) -> list[Path]:
     page = results.folder / PAGE_NAME
     page.write_text(_page(f"Campaign {_name(results)}", "\n".join(sections)))
     return [page, *paths]
+
+
+def _select(table: pa.Table, where: dict[str, str]) -> pa.Table:
+    """The rows whose axes have the values of ``where`` (compared as the
+    campaign wrote them, or as numbers: ``v=5`` matches 5 and 5.0)."""
+    keep = np.ones(table.num_rows, dtype=bool)
+    axes = [n.removeprefix("axis.") for n in table.column_names if n.startswith("axis.")]
+    for name, wanted in where.items():
+        column = "axis." + name.removeprefix("axis.")
+        if column not in table.column_names:
+            raise UserError(f"--where {name}: no such axis; the axes are {', '.join(axes) or 'none'}")
+        keep &= np.array([_same(value, wanted) for value in table.column(column).to_pylist()], dtype=bool)
+    if not keep.any():
+        raise UserError(f"--where {', '.join(f'{k}={v}' for k, v in where.items())}: no run has those values")
+    return table.filter(pa.array(keep))
+
+
+def _same(value, wanted: str) -> bool:
+    if str(value) == wanted:
+        return True
+    try:
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and float(value) == float(wanted)
+    except ValueError:
+        return False
 
 
 def _campaign(out: Path) -> tuple[Campaign | None, str]:
@@ -119,6 +153,7 @@ def _header(results: _Results) -> str:
     n_passed = sum(bool(p) and s == OK for s, p in zip(status, passed))
     counts = [
         ("results", str(results.out.resolve())),
+        *([("only the runs with", results.where)] if results.where else []),
         ("runs", _runs_line(results)),
         ("passed", str(n_passed)),
         ("failed", str(len(status) - errors - n_passed)),

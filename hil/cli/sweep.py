@@ -39,6 +39,12 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler, e.g. tcp://HOST:8786")
     p.add_argument("--resume", action="store_true", help="go on with the results in DIR: run only what they lack")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--where",
+        action="append",
+        metavar="AXIS=VALUE",
+        help="with `report`: only the runs at this value of an axis (repeatable), into DIR/report-AXIS=VALUE",
+    )
     p.set_defaults(func=run)
 
 
@@ -49,6 +55,8 @@ def run(args: argparse.Namespace) -> int:
         if extra:
             raise UserError(f"hil sweep report DIR takes no {', '.join(extra)}: the results directory is DIR")
         return _report(args)
+    if args.where:
+        raise UserError("--where goes with `hil sweep report DIR`: it selects the runs a report shows")
     if args.dir is not None:
         raise UserError(f"unexpected argument {args.dir}: the results directory goes after --out")
     if args.out is None:
@@ -92,7 +100,13 @@ def _report(args: argparse.Namespace) -> int:
         raise UserError("hil sweep report DIR: which results directory?")
     from hil.campaign.report import write_report
 
-    page, *files = write_report(args.dir)
+    where = {}
+    for item in args.where or ():
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip():
+            raise UserError(f"--where {item}: give AXIS=VALUE, e.g. --where controller.mpc.preset=road")
+        where[name.strip()] = value.strip()
+    page, *files = write_report(args.dir, where)
     images = [p for p in files if p.suffix == ".png"]
     replays = len(files) - len(images)
     print(f"wrote {page}, {len(images)} images and {replays // 2} failed runs' files to replay them")
