@@ -88,7 +88,7 @@ def test_default_thresholds_are_the_documented_ones():
     assert c.timeout_cycles == 2.5  # two missed periods plus jitter
     assert c.max_delta_counter == 3  # two lost frames in a row
     assert c.recover_frames == 3
-    assert c.yaw_accel_tolerance_mps2 == 2.0
+    assert c.yaw_accel_tolerance_mps2 == 3.0
     assert c.plausibility_min_speed_mps == 5.0
     assert c.stuck_frames == 10
     assert c.turning_rps == 0.02
@@ -168,33 +168,33 @@ def test_validity_configuration_beyond_its_bounds_is_rejected(kwargs, match):
 def test_an_implausible_imu_is_caught_in_either_frame_order(senders, order):
     s = senders()
     assert s.cycle(yaw=0.1, accel=3.0, order=order).valid
-    verdict = s.cycle(yaw=0.1, accel=0.2, order=order)  # 3 m/s^2 expected at 30 m/s
+    verdict = s.cycle(yaw=0.1, accel=-0.2, order=order)  # 3 m/s^2 expected at 30 m/s
     assert verdict.first == ("IMU", Reason.IMPLAUSIBLE)
 
 
 def test_a_speed_frame_can_make_the_latest_imu_implausible(senders):
     s = senders()
-    assert s.cycle(yaw=0.1, accel=3.0).valid
-    s.send(F.VehicleSpeed(5.0))  # 0.5 m/s^2 expected now, 3 measured
+    assert s.cycle(yaw=0.1, accel=4.0).valid  # 3 m/s^2 expected at 30 m/s: 1 off
+    s.send(F.VehicleSpeed(5.0))  # 0.5 m/s^2 expected now, 4 measured: 3.5 off
     assert s.inputs.verdict(s.t).first == ("IMU", Reason.IMPLAUSIBLE)
 
 
-@pytest.mark.parametrize(("accel", "plausible"), [(2.99, True), (3.01, False), (-0.99, True), (-1.01, False)])
-def test_yaw_accel_tolerance_is_2_mps2_either_side(senders, accel, plausible):
+@pytest.mark.parametrize(("accel", "plausible"), [(3.99, True), (4.01, False), (-1.99, True), (-2.01, False)])
+def test_yaw_accel_tolerance_is_3_mps2_either_side(senders, accel, plausible):
     s = senders()
     assert s.cycle(yaw=0.1, speed=10.0, accel=accel).valid is plausible  # 1 m/s^2 expected
 
 
-@pytest.mark.parametrize("accel", [2.0, -2.0])
+@pytest.mark.parametrize("accel", [3.0, -3.0])
 def test_exactly_the_tolerance_is_still_plausible(senders, accel):
     s = senders()
-    assert s.cycle(yaw=0.0, speed=10.0, accel=accel).valid  # |a_y - Vx r| = 2 m/s^2, exact on the wire
+    assert s.cycle(yaw=0.0, speed=10.0, accel=accel).valid  # |a_y - Vx r| = 3 m/s^2, exact on the wire
 
 
 @pytest.mark.parametrize(("speed", "checked"), [(5.0, True), (4.99, False)])
 def test_the_plausibility_check_starts_at_5_mps(senders, speed, checked):
     s = senders()
-    assert s.cycle(yaw=0.5, speed=speed, accel=0.0).valid is not checked  # 2.5 m/s^2 expected
+    assert s.cycle(yaw=0.7, speed=speed, accel=0.0).valid is not checked  # 3.5 m/s^2 expected
 
 
 def test_an_imu_before_any_speed_is_not_judged(senders):

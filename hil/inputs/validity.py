@@ -42,9 +42,11 @@ class ValidityConfig:
     #: Consecutive good frames needed to clear a fault.
     recover_frames: int = 3
     #: |a_y - Vx * yaw_rate| allowed before the IMU is implausible, m/s^2. The
-    #: steady-state relation a_y = Vx r ignores dv_y/dt, which stays below
-    #: about 1 m/s^2 in the lane changes this controller does.
-    yaw_accel_tolerance_mps2: float = 2.0
+    #: steady-state relation a_y = Vx r ignores dv_y/dt: below 1 m/s^2 in a
+    #: lane change, but 2.24 m/s^2 measured when the controller turns round a
+    #: car heading 0.05 rad off the lane at 40 m/s (campaigns/envelope_start.toml;
+    #: 2.0 let it go there). A yaw rate wrong by 3/Vx rad/s is still caught.
+    yaw_accel_tolerance_mps2: float = 3.0
     #: Below this speed a_y and Vx r are too small to compare, m/s.
     plausibility_min_speed_mps: float = 5.0
     #: A stuck sensor: over this many camera frames the heading error must move
