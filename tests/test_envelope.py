@@ -156,8 +156,12 @@ def test_a_start_1_5_m_off_the_lane_converges_without_leaving_it(model, speed, h
         # Up in the envelope's tightest bend at 35 m/s: the angle limit tightens
         # with the speed, under a steer that holds the bend.
         (8.0, 35.0, 3.0 / 35.0**2, ()),
+        # Down in it: on the nonlinear plant braking moves load to the front
+        # axle and the car oversteers, a_y and Vx r part (the IMU's plausibility
+        # check let go here at 2 m/s^2 of tolerance).
+        (35.0, 8.0, 3.0 / 35.0**2, ()),
     ],
-    ids=["down-lane-change", "up-in-a-bend"],
+    ids=["down-lane-change", "up-in-a-bend", "down-in-a-bend"],
 )
 def test_a_speed_ramp_across_the_schedule_steps_the_steer_no_more_than_the_rate_limit(start, end, kappa, requests):
     scenario = _road(
