@@ -82,7 +82,6 @@ class Emulator:
         records = [("IMU", self.imu.measure(pose))]
         if self.k % 2 == 0:  # VEH_SPEED is a 20 ms message
             records.append(("VEH_SPEED", VehicleSpeed(pose.speed_mps)))
-            self._speed_sent = pose.speed_mps
         self.injector.apply_eps(self.eps, t_s)
         records.append(("EPS_STATUS", self.eps.status()))
         target = self._lat_request(t_s)
@@ -96,10 +95,22 @@ class Emulator:
         out = self.injector.flood(t_s)
         for name, record in records:
             out.extend(self.injector.encode(name, record, t_s))
+        self._note_speed_sent(out)
         if lockstep:
             out.append(self.codec.encode(SimStep(self.k)))
         self.record.sent(len(out))
         return out
+
+    def _note_speed_sent(self, out: list[tuple[int, bytes]]) -> None:
+        """The speed of the last good VEH_SPEED that went out, as the
+        controller decodes it (quantised, and after the faults): the speed its
+        limits are judged at."""
+        speed_id = self.matrix["VEH_SPEED"].frame_id
+        for frame_id, data in out:
+            if frame_id == speed_id:
+                decoded = self.codec.decode(frame_id, data)
+                if decoded.ok and decoded.name == "VEH_SPEED":
+                    self._speed_sent = decoded.record.speed_mps
 
     def frames_again(self) -> list[tuple[int, bytes]]:
         """The frames of step 0 once more, while waiting for a controller to start."""
@@ -134,7 +145,8 @@ class Emulator:
             (
                 t_s, e_yl, ref[0], pose.e_y_m, pose.e_psi_rad, ref[1], pose.yaw_rate_rps, pose.speed_mps,
                 cmd.angle_rad, int(cmd.active), self.eps.angle, int(self.eps.state),
-            )
+            ),
+            self.follower.lateral_at(t_s),
         )  # fmt: skip
         self.vehicle.step(self.eps.angle, self.scenario.speed_at(t_s + self.dt))
         self.k += 1

@@ -123,13 +123,15 @@ class RunRecord:
         """Lock-step: the EPS_CMD came ``us`` after the step's SIM_STEP went out."""
         self.response_us.append(us)
 
-    def step(self, row: tuple) -> None:
-        """The state of one step, in SERIES_COLUMNS: its lateral error counts."""
+    def step(self, row: tuple, cg_ref_m: float = 0.0) -> None:
+        """The state of one step, in SERIES_COLUMNS: its lateral error counts;
+        ``cg_ref_m``: the reference of the centre of gravity's offset then (the
+        target's lateral position, not its look-ahead value)."""
         err = row[2] - row[1]
         self._err_sq += err * err
         self._err_max = max(self._err_max, abs(err))
         self.final_error_m = float(abs(err))
-        self.max_cg_error_m = max(self.max_cg_error_m, float(abs(row[2] - row[3])))
+        self.max_cg_error_m = max(self.max_cg_error_m, float(abs(cg_ref_m - row[3])))
         if not self._limited:
             self.max_unflagged_error_m = max(self.max_unflagged_error_m, float(abs(err)))
         if self._keep_series:

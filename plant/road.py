@@ -43,7 +43,12 @@ class Road:
         self.y = np.concatenate([[0.0], np.cumsum(np.sin(mid) * SAMPLE_M)])
 
     def curvature_at(self, s_m: float) -> float:
-        i = int(np.clip(s_m / SAMPLE_M, 0, len(self.s) - 1))
+        """The curvature of the sample nearest to ``s_m``: the one :meth:`project`
+        turns the heading by, so that a camera's curvature and heading agree
+        (the sample below it made the heading turn up to one sample, 33 ms at
+        7.5 m/s, before the curvature said so, and the stuck-sensor check
+        took the IMU for stuck)."""
+        i = int(np.clip(round(s_m / SAMPLE_M), 0, len(self.s) - 1))
         return float(self.kappa[i])
 
     def project(self, X: float, Y: float, s_guess: float) -> tuple[float, float, float]:

@@ -91,7 +91,9 @@ def test_the_envelope_campaign_drives_the_envelope_hil_check_takes_its_corners_f
     assert {s * 10 for s in axes["scenario.camera.latency_steps"]} == {1e3 * t for t in ENVELOPE.camera_latency_s}
     assert set(axes["scenario.model"]) == {"linear", "nonlinear"}
     runs = campaign.runs()
-    assert {abs(r.scenario["requests"][0]["target_m"]) for r in runs} == {ENVELOPE.lane_change_m}
+    # A lane change in every bend but the tightest, which is already at the lateral-acceleration limit.
+    targets = {abs(r.scenario["requests"][0]["target_m"]) for r in runs if r.axes["bend"] < 1.0}
+    assert targets == {ENVELOPE.lane_change_m}
     for r in runs:  # the tightest bend at each speed is the envelope's
         if r.axes["bend"] == 1.0:
             assert r.scenario["road"][1]["curvature_1pm"] == pytest.approx(tightest_curvature(r.axes["v"]))

@@ -52,12 +52,28 @@ def test_the_rate_limit_is_in_rad_per_second_and_the_old_key_says_how_to_convert
     assert config_from_dict({"mpc": {"a_lat_max_mps2": math.inf}}).mpc.angle_limit_at(SEDAN, 40.0) == 0.25
 
 
-def test_a_lateral_acceleration_limit_below_one_rate_step_is_refused_at_start_up():
+def test_a_lateral_acceleration_limit_below_one_rate_step_is_refused_at_start_up_with_advice_that_works():
+    import re
+
     from hil.supervisor.controller import Controller
 
-    tight = replace(ControllerConfig(), mpc=replace(ROAD, a_lat_max_mps2=0.1))  # 0.0006 rad at 40 m/s
-    with pytest.raises(ConfigError, match="mpc.rate_max_rps allows"):
+    tight = replace(ControllerConfig(), mpc=replace(ROAD, a_lat_max_mps2=0.1))  # 0.0003 rad at 40.5 m/s
+    with pytest.raises(
+        ConfigError, match=r"mpc.rate_max_rps = 0.2 steps .* mpc.a_lat_max_mps2 = 0.1 gives at 40.5 m/s"
+    ) as err:
         Controller(tight)
+    advised = float(re.search(r"at most ([0-9.e-]+) rad/s", str(err.value)).group(1))
+    Controller(replace(tight, mpc=replace(tight.mpc, rate_max_rps=advised)))  # following the advice starts
+
+
+def test_an_oversteering_car_with_the_paper_preset_starts_and_with_a_lateral_acceleration_limit_is_told_why():
+    from hil.supervisor.controller import Controller
+
+    oversteer = replace(SEDAN, lf_m=1.58, lr_m=1.1)  # critical speed about 24 m/s
+    assert oversteer.understeer_gradient_rad_per_mps2 < 0
+    Controller(replace(ControllerConfig(), vehicle=oversteer, mpc=PAPER_CASES["A"]))  # no lateral-acceleration limit
+    with pytest.raises(ConfigError, match=r"mpc.a_lat_max_mps2: the vehicle oversteers \(critical speed"):
+        Controller(replace(ControllerConfig(), vehicle=oversteer))
 
 
 def test_each_speed_of_the_schedule_has_the_limit_of_its_cells_fastest_speed():

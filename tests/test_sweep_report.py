@@ -29,11 +29,14 @@ ROOT = Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 FAULT = "loss@1+0.3:message=IMU"
 
-#: Four short closed-loop runs: at 15 m/s the lane change overshoots, and with the
-#: IMU lost the controller drops out of ACTIVE; only 30 m/s without the fault passes.
+#: Four short closed-loop runs with the paper's preset A: at 15 m/s the lane
+#: change overshoots, and with the IMU lost the controller drops out of ACTIVE;
+#: only 30 m/s without the fault passes.
 REAL = f"""
 name = "tiny"
 time_limit_s = 60
+[controller]
+mpc.preset = "A"
 [scenario]
 base = "lane_change"
 duration_s = 3
@@ -411,3 +414,36 @@ def test_where_on_the_command_line(synthetic, capsys):
     assert "report-scenario.camera.latency_steps=1" in capsys.readouterr().out
     assert main(["sweep", "report", str(out), "--where", "latency"]) == 2
     assert "error: --where latency: give AXIS=VALUE" in capsys.readouterr().err
+
+
+def test_where_takes_a_flag_as_the_campaign_file_writes_it_and_refuses_an_axis_twice(tmp_path, capsys):
+    campaign = """
+name = "edges"
+run = "empty"
+[axes]
+"controller.mpc.terminal" = [true, false]
+"scenario.model" = ["linear", "nonlinear"]
+[criteria]
+lane = {figure = "max_eyL_error_m", max = 0.3}
+"""
+    made_up = lambda spec: {"key": spec.key, "status": "ok", "error": "", "figures": {"max_eyL_error_m": 0.1}}  # noqa: E731
+    out = _sweep(tmp_path, campaign, run=made_up)
+    assert report.write_report(out, {"controller.mpc.terminal": "true"})[0].exists()
+    argv = ["sweep", "report", str(out), "--where", "scenario.model=linear", "--where", "scenario.model=nonlinear"]
+    assert main(argv) == 2 and "is given twice" in capsys.readouterr().err
+
+
+def test_where_with_a_long_value_writes_a_folder_of_a_legal_name(tmp_path):
+    long = "x" * 240
+    campaign = f"""
+name = "long"
+run = "empty"
+[axes]
+"scenario.name" = ["{long}", "short"]
+[criteria]
+lane = {{figure = "max_eyL_error_m", max = 0.3}}
+"""
+    made_up = lambda spec: {"key": spec.key, "status": "ok", "error": "", "figures": {"max_eyL_error_m": 0.1}}  # noqa: E731
+    out = _sweep(tmp_path, campaign, run=made_up)
+    page = report.write_report(out, {"scenario.name": long})[0]
+    assert page.exists() and len(page.parent.name) <= report.MAX_FOLDER_NAME

@@ -72,11 +72,14 @@ def figures_of(summary: dict, record, steps: int) -> dict:
         "limited_cycles": summary["controller"]["limited_cycles"],
         "active_fraction": record.active_status_frames / status_frames if status_frames else 0.0,
         "dropouts": record.dropouts,
-        # Against the request as asked: a request the controller stretched (and
-        # said so) may lag it by the whole lane change. Off the road is off
-        # without warning, or still off at the end.
+        # Against the request as asked: a request the controller stretched or
+        # refused (and said so) may lag it by the whole lane change. Off the
+        # road is off a lane's width without warning, or at the end off by
+        # more than a refused lane change leaves (two lanes).
         "diverged": bool(
-            not math.isfinite(max_err) or record.max_unflagged_error_m > DIVERGED_M or record.final_error_m > DIVERGED_M
+            not math.isfinite(max_err)
+            or record.max_unflagged_error_m > DIVERGED_M
+            or record.final_error_m > 2 * DIVERGED_M
         ),
         "faults": len(reports),
         "faults_undetected": sum(not r["detected"] for r in reports),

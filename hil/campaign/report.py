@@ -15,6 +15,7 @@ still gets its page, which says why it has no replay files.
 
 from __future__ import annotations
 
+import hashlib
 import html
 import itertools
 import math
@@ -39,6 +40,7 @@ REPORT_DIR, PAGE_NAME, FAILED_DIR = "report", "index.html", "failed"
 MAX_PAIRS = 15  #: pair images beyond this say little a reader would look at
 MAX_REPLAYS = 200  #: replay folders written, and listed on the page
 WORST = 10
+MAX_FOLDER_NAME = 120  #: a report's folder name, before it is shortened with a hash
 MAX_LEVELS = 30  #: an axis with more distinct numbers is cut into BINS bins
 BINS = 12
 HISTOGRAMS_PER_IMAGE = 12
@@ -80,6 +82,9 @@ def write_report(out: str | Path, where: dict[str, str] | None = None) -> list[P
         table = _select(table, where)
         selection = ", ".join(f"{k} = {v}" for k, v in where.items())
         folder += "-" + "-".join(re.sub(r"[^\w.=-]", "_", f"{k}={v}") for k, v in where.items())
+        if len(folder) > MAX_FOLDER_NAME:  # a file name has 255 bytes at most
+            digest = hashlib.sha256(folder.encode()).hexdigest()[:12]
+            folder = folder[: MAX_FOLDER_NAME - len(digest) - 1] + "-" + digest
     campaign, why = _campaign(out)
     results = _Results(out, _fresh_folder(out / folder), table, campaign, why, selection)
     sections, paths = [_header(results)], []
@@ -112,6 +117,8 @@ def _select(table: pa.Table, where: dict[str, str]) -> pa.Table:
 def _same(value, wanted: str) -> bool:
     if str(value) == wanted:
         return True
+    if isinstance(value, bool):  # as the campaign file writes it, or as Python prints it
+        return wanted.lower() == str(value).lower()
     try:
         return isinstance(value, (int, float)) and not isinstance(value, bool) and float(value) == float(wanted)
     except ValueError:

@@ -105,6 +105,8 @@ def _report(args: argparse.Namespace) -> int:
         name, sep, value = item.partition("=")
         if not sep or not name.strip():
             raise UserError(f"--where {item}: give AXIS=VALUE, e.g. --where controller.mpc.preset=road")
+        if name.strip() in where:
+            raise UserError(f"--where {name.strip()} is given twice: a run has one value of an axis")
         where[name.strip()] = value.strip()
     page, *files = write_report(args.dir, where)
     images = [p for p in files if p.suffix == ".png"]

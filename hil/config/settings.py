@@ -245,6 +245,24 @@ def config_keys() -> dict[str, set[str]]:
     return {"": set(_TOP_KINDS), **{table: set(kinds) - {"solver"} for table, kinds in _TABLES.items()}}
 
 
+def _mpc_keys(mpc: MpcConfig) -> dict[str, Any]:
+    """The ``[mpc]`` table of ``mpc``: the preset it differs least from (named
+    unless it is the default), and the keys that differ from that preset, so
+    that a file made from preset A with an override stays "A plus that
+    override" (a campaign that then sets another preset gets that preset, not
+    A's values written out against the default)."""
+    value_keys = set(_MPC_KINDS) - {"preset", "solver", *_HORIZON_KINDS}
+
+    def changed(base: MpcConfig) -> dict[str, Any]:
+        return {
+            **changed_keys(mpc.horizon, base.horizon, _HORIZON_KINDS),
+            **changed_keys(mpc, base, value_keys),
+        }
+
+    name = min(PRESETS, key=lambda n: (len(changed(PRESETS[n])), n != DEFAULT_PRESET))
+    return {**({"preset": name} if name != DEFAULT_PRESET else {}), **changed(PRESETS[name])}
+
+
 def dump_config(config: ControllerConfig) -> str:
     """``config`` as a file for ``hil run --config``: every key that differs
     from the defaults (the mpc table: from the default preset), so that loading it
@@ -257,10 +275,7 @@ def dump_config(config: ControllerConfig) -> str:
         lines += ["", "[bus]", *(f"{k} = {toml_value(v)}" for k, v in config.bus.items())]
     tables = {
         "vehicle": changed_keys(config.vehicle, default.vehicle, _VEHICLE_KINDS),
-        "mpc": {
-            **changed_keys(config.mpc.horizon, default.mpc.horizon, _HORIZON_KINDS),
-            **changed_keys(config.mpc, default.mpc, set(_MPC_KINDS) - {"preset", "solver", *_HORIZON_KINDS}),
-        },
+        "mpc": _mpc_keys(config.mpc),
         "mpc.solver": changed_keys(config.mpc.solver, default.mpc.solver, _SOLVER_KINDS),
         "validity": changed_keys(config.validity, default.validity, _VALIDITY_KINDS),
         "estimator": changed_keys(config.estimator, default.estimator, _ESTIMATOR_KINDS),

@@ -107,7 +107,11 @@ class MpcConfig:
 
     def angle_limit_at(self, vehicle: VehicleParams, speed_mps: float) -> float:
         """The road-wheel angle limit at ``speed_mps``: ``u_max_rad``, or less
-        where that angle would ask more than ``a_lat_max_mps2`` in steady state."""
+        where that angle would ask more than ``a_lat_max_mps2`` in steady state.
+        (Not positive beyond an oversteering car's critical speed, where no
+        angle keeps to a lateral acceleration: :class:`SpeedSchedule` refuses it.)"""
+        if math.isinf(self.a_lat_max_mps2):
+            return self.u_max_rad
         return min(self.u_max_rad, self.a_lat_max_mps2 * vehicle.steer_per_accel(speed_mps))
 
     def at_speed(self, vehicle: VehicleParams, speed_mps: float) -> MpcConfig:

@@ -14,6 +14,7 @@ from hil.control.model import DiscreteModel, discretise, lateral_error_model
 from hil.control.mpc import Mpc, MpcConfig, condense
 from hil.control.prediction import lift
 from hil.control.vehicle import VehicleParams
+from hil.tables import ConfigError
 
 
 @dataclass(frozen=True)
@@ -43,6 +44,7 @@ class SpeedSchedule:
         n = int(round((speed_max_mps - speed_min_mps) / speed_step_mps)) + 1
         self.speeds = speed_min_mps + speed_step_mps * np.arange(n)
         self._min, self._step = speed_min_mps, speed_step_mps
+        _check_limits(vehicle, mpc, self.speeds + 0.5 * speed_step_mps)
         self.points = tuple(
             self._build(vehicle, float(v), lookahead_m, mpc, estimator, speed_step_mps) for v in self.speeds
         )
@@ -62,3 +64,26 @@ class SpeedSchedule:
             return self.points[0]
         i = int(round((speed_mps - self._min) / self._step))
         return self.points[min(max(i, 0), len(self.points) - 1)]
+
+
+def _check_limits(vehicle: VehicleParams, mpc: MpcConfig, speeds: np.ndarray) -> None:
+    """The angle limit at every speed the schedule serves must be positive and
+    at least one period's rate step: else a clear error before the car steers."""
+    limits = [mpc.angle_limit_at(vehicle, float(v)) for v in speeds]
+    for v, u_max in zip(speeds, limits):
+        if not u_max > 0.0:
+            critical = math.sqrt(vehicle.wheelbase_m / -vehicle.understeer_gradient_rad_per_mps2)
+            raise ConfigError(
+                f"mpc.a_lat_max_mps2: the vehicle oversteers (critical speed {critical:.1f} m/s), so at "
+                f"{v:g} m/s no steer angle keeps to a lateral acceleration; set a_lat_max_mps2 = inf or lower "
+                "timing.speed_max_mps below the critical speed"
+            )
+    tightest = min(limits)
+    if mpc.du_max_rad > tightest:
+        v = float(speeds[limits.index(tightest)])
+        largest = math.floor(tightest / mpc.dt_s * 1e4) / 1e4  # rounded down: following the advice passes
+        raise ConfigError(
+            f"mpc.rate_max_rps = {mpc.rate_max_rps:g} steps {mpc.du_max_rad:g} rad a period, more than the angle "
+            f"limit of {tightest:g} rad that mpc.a_lat_max_mps2 = {mpc.a_lat_max_mps2:g} gives at {v:g} m/s: "
+            f"at most {largest:g} rad/s, or a larger a_lat_max_mps2"
+        )

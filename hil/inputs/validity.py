@@ -8,6 +8,7 @@ Time comes in as ``t_ns``; nothing here reads a clock.
 
 from __future__ import annotations
 
+import itertools
 from collections import deque
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -170,15 +171,27 @@ class InputMonitor:
             return
         window = self._window
         relative = imu.yaw_rate_rps - speed.speed_mps * lane.curvature_1pm
-        if len(window) == window.maxlen:  # window[1]'s turn, since window[0], leaves the sum
-            self._turned -= window[1][2] * (window[1][3] - window[0][3]) * 1e-9
+        # Each interval's turn by the trapezoid of its two frames' rates: with
+        # the rate of one end only, a step in curvature between two frames (a
+        # bend entered without a transition curve) left Vx dkappa Tc unexplained,
+        # 3 mrad at 6 m/s into R = 20 m, more than the tolerance.
+        if len(window) == window.maxlen:  # the turn between window[0] and window[1] leaves the sum
+            self._turned -= 0.5 * (window[0][2] + window[1][2]) * (window[1][3] - window[0][3]) * 1e-9
         if window:  # (the window never empties: _turned starts at 0 once)
-            self._turned += relative * (t_ns - window[-1][3]) * 1e-9
+            self._turned += 0.5 * (window[-1][2] + relative) * (t_ns - window[-1][3]) * 1e-9
         window.append((lane.heading_err_rad, imu.yaw_rate_rps, relative, t_ns))
         if len(window) < window.maxlen:
             return
         span_s = (window[-1][3] - window[0][3]) * 1e-9
-        if span_s <= 0.0 or abs(window[-1][0] - window[0][0] + self._turned) <= self.config.turning_rps * span_s:
+        unexplained = abs(window[-1][0] - window[0][0] + self._turned)
+        if span_s <= 0.0 or unexplained <= self.config.turning_rps * span_s:
+            return
+        # What the trapezoid cannot know: where inside an interval its rate
+        # changed (half the change, over the interval). A step into R = 20 m
+        # at 7.5 m/s on the nonlinear plant left 2 mrad after the trapezoid;
+        # a stuck sensor's rate does not change, so it adds nothing there.
+        unknown = sum(abs(b[2] - a[2]) * (b[3] - a[3]) for a, b in itertools.pairwise(window)) * 0.5e-9
+        if unexplained <= self.config.turning_rps * span_s + unknown:
             return
         if all(w[0] == window[0][0] for w in window):
             self.monitors["CAM_LANE"].mark_implausible()

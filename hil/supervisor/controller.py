@@ -158,6 +158,8 @@ class Controller:
             # Only a valid message is acted on: a frame inside the message's
             # recovery (after a fault, before recover_frames good ones) is not.
             speed, lane = self.inputs.latest("VEH_SPEED"), self.inputs.latest("CAM_LANE")
+            if speed is not None:  # shaped to the limit of the speed it starts at
+                self._angle_limit(self.schedule.at(speed.speed_mps).u_max_rad)
             self.requests.take(
                 decoded.record,
                 t_ns * 1e-9,
@@ -314,6 +316,9 @@ class Controller:
         the last command again."""
         last, plan, age = self.output.last, self.receding.plan, self.receding.age + 1
         counter = self.codec.next_counter("EPS_CMD")
+        speed = self.inputs.latest("VEH_SPEED")
+        if speed is not None:  # the limit of the speed known now, not of the last tick's
+            self._angle_limit(self.schedule.at(speed.speed_mps).u_max_rad)
         codec, u_max, du_max = self.codec, self.output.u_max, self.output.step_at(t_ns)
         steering = self.state is ControllerState.ACTIVE and last.active and plan is not None
 

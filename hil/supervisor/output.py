@@ -5,6 +5,8 @@ share of a period's step, so no number of cycles beats it."""
 
 from __future__ import annotations
 
+import math
+
 from hil.control.limits import limit_steer
 from hil.wire.frames import SteerCommand
 
@@ -26,10 +28,22 @@ class SteerOutput:
             return self.du_max
         return self.du_max * min(max(t_ns - self._last_ns, 0) / self.period_ns, 1.0)
 
+    @property
+    def previous(self) -> float:
+        """The angle the next active command is rate-limited from. After an
+        inactive one (the driver's wheel angle, followed while not steering)
+        it is brought inside the angle limit first: engaging never sends an
+        angle beyond it. (Between active commands the rate limit wins: an
+        angle limit that tightens with speed is met at the rate.)"""
+        last = self.last
+        if last.active or not math.isfinite(last.angle_rad):
+            return last.angle_rad
+        return min(max(last.angle_rad, -self.u_max), self.u_max)
+
     def limit(self, command: SteerCommand, t_ns: int) -> SteerCommand:
         """``command`` within the limits at ``t_ns``; it becomes the last command."""
         if command.active:
-            angle = limit_steer(command.angle_rad, self.last.angle_rad, self.u_max, self.step_at(t_ns))
+            angle = limit_steer(command.angle_rad, self.previous, self.u_max, self.step_at(t_ns))
         else:
             angle = limit_steer(command.angle_rad, command.angle_rad, INACTIVE_RANGE_RAD, INACTIVE_RANGE_RAD)
         self.last, self._last_ns = SteerCommand(angle, command.active), t_ns

@@ -112,7 +112,9 @@ def startup_speeds(config: ControllerConfig, n: int = 4) -> np.ndarray:
 
 
 def check_speed(config: ControllerConfig, speed_mps: float) -> SpeedCheck:
-    mpc_config = config.mpc
+    # The MPC the controller builds for this speed: with the angle limit of
+    # the fastest speed its cell serves (hil/control/schedule.py).
+    mpc_config = config.mpc.at_speed(config.vehicle, _cell_top(config, speed_mps))
     base = Experiment(
         vehicle=config.vehicle,
         vx_mps=float(speed_mps),
@@ -130,7 +132,7 @@ def check_speed(config: ControllerConfig, speed_mps: float) -> SpeedCheck:
             mpc_config,
         ),  # fmt: skip
         _run("bend", replace(base, curvature_1pm=_tightest_bend(config, speed_mps), duration_s=SETTLE_S), mpc_config),
-        _lane_change(base, config),
+        _lane_change(base, config, mpc_config),
     )
     return SpeedCheck(float(speed_mps), rho, tolerated_dead_steps(model, law), corners)
 
@@ -140,19 +142,23 @@ def check(config: ControllerConfig, speeds=None) -> list[SpeedCheck]:
     return [check_speed(config, v) for v in (schedule_speeds(config) if speeds is None else speeds)]
 
 
+def _cell_top(config: ControllerConfig, speed_mps: float) -> float:
+    return float(speed_mps) + 0.5 * config.timing.speed_step_mps
+
+
 def _tightest_bend(config: ControllerConfig, speed_mps: float) -> float:
-    u_max = config.mpc.angle_limit_at(config.vehicle, speed_mps)
+    u_max = config.mpc.angle_limit_at(config.vehicle, _cell_top(config, speed_mps))
     by_steer = BEND_STEER_SHARE * u_max / config.vehicle.road_angle(speed_mps, 1.0)
     return min(tightest_curvature(speed_mps), by_steer)
 
 
 def _limits(config: ControllerConfig, speed_mps: float) -> SteerLimits:
     mpc = config.mpc
-    u_max = mpc.angle_limit_at(config.vehicle, speed_mps)
+    u_max = mpc.angle_limit_at(config.vehicle, _cell_top(config, speed_mps))
     return SteerLimits(u_max, mpc.rate_max_rps, min(abs(mpc.y_min[0]), abs(mpc.y_max[0])))
 
 
-def _lane_change(base: Experiment, config: ControllerConfig) -> Corner:
+def _lane_change(base: Experiment, config: ControllerConfig, mpc_config: MpcConfig) -> Corner:
     quickest = ENVELOPE.lane_change_s[0]
     limits = _limits(config, base.vx_mps)
     shaped = shape(ENVELOPE.lane_change_m, quickest, 0.0, base.vx_mps, 0.0, config.vehicle, limits)
@@ -162,7 +168,7 @@ def _lane_change(base: Experiment, config: ControllerConfig) -> Corner:
     profile = LateralProfile((Manoeuvre(start, shaped.duration_s, 0.0, shaped.offset_m),))
     run = replace(base, profile=profile, duration_s=start + shaped.duration_s + SETTLE_S)
     note = f"{shaped.offset_m:.2f} m in {shaped.duration_s:.1f} s" if shaped.limited else ""
-    return _run("lane_change", run, config.mpc, note)
+    return _run("lane_change", run, mpc_config, note)
 
 
 def _run(name: str, experiment: Experiment, mpc_config: MpcConfig, note: str = "") -> Corner:

@@ -25,7 +25,13 @@ RUNS = (
     ("sensor_stuck", "lane_change", 14.0, ("sensor_stuck@12+0.5",)),
     ("driver_torque", "lane_change", 14.0, ("driver_torque@12+0.5",)),
     ("request_shaped", "lane_change", 10.0, ()),  # requests below
+    # The paper's case A through the whole loop, as it was before the road
+    # preset became the default (and the engage from a turned wheel, below).
+    ("lane_change_A", "lane_change", None, ()),
+    ("curvy_road_A", "curvy_road", 12.0, ()),
 )
+#: Runs with another preset than the default.
+PRESET_OF_RUN = {"lane_change_A": "A", "curvy_road_A": "A"}
 SHAPED_REQUESTS = ((2.0, -3.5, 2.0), (6.0, -4.5, 3.0))  # too fast, then beyond the output limit
 
 
@@ -41,7 +47,13 @@ def record_run(name: str, scenario_name: str, duration: float | None, faults) ->
         scenario = replace(scenario, faults=tuple(parse_fault(f) for f in faults))
     if name == "request_shaped":
         scenario = replace(scenario, requests=tuple(Request(*r) for r in SHAPED_REQUESTS))
-    summary, emulator, _ = run_pair(scenario, f"golden-{name}")
+    config = None
+    if name in PRESET_OF_RUN:
+        from hil.control.presets import PRESETS
+        from hil.tools.pairing import controller_config_for
+
+        config = replace(controller_config_for(scenario), mpc=PRESETS[PRESET_OF_RUN[name]])
+    summary, emulator, _ = run_pair(scenario, f"golden-{name}", config=config)
     steps = sorted(emulator.record.command_log)
     return {
         "commands_urad": [round(emulator.record.command_log[k].angle_rad * 1e6) for k in steps],

@@ -1,0 +1,159 @@
+"""The scheduled steer limits under the paths an adversarial review found: a
+wheel turned beyond the limit when the controller engages, the deadline guard's
+fallback, a request before the first tick, hil check against the MPC the
+controller runs, a campaign's preset axis over a controller file, the speed the
+plant judges at, the centre-of-gravity figure, and the envelope's tightest bend
+at low speed with noise-free sensors."""
+
+import math
+import tomllib
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rig import Rig
+from road_rig import RoadRig
+
+from hil.config.settings import ControllerConfig, config_from_dict
+from hil.control.presets import PAPER_CASES, ROAD
+from hil.control.reference import TargetFollower
+from hil.supervisor.controller import Controller
+from hil.tools import check as C
+from hil.tools.pairing import controller_config_for, run_pair
+from hil.wire import frames as F
+from plant.eps import ActuatorParams
+from plant.record import RunRecord
+from plant.report import TOLERANCE_RAD
+from plant.road import Segment
+from plant.scenario import Scenario, load_scenario
+from plant.sensors import CameraParams, ImuParams
+
+DATA = Path(__file__).parent / "data"
+
+
+def _engage(speed: float, wheel: float):
+    rig = RoadRig()
+    rig.speed = speed
+    rig.lane = F.CameraLane(0.0, 0.0, 0.0, F.LaneQuality.HIGH)
+    rig.eps = F.EpsStatus(F.EpsState.READY, wheel, 0.0)  # the driver holds the wheel there
+    active = []
+    for _ in range(60):
+        r = rig.step()
+        if r.command.active:
+            active.append((r.command.angle_rad, rig.limit_now()))
+    assert active, "never engaged"
+    return rig, active
+
+
+def test_engaging_with_the_wheel_beyond_the_angle_limit_sends_nothing_beyond_it():
+    rig, active = _engage(5.0, 0.30)  # a driver's turn at 5 m/s; the limit is 0.25
+    assert max(abs(a) for a, _ in active) <= rig.config.mpc.u_max_rad + TOLERANCE_RAD
+    rig, active = _engage(15.0, 0.08)  # the scheduled limit there is about 0.05
+    assert all(abs(a) <= limit + TOLERANCE_RAD for a, limit in active)
+
+
+def test_engaging_with_the_papers_preset_is_as_before():
+    rig = Rig()
+    rig.lane = F.CameraLane(0.0, 0.0, 0.0, F.LaneQuality.HIGH)
+    rig.eps = F.EpsStatus(F.EpsState.READY, 0.01, 0.0)
+    active = [r.command.angle_rad for r in rig.run(40) if r.command.active]
+    assert active and max(abs(a) for a in active) <= 0.007 + 1e-12
+
+
+def test_the_fallback_has_the_angle_limit_of_the_speed_just_received():
+    rig = RoadRig()
+    rig.speed = 7.45
+    rig.lane = F.CameraLane(-1.0, 0.0, -0.05, F.LaneQuality.HIGH)
+    rig.imu = F.Imu(7.45 * -0.05, 7.45**2 * -0.05)
+    for _ in range(300):
+        r = rig.step()
+    assert r.state is F.ControllerState.ACTIVE
+    if rig.k % 2:
+        rig.step()
+    rig.speed = 7.55  # into a tighter cell: this cycle's frames, then the guard is armed
+    for record in (rig.imu, F.VehicleSpeed(rig.speed), rig.eps, rig.lane):
+        rig.feed(record)
+    fallback, _ = rig.ctl.fallback(rig.t)()
+    cell = rig.ctl.schedule.at(7.55).u_max_rad
+    assert abs(fallback.angle_rad) <= max(cell, abs(r.command.angle_rad) - rig.ctl.output.du_max) + 1e-9
+
+
+def _shaped_for(ticks_before: int) -> float:
+    rig = RoadRig()
+    rig.speed = 10.0
+    rig.lane = F.CameraLane(0.0, 0.0, 0.0, F.LaneQuality.HIGH)
+    for _ in range(ticks_before):
+        rig.step()
+    rig.feed(F.Imu(0.0, 0.0))
+    rig.feed(F.VehicleSpeed(10.0))
+    rig.feed(F.LatRequest(3.5, 3.0))
+    return rig.ctl.requests._shaped_until_s - rig.t * 1e-9
+
+
+def test_a_request_before_the_first_tick_is_shaped_at_the_limit_of_its_speed():
+    assert _shaped_for(0) == pytest.approx(_shaped_for(3))
+
+
+def test_hil_check_judges_the_mpc_the_controller_runs():
+    config = replace(ControllerConfig(), mpc=replace(ROAD, a_lat_max_mps2=2.0))
+    v = 7.0
+    steady = config.vehicle.road_angle(v, C._tightest_bend(config, v))
+    grid = replace(config.timing, speed_min_mps=5.0, speed_max_mps=9.0)
+    assert steady <= Controller(replace(config, timing=grid)).schedule.at(v).u_max_rad
+
+
+def test_a_campaigns_preset_axis_over_a_controller_file_gives_that_preset():
+    from hil.campaign.spec import load_campaign
+
+    for run in load_campaign(DATA / "campaign_preset" / "campaign.toml").runs():
+        mpc = config_from_dict(tomllib.loads(run.controller)).mpc
+        assert mpc == PAPER_CASES[run.axes["controller.mpc.preset"]]
+
+
+CAMERA = CameraParams(lat_offset_noise_m=0.005, heading_noise_rad=0.0005)
+IMU = ImuParams(yaw_rate_noise_rps=0.001, yaw_rate_bias_rps=0.0005, lat_accel_noise_mps2=0.05)
+EPS = ActuatorParams(tau_s=0.05, rate_limit_rps=0.5, dead_time_steps=1)
+
+
+@pytest.mark.parametrize("speed", [7.4951, 7.5049])  # both sent as 7.50 m/s
+def test_commands_are_judged_at_the_speed_the_controller_was_told(speed):
+    road = (Segment(3 * speed, 0.0), Segment(500.0, 0.05))
+    sc = Scenario(f"q{speed}", duration_s=8.0, speed=((0.0, speed),), road=road, camera=CAMERA, imu=IMU, eps=EPS)
+    _, emulator, _ = run_pair(sc, f"quant-{speed}", keep_series=False, config=controller_config_for(sc))
+    assert emulator.record.limit_violations == 0
+
+
+def test_a_perfectly_followed_lane_change_has_no_centre_of_gravity_error():
+    v, lookahead, dt = 10.0, 10.0, 0.01
+    follower = TargetFollower()
+    follower.request(3.5, 3.0, 1.0)
+    record = RunRecord(False, False)
+    for k in range(600):
+        t = k * dt
+        y = follower.lateral_at(t)
+        ref = follower.outputs(np.array([t]), v, lookahead)[0]
+        e_yl = y + lookahead * ref[1]
+        record.step((t, e_yl, ref[0], y, ref[1], ref[1], 0.0, v, 0.0, 1, 0.0, 2), y)
+    assert record.max_cg_error_m < 1e-9 and record._err_max < 1e-9
+
+
+@pytest.mark.parametrize(("speed", "model"), [(6.0, "linear"), (7.5, "nonlinear")])
+def test_the_envelopes_tightest_bend_at_low_speed_with_noise_free_sensors(speed, model):
+    # R = 20 m entered as a step: the stuck-sensor check took the IMU for stuck
+    # (its rate by one end of each interval; the road's curvature one sample late).
+    sc = replace(
+        load_scenario("lane_change"),
+        name=f"tight{speed:g}",
+        duration_s=12.0,
+        model=model,
+        vehicle="bmw_320i",
+        speed=((0.0, speed),),
+        road=(Segment(3 * speed, 0.0), Segment(20 * speed, min(3.0 / speed**2, 0.05))),
+        requests=(),
+        eps=EPS,
+    )
+    _, emulator, _ = run_pair(sc, f"tight-{speed}-{model}", keep_series=False, config=controller_config_for(sc))
+    record = emulator.record
+    assert record.dropouts == 0 and record.limit_violations == 0
+    assert record.final_error_m < 0.5 and math.isfinite(record.max_unflagged_error_m)
