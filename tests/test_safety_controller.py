@@ -71,7 +71,7 @@ def test_a_lost_lane_is_reason_10(make_rig):
 def test_an_implausible_imu_is_reason_25(make_rig):
     rig = make_rig()
     steer_until_saturated(rig, 30)
-    rig.imu = F.Imu(0.1, 0.0)  # 30 m/s * 0.1 rad/s = 3 m/s^2 expected, 0 measured
+    rig.imu = F.Imu(0.12, 0.0)  # 30 m/s * 0.12 rad/s = 3.6 m/s^2 expected, 0 measured
     cycle = rig.step()
     assert cycle.state is S.DEGRADED and cycle.status.reason == 16 * 1 + Reason.IMPLAUSIBLE
 

@@ -172,7 +172,7 @@ def test_the_same_run_has_the_same_key_and_another_a_new_one():
         ({"axes": {"scenario.speed[3].speed_mps": [10]}}, "index [3] is not in the base"),
         ({"axes": {"scenario.eps.tua_s": [0.1]}}, "unknown key 'eps.tua_s'"),
         ({"axes": {"controller.mpc.q_ey": [1.0]}}, "mpc.q_ey"),
-        ({"axes": {"controller.mpc.u_max_rad": [0.001, 7.0]}}, "u_max_rad = 7.0"),
+        ({"axes": {"controller.mpc.u_max_rad": [0.01, 7.0]}}, "u_max_rad = 7.0"),
         ({"axes": {"vehicle.mass": [1]}}, "starts with scenario. or controller."),
         ({"axes": {"scenario.camera.latency_steps": []}}, "has no values"),
         ({"axes": {"scenario.camera.latency_steps": {"start": 0, "stop": 4}}}, "one of step or num"),
