@@ -31,6 +31,11 @@ def build_parser() -> argparse.ArgumentParser:
     mode = run.add_mutually_exclusive_group()
     mode.add_argument("--lockstep", action="store_true", help="advance one step per EPS_CMD received (deterministic)")
     mode.add_argument("--realtime", action="store_true", help="pace at the sensor rates (the default)")
+    run.add_argument(
+        "--wait-for-controller",
+        action="store_true",
+        help="real time: repeat step 0 until a controller answers (up to --startup-timeout), then start the clock",
+    )
     run.add_argument("--duration", type=float, help="override the scenario's duration, s")
     run.add_argument(
         "--fault",
@@ -45,7 +50,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--json", type=Path, help="write the summary as JSON")
     run.add_argument("--command-timeout", type=float, default=5.0, help="lock-step wait for EPS_CMD, s (default 5)")
     run.add_argument(
-        "--startup-timeout", type=float, default=120.0, help="lock-step wait for a controller to start, s (default 120)"
+        "--startup-timeout",
+        type=float,
+        default=120.0,
+        help="wait for a controller to start (lock-step, --wait-for-controller), s (default 120)",
     )
     run.set_defaults(func=cmd_run)
     return parser

@@ -112,11 +112,11 @@ class Emulator:
                 if decoded.ok and decoded.name == "VEH_SPEED":
                     self._speed_sent = decoded.record.speed_mps
 
-    def frames_again(self) -> list[tuple[int, bytes]]:
+    def frames_again(self, lockstep: bool = True) -> list[tuple[int, bytes]]:
         """The frames of step 0 once more, while waiting for a controller to start."""
         if self.k != 0:
             raise RuntimeError("only step 0 is repeated")
-        return self.frames(lockstep=True)
+        return self.frames(lockstep=lockstep)
 
     def on_frame(self, frame_id: int, data: bytes, **flags) -> str | None:
         """Take a frame from the bus; returns the name of a valid EPS_CMD or CTRL_STATUS."""

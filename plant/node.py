@@ -14,6 +14,7 @@ import can
 from hil.errors import UserError
 from plant import canlog
 from plant.emulator import Emulator
+from plant.timing import LinkTiming
 
 log = logging.getLogger(__name__)
 
@@ -38,6 +39,7 @@ class PlantNode:
         lockstep: bool,
         command_timeout_s: float = 5.0,
         startup_timeout_s: float = 120.0,
+        wait_for_controller: bool = False,
         logger: can.Listener | None = None,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
@@ -46,13 +48,18 @@ class PlantNode:
         self.lockstep = lockstep
         self.command_timeout_s = command_timeout_s
         self.startup_timeout_s = startup_timeout_s
+        #: real time: repeat step 0 until a controller answers, then start the clock (lock-step always waits)
+        self.wait_for_controller = wait_for_controller
         self.logger = logger
         self.clock = clock
         self._stop = threading.Event()
         self.not_sent = 0  #: frames a send refused
         self._failing_since: float | None = None  #: when the current run of failed sends began
         self._flush_due = -math.inf  # the first frame goes out at once (a .blf's header with it)
-        self._cmd_id = emulator.matrix["EPS_CMD"].frame_id
+        self._camera_id = emulator.matrix["CAM_LANE"].frame_id
+        #: real time only: camera frame to EPS_CMD, and the EPS_CMD period, as seen here
+        self.timing = LinkTiming(emulator.period_ns)
+        self._camera_sent_ns: int | None = None
 
     def _sim_time(self) -> float:
         return self.emulator.k * self.emulator.dt
@@ -66,6 +73,8 @@ class PlantNode:
                 self._send_failed(frame_id, err)
                 continue
             self._sent()
+            if frame_id == self._camera_id:
+                self._camera_sent_ns = self._now_ns()
             if self.logger is not None:
                 msg.timestamp = self._sim_time() if self.lockstep else time.time()
                 self._log(msg)
@@ -86,18 +95,24 @@ class PlantNode:
             log.info("sending again; %d frames could not be sent so far", self.not_sent)
             self._failing_since = None
 
-    def _take(self, msg: can.Message) -> str | None:
+    def _now_ns(self) -> int:
+        return int(self.clock() * 1e9)
+
+    def _take(self, msg: can.Message, received_ns: int) -> str | None:
         if self.logger is not None:
             if self.lockstep:
                 msg.timestamp = self._sim_time()
             self._log(msg)
-        return self.emulator.on_frame(
+        taken = self.emulator.on_frame(
             msg.arbitration_id,
             bytes(msg.data),
             is_extended=msg.is_extended_id,
             is_error=msg.is_error_frame,
             is_remote=msg.is_remote_frame,
         )
+        if taken == "EPS_CMD" and not self.lockstep and self.emulator.k > 0:
+            self.timing.command_received(received_ns)
+        return taken
 
     def _log(self, msg: can.Message) -> None:
         """Log a frame; flush the log if the last flush is a second old (of wall
@@ -129,6 +144,8 @@ class PlantNode:
     def summary(self) -> dict:
         summary = self.emulator.summary()
         summary["frames"]["not_sent"] = self.not_sent
+        if not self.lockstep:
+            summary["timing"] = self.timing.summary()
         return summary
 
     def _receive(self, timeout_s: float) -> None:
@@ -137,7 +154,7 @@ class PlantNode:
         except (can.CanError, OSError) as err:  # a lost bus: interface down, adapter unplugged
             raise RunAborted(f"receiving from the CAN bus failed: {err}") from err
         if msg is not None:
-            self._take(msg)
+            self._take(msg, self._now_ns())
 
     def _receive_until(self, done: Callable[[], bool], give_up: float) -> bool:
         """Take frames until ``done()``; False at ``give_up`` or on a stop.
@@ -175,12 +192,12 @@ class PlantNode:
         em.advance()
         return due
 
-    def _wait_for_controller(self) -> None:
+    def _wait_for_controller(self, lockstep: bool = True) -> None:
         em = self.emulator
         give_up = self.clock() + self.startup_timeout_s
-        log.info("waiting up to %g s for a controller to answer SIM_STEP 0", self.startup_timeout_s)
+        log.info("waiting up to %g s for a controller to answer step 0", self.startup_timeout_s)
         while em.record.commands_received == 0 and self.clock() < give_up and not self._stop.is_set():
-            self._send(em.frames_again())
+            self._send(em.frames_again(lockstep))
             self._receive_until(lambda: em.record.commands_received > 0, min(self.clock() + RESEND_S, give_up))
         if self._stop.is_set():
             log.info("stopped while waiting for a controller")
@@ -191,7 +208,13 @@ class PlantNode:
         """Send the step's frames, take what arrives until the next period, advance."""
         em = self.emulator
         before = em.record.commands_received
+        if em.k == 0 and self.wait_for_controller:
+            self._wait_for_controller(lockstep=False)
+            due = self.clock()
+        self._camera_sent_ns = None
         self._send(em.frames(lockstep=False))
+        if self._camera_sent_ns is not None and em.k > 0:  # step 0 may have waited for the controller
+            self.timing.camera_sent(self._camera_sent_ns)
         due += em.dt
         while True:
             remaining = due - self.clock()

@@ -106,6 +106,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             lockstep=args.lockstep,
             command_timeout_s=args.command_timeout,
             startup_timeout_s=args.startup_timeout,
+            wait_for_controller=args.wait_for_controller,
             logger=logger,
         ).run(stop)
     except RunAborted as err:  # a lost bus: what was done is still written below
@@ -180,9 +181,23 @@ def format_summary(s: dict) -> str:
             f"commands {s['frames']['commands']}, lost commands {s['frames']['lost_commands']}"
             + (f", not sent {s['frames']['not_sent']}" if s["frames"].get("not_sent") else ""),
             f"  controller cycle: {cyc_txt}; deadline misses {s['controller']['deadline_misses']}",
+            *_timing_lines(s.get("timing")),
             *(_fault_line(f) for f in s.get("faults", [])),
         ]
     )
+
+
+def _timing_lines(t: dict | None) -> list[str]:
+    """Real time: what the plant measured of the loop (see plant.timing)."""
+    if t is None:
+        return []
+    r, p = t["camera_to_eps_cmd_us"], t["eps_cmd_period_ms"]
+    return [
+        f"  camera frame to EPS_CMD: p50 {r['p50']:.0f} us, p99 {r['p99']:.0f} us, p99.9 {r['p99_9']:.0f} us, "
+        f"max {r['max']:.0f} us ({t['responses']} answers, {t['unanswered_camera_frames']} unanswered)",
+        f"  EPS_CMD period: mean {p['mean']:.3f} ms ({'within' if p['mean_within_3_percent'] else 'NOT within'} 3 % "
+        f"of {p['nominal']:g}), largest gap {p['max']:.1f} ms",
+    ]
 
 
 def _fault_line(f: dict) -> str:

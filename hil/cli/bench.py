@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 from hil.errors import UserError
@@ -26,7 +28,6 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         "-n",
         "--cycles",
         type=cycle_count,
-        default=100_000,
         help=f"cycles to time, {MIN_CYCLES} to {MAX_CYCLES}; 1e5 and 100_000 are read too (default 100000)",
     )
     p.add_argument("--plant", choices=("linear", "nonlinear"), default="linear", help="plant model of the stream")
@@ -34,6 +35,26 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         "--log", type=Path, metavar="PATH", help="replay the frames of a CAN log (.log/.asc/.blf) instead, open loop"
     )
     p.add_argument("--json", type=Path, metavar="PATH", help="write the figures as JSON")
+    live = p.add_argument_group(
+        "live",
+        "--live runs `hil run` and `plant run --realtime` as two processes on a bus and times the loop from the "
+        "plant's side: camera frame to EPS_CMD, the EPS_CMD period, lost commands, deadline misses. The plant "
+        "plays the car on that bus: a rig's or a virtual one.",
+    )
+    live.add_argument("--live", action="store_true", help="time a running pair of processes instead")
+    live.add_argument("--duration", type=float, default=20.0, help="plant time to run, s (default 20)")
+    live.add_argument("--scenario", help="built-in name or .toml file (default: lane changes every 10 s)")
+    live.add_argument("--config", type=Path, help="the controller's configuration (default: built-in)")
+    live.add_argument("--interface", help="python-can interface (default: python-can's configuration)")
+    live.add_argument("--channel", help="python-can channel")
+    live.add_argument(
+        "--netns",
+        action="store_true",
+        help="run in a network namespace of its own on udp_multicast over loopback (a kernel without SocketCAN)",
+    )
+    live.add_argument("--load", type=int, default=0, metavar="N", help="busy processes beside the pair (default 0)")
+    live.add_argument("--priority", type=int, default=0, help="SCHED_FIFO priority of both processes (default: none)")
+    live.add_argument("--pin", action="store_true", help="the plant on the first CPU, the controller on the last")
     p.set_defaults(func=run)
 
 
@@ -53,14 +74,24 @@ def cycle_count(text: str) -> int:
     return int(value)
 
 
+LIVE_ONLY = ("duration", "scenario", "config", "interface", "channel", "netns", "load", "priority", "pin")
+DEFAULTS = {"duration": 20.0, "load": 0, "priority": 0}
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.json is not None:
+        check_writable(args.json, "--json")
+    if args.live:
+        return run_live_bench(args)
+    given = [f"--{name}" for name in LIVE_ONLY if getattr(args, name) not in (None, False, DEFAULTS.get(name))]
+    if given:
+        raise UserError(f"{', '.join(given)} only with --live")
+    args.cycles = 100_000 if args.cycles is None else args.cycles
     if not MIN_CYCLES <= args.cycles <= MAX_CYCLES:
         raise UserError(
             f"--cycles must be between {MIN_CYCLES} and {MAX_CYCLES} (the plant's stream is at most a "
             f"2-hour scenario, and every cycle keeps its timings in memory), got {args.cycles}"
         )
-    if args.json is not None:
-        check_writable(args.json, "--json")
     if args.log is not None and not args.log.is_file():
         what = "not a file" if args.log.exists() else "no such file"
         raise UserError(f"cannot read the CAN log {args.log} (--log): {what}")
@@ -100,5 +131,83 @@ def format_summary(s: dict) -> str:
         f"deadline misses (EPS_CMD later than {s['deadline_ms']:g} ms after the camera frame): "
         f"{s['deadline_misses']}; cycles over 10 ms: {s['cycles_over_10ms']}",
         "targets: " + ", ".join(f"{name} {'met' if ok else 'MISSED'}" for name, ok in t.items()),
+    ]
+    return "\n".join(rows)
+
+
+def run_live_bench(args: argparse.Namespace) -> int:
+    from hil.config.settings import load_config
+    from hil.tools.live import NETNS_CHANNEL, LiveOptions, netns_command, run_live
+
+    given = [option for option, value in (("--cycles", args.cycles), ("--log", args.log)) if value is not None]
+    if args.plant != "linear":
+        given.append("--plant")
+    if given:
+        raise UserError(f"{', '.join(given)} not with --live (the scenario sets the plant)")
+    options = LiveOptions(
+        duration_s=args.duration,
+        scenario=args.scenario,
+        interface=args.interface,
+        channel=args.channel,
+        load=args.load,
+        priority=args.priority,
+        pin=args.pin,
+        config=load_config(args.config) if args.config is not None else None,
+    )  # every option checked here, before a namespace is made
+    if args.netns:
+        if args.interface not in (None, "udp_multicast"):
+            raise UserError("--netns runs on udp_multicast; leave out --interface")
+        inner = [sys.executable, "-m", "hil", "bench", *_live_argv(args), "--interface", "udp_multicast"]
+        inner += ["--channel", args.channel or NETNS_CHANNEL]
+        return subprocess.run(netns_command(inner), check=False).returncode
+    summary = run_live(options)
+    print(format_live(summary))
+    if args.json is not None:
+        args.json.write_text(json.dumps(summary, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _live_argv(args: argparse.Namespace) -> list[str]:
+    """The options of this --live run, for the same run inside the namespace."""
+    argv = ["--live", "--duration", repr(args.duration), "--load", str(args.load), "--priority", str(args.priority)]
+    for option, value in (("--scenario", args.scenario), ("--config", args.config), ("--json", args.json)):
+        if value is not None:
+            argv += [option, str(Path(value).absolute()) if option != "--scenario" or Path(value).exists() else value]
+    if args.pin:
+        argv.append("--pin")
+    return argv
+
+
+def format_live(s: dict) -> str:
+    keys = [f"p{p:g}".replace(".", "_") for p in PERCENTILES] + ["max"]
+    head = f"{'us':<22}" + "".join(f"{k.replace('_', '.'):>10}" for k in keys)
+    ctl, plant = s["scheduling"].get("controller", {}), s["scheduling"].get("plant", {})
+
+    def sched(d: dict) -> str:
+        if not d:
+            return "unknown"
+        return f"{d['policy']} {d['priority']} on CPUs {','.join(map(str, d['cpus']))}"
+
+    period = s["eps_cmd_period_ms"]
+    rows = [
+        f"live: {s['duration_s']:g} s of {s['scenario']} on {s['interface'] or 'the default bus'}"
+        f"{' ' + s['channel'] if s['channel'] else ''}, {s['load_processes']} busy processes on {s['cpus']} CPUs",
+        f"controller {sched(ctl)}; plant {sched(plant)}",
+        head,
+        f"{'camera to EPS_CMD':<22}" + "".join(f"{s['camera_to_eps_cmd_us'][k]:>10.1f}" for k in keys),
+    ]
+    cycle = s["controller_cycle_us"]
+    if cycle:
+        rows.append(
+            f"{'  controller cycle':<22}{cycle['p50']:>10.1f}{'':>10}{cycle['p99']:>10.1f}{'':>10}{cycle['max']:>10.1f}"
+        )
+    within = "within" if period["mean_within_3_percent"] else "NOT within"
+    rows += [
+        f"EPS_CMD period: mean {period['mean']:.3f} ms ({within} 3 % of {period['nominal']:g} ms), "
+        f"smallest gap {period['min']:.2f} ms, largest {period['max']:.2f} ms, "
+        f"{period['gaps_over_2_periods']} gaps over two periods",
+        f"commands {s['commands']}, lost {s['lost_commands']}, camera frames unanswered within their period "
+        f"{s['unanswered_camera_frames']}; deadline misses {s['deadline_misses']}",
     ]
     return "\n".join(rows)

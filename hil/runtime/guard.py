@@ -14,11 +14,21 @@ class DeadlineGuard:
     interval, so the guard gets to run even while a solve is stuck. Exactly one
     EPS_CMD goes out per cycle: whoever of the cycle and the guard comes first
     (:meth:`finish` tells the cycle whether it still may send its own).
+
+    Arming does not wake the thread: a wake-up in the middle of the cycle would
+    make the two threads trade the GIL (measured: about a sixth of the cycle's
+    time beyond PIQP). Instead the thread, when nothing is armed, sleeps at most
+    ``idle_ns``, shorter than any time from arming to the deadline (half of it), so
+    it is awake again by any deadline armed meanwhile; in a healthy loop it
+    wakes between cycles.
     """
 
-    def __init__(self, send: Callable[[tuple[int, bytes]], None], clock_ns: Callable[[], int]) -> None:
+    def __init__(
+        self, send: Callable[[tuple[int, bytes]], None], clock_ns: Callable[[], int], idle_ns: int = 1_000_000
+    ) -> None:
         self._send = send
         self._clock_ns = clock_ns
+        self._idle_s = idle_ns * 1e-9
         self._cond = threading.Condition()
         self._deadline_ns: int | None = None
         self._make = None
@@ -28,9 +38,9 @@ class DeadlineGuard:
         self._thread.start()
 
     def arm(self, deadline_ns: int, make_fallback) -> None:
+        """Arm a cycle; ``deadline_ns`` at least ``idle_ns`` from now."""
         with self._cond:
             self._deadline_ns, self._make, self._fired = deadline_ns, make_fallback, None
-            self._cond.notify()
 
     def finish(self):
         """End the cycle: None if the cycle may send its own command, else the
@@ -54,7 +64,7 @@ class DeadlineGuard:
         with self._cond:
             while not self._stopped:
                 if self._deadline_ns is None:
-                    self._cond.wait()
+                    self._cond.wait(self._idle_s)
                     continue
                 remaining = self._deadline_ns - self._clock_ns()
                 if remaining > 0:

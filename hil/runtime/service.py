@@ -74,7 +74,7 @@ class Service:
         inactive command. The bus is left open: its owner shuts it down."""
         switch = sys.getswitchinterval()
         sys.setswitchinterval(SWITCH_INTERVAL_S)  # lets the deadline guard in within 0.5 ms
-        self.guard = DeadlineGuard(self._send, self.clock_ns)
+        self.guard = DeadlineGuard(self._send, self.clock_ns, idle_ns=self.deadline_ns // 2)
         try:
             with QuietCollector() as collector:
                 self._collector = collector

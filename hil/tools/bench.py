@@ -208,7 +208,7 @@ def run_bench(
     recorded = probe.solved_qps  # every PIQP_SAMPLE-th solved QP, for PIQP alone
     deadline_ns = int(config.timing.deadline_ms * 1e6)
     fallbacks: list[tuple[int, bytes]] = []  # what the guard sent instead of a late cycle's command
-    guard = DeadlineGuard(fallbacks.append, clock_ns)
+    guard = DeadlineGuard(fallbacks.append, clock_ns, idle_ns=deadline_ns // 2)
     collector = QuietCollector(every_cycles=100)
     collector.__enter__()
     cpu_start = cpu_ns()
