@@ -213,7 +213,8 @@ class PlantNode:
             due = self.clock()
         self._camera_sent_ns = None
         self._send(em.frames(lockstep=False))
-        if self._camera_sent_ns is not None and em.k > 0:  # step 0 may have waited for the controller
+        # Step 0 may have waited for the controller; under a fault the controller may rightly refuse the frame.
+        if self._camera_sent_ns is not None and em.k > 0 and not em.injector.active(em.k * em.dt):
             self.timing.camera_sent(self._camera_sent_ns)
         due += em.dt
         while True:

@@ -79,6 +79,8 @@ def bus_kwargs(interface: str | None, channel: str | None) -> dict | None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     _check_times(args)
+    if args.wait_for_controller and args.lockstep:
+        raise UserError("--wait-for-controller is for real time: lock-step always waits for its controller")
     scenario = load_scenario(args.scenario)
     if args.duration is not None:
         scenario = replace(scenario, duration_s=args.duration)
@@ -192,11 +194,16 @@ def _timing_lines(t: dict | None) -> list[str]:
     if t is None:
         return []
     r, p = t["camera_to_eps_cmd_us"], t["eps_cmd_period_ms"]
+    answers = f"{t['responses']} answers, {t['unanswered_camera_frames']} unanswered"
+    response = (
+        f"p50 {r['p50']:.0f} us, p99 {r['p99']:.0f} us, p99.9 {r['p99_9']:.0f} us, max {r['max']:.0f} us ({answers})"
+        if r is not None
+        else f"no camera frame answered ({answers})"
+    )
     return [
-        f"  camera frame to EPS_CMD: p50 {r['p50']:.0f} us, p99 {r['p99']:.0f} us, p99.9 {r['p99_9']:.0f} us, "
-        f"max {r['max']:.0f} us ({t['responses']} answers, {t['unanswered_camera_frames']} unanswered)",
+        f"  camera frame to EPS_CMD: {response}",
         f"  EPS_CMD period: mean {p['mean']:.3f} ms ({'within' if p['mean_within_3_percent'] else 'NOT within'} 3 % "
-        f"of {p['nominal']:g}), largest gap {p['max']:.1f} ms",
+        f"of {p['nominal']:g} ms), largest gap {p['max']:.1f} ms",
     ]
 
 

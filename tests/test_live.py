@@ -17,7 +17,7 @@ import pytest
 
 from hil.cli.main import main
 from hil.errors import UserError
-from hil.tools.live import LiveOptions, check_network, lane_changes_toml, netns_command, network_devices
+from hil.tools.live import check_network, lane_changes_toml, netns_command, network_devices
 from plant.scenario import scenario_from_dict
 from plant.timing import LinkTiming
 
@@ -40,7 +40,22 @@ def test_each_camera_frame_is_paired_with_the_first_eps_cmd_after_it():
     assert s["camera_to_eps_cmd_us"]["p50"] == 300.0 and s["camera_to_eps_cmd_us"]["max"] == 300.0
 
 
-def test_a_camera_frame_without_an_answer_in_its_period_is_counted_and_the_gap_shows():
+def test_a_backlog_is_timed_as_it_happened_first_in_first_out():
+    timing = LinkTiming(10 * MS)
+    for k in range(10):
+        timing.camera_sent(k * 10 * MS)
+        if k not in (4, 5):
+            timing.command_received(k * 10 * MS + 300 * US)
+        if k == 5:  # the controller was stalled: frames 4 and 5 answered now, back to back
+            timing.command_received(k * 10 * MS + 7 * MS)
+            timing.command_received(k * 10 * MS + 7 * MS + 200 * US)
+    s = timing.summary()
+    assert s["responses"] == 10 and s["unanswered_camera_frames"] == 0
+    assert s["camera_to_eps_cmd_us"]["max"] == 17_000.0  # frame 4's answer, 17 ms late
+    assert s["responses_over_a_period"] == 1
+
+
+def test_a_camera_frame_never_answered_expires_and_the_gap_shows():
     timing = LinkTiming(10 * MS)
     for k in range(100):
         t = k * 10 * MS
@@ -49,6 +64,9 @@ def test_a_camera_frame_without_an_answer_in_its_period_is_counted_and_the_gap_s
             timing.command_received(t + 500 * US)
     s = timing.summary()
     assert s["unanswered_camera_frames"] == 1 and s["responses"] == 99
+    # the next answer is timed against the unanswered frame, then the queue re-aligns
+    assert s["responses_over_a_period"] == 1 and s["camera_to_eps_cmd_us"]["max"] == 10_500.0
+    assert s["camera_to_eps_cmd_us"]["p90"] == 500.0
     period = s["eps_cmd_period_ms"]
     assert period["max"] == pytest.approx(20.0) and period["min"] == pytest.approx(10.0)
     assert period["gaps_over_2_periods"] == 0  # exactly two periods is not over
@@ -65,6 +83,21 @@ def test_the_mean_period_outside_3_percent_is_flagged():
     assert period["mean"] == pytest.approx(11.0) and not period["mean_within_3_percent"]
 
 
+def test_a_backlog_then_a_refused_frame_re_aligns_after_two_answers():
+    timing = LinkTiming(10 * MS)
+    answers = {k: [k * 10 * MS + 300 * US] for k in range(20)}
+    answers[4] = []  # stalled...
+    answers[5] = [5 * 10 * MS + 6 * MS]  # ...frame 4 answered late, frame 5 refused as too early
+    for k in range(20):
+        timing.camera_sent(k * 10 * MS)
+        for t in answers[k]:
+            timing.command_received(t)
+    s = timing.summary()
+    assert s["unanswered_camera_frames"] == 1 and s["responses"] == 19
+    assert sorted(timing.response_ns)[-2:] == [300 * US, 16_000 * US]  # frame 4's late answer, nothing mis-paired
+    assert s["camera_to_eps_cmd_us"]["p50"] == 300.0
+
+
 def test_commands_without_camera_frames_count_in_the_period_not_in_the_response():
     timing = LinkTiming(10 * MS)
     timing.camera_sent(0)
@@ -76,12 +109,17 @@ def test_commands_without_camera_frames_count_in_the_period_not_in_the_response(
     assert s["eps_cmd_period_ms"]["mean"] == pytest.approx(12.0)
 
 
-def test_no_figures_before_two_commands():
+def test_no_figures_before_two_commands_and_no_response_figures_without_answers():
     timing = LinkTiming(10 * MS)
     timing.camera_sent(0)
     assert timing.summary() is None
     timing.command_received(100 * US)
     assert timing.summary() is None
+    only_timer = LinkTiming(10 * MS)
+    for k in range(5):
+        only_timer.command_received(k * 12 * MS)
+    s = only_timer.summary()
+    assert s["camera_to_eps_cmd_us"] is None and s["eps_cmd_period_ms"]["mean"] == pytest.approx(12.0)
 
 
 # -- the command and its refusals ---------------------------------------------------
@@ -99,7 +137,7 @@ def test_the_bench_scenario_is_lane_changes_back_and_forth():
 @pytest.mark.skipif(not network_devices(), reason="this namespace has loopback only")
 def test_udp_multicast_is_refused_where_frames_could_reach_a_network(capsys):
     with pytest.raises(UserError, match="use --netns"):
-        check_network(LiveOptions(interface="udp_multicast"))
+        check_network({"interface": "udp_multicast"})
     assert main(["bench", "--live", "--interface", "udp_multicast", "--duration", "2"]) == 2
     assert "error: udp_multicast here could send the frames to a network" in capsys.readouterr().err
 
@@ -114,7 +152,11 @@ def test_udp_multicast_is_refused_where_frames_could_reach_a_network(capsys):
         (["--live", "-n", "1000"], "--cycles not with --live"),
         (["--live", "--netns", "--interface", "socketcan"], "--netns runs on udp_multicast"),
         (["--duration", "30"], "--duration only with --live"),
+        (["--duration", "20"], "--duration only with --live"),
+        (["--load", "0"], "--load only with --live"),
         (["--netns"], "--netns only with --live"),
+        (["--live", "--plant", "linear"], "--plant not with --live"),
+        (["--live", "--interface", "virtual"], "virtual bus does not cross processes"),
     ],
 )
 def test_bad_live_options_are_refused_before_anything_starts(argv, message, capsys):
@@ -168,5 +210,4 @@ def test_controller_and_plant_as_two_processes_in_real_time(tmp_path):
     assert 0 < response["p50"] < 5_000, response  # the median answer well inside the 10 ms period
     assert response["p99"] < 10_000, response
     assert s["max_eyL_error_m"] < 0.5  # and it steered: four lane changes of 3.5 m
-    # the plant's own summary, with the same figures in its words
-    assert "camera frame to EPS_CMD" in run.stdout or "camera to EPS_CMD" in run.stdout
+    assert "camera to EPS_CMD" in run.stdout and "EPS_CMD period: mean" in run.stdout

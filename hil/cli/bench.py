@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import subprocess
+import os
 import sys
 from pathlib import Path
 
@@ -30,7 +30,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         type=cycle_count,
         help=f"cycles to time, {MIN_CYCLES} to {MAX_CYCLES}; 1e5 and 100_000 are read too (default 100000)",
     )
-    p.add_argument("--plant", choices=("linear", "nonlinear"), default="linear", help="plant model of the stream")
+    p.add_argument("--plant", choices=("linear", "nonlinear"), help="plant model of the stream (default linear)")
     p.add_argument(
         "--log", type=Path, metavar="PATH", help="replay the frames of a CAN log (.log/.asc/.blf) instead, open loop"
     )
@@ -42,7 +42,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         "plays the car on that bus: a rig's or a virtual one.",
     )
     live.add_argument("--live", action="store_true", help="time a running pair of processes instead")
-    live.add_argument("--duration", type=float, default=20.0, help="plant time to run, s (default 20)")
+    live.add_argument("--duration", type=float, help="plant time to run, s (default 20)")
     live.add_argument("--scenario", help="built-in name or .toml file (default: lane changes every 10 s)")
     live.add_argument("--config", type=Path, help="the controller's configuration (default: built-in)")
     live.add_argument("--interface", help="python-can interface (default: python-can's configuration)")
@@ -52,8 +52,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="run in a network namespace of its own on udp_multicast over loopback (a kernel without SocketCAN)",
     )
-    live.add_argument("--load", type=int, default=0, metavar="N", help="busy processes beside the pair (default 0)")
-    live.add_argument("--priority", type=int, default=0, help="SCHED_FIFO priority of both processes (default: none)")
+    live.add_argument("--load", type=int, metavar="N", help="busy processes beside the pair (default 0)")
+    live.add_argument("--priority", type=int, help="SCHED_FIFO priority of both processes (default: none)")
     live.add_argument("--pin", action="store_true", help="the plant on the first CPU, the controller on the last")
     p.set_defaults(func=run)
 
@@ -75,7 +75,6 @@ def cycle_count(text: str) -> int:
 
 
 LIVE_ONLY = ("duration", "scenario", "config", "interface", "channel", "netns", "load", "priority", "pin")
-DEFAULTS = {"duration": 20.0, "load": 0, "priority": 0}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -83,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
         check_writable(args.json, "--json")
     if args.live:
         return run_live_bench(args)
-    given = [f"--{name}" for name in LIVE_ONLY if getattr(args, name) not in (None, False, DEFAULTS.get(name))]
+    given = [f"--{name}" for name in LIVE_ONLY if getattr(args, name) is not None and getattr(args, name) is not False]
     if given:
         raise UserError(f"{', '.join(given)} only with --live")
     args.cycles = 100_000 if args.cycles is None else args.cycles
@@ -95,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     if args.log is not None and not args.log.is_file():
         what = "not a file" if args.log.exists() else "no such file"
         raise UserError(f"cannot read the CAN log {args.log} (--log): {what}")
-    result = run_bench(args.cycles, model=args.plant, progress=print_progress, log=args.log)
+    result = run_bench(args.cycles, model=args.plant or "linear", progress=print_progress, log=args.log)
     summary = result.summary()
     print(format_summary(summary))
     if args.json is not None:
@@ -140,26 +139,29 @@ def run_live_bench(args: argparse.Namespace) -> int:
     from hil.tools.live import NETNS_CHANNEL, LiveOptions, netns_command, run_live
 
     given = [option for option, value in (("--cycles", args.cycles), ("--log", args.log)) if value is not None]
-    if args.plant != "linear":
+    if args.plant is not None:
         given.append("--plant")
     if given:
         raise UserError(f"{', '.join(given)} not with --live (the scenario sets the plant)")
     options = LiveOptions(
-        duration_s=args.duration,
+        duration_s=20.0 if args.duration is None else args.duration,
         scenario=args.scenario,
         interface=args.interface,
         channel=args.channel,
-        load=args.load,
-        priority=args.priority,
+        load=args.load or 0,
+        priority=args.priority or 0,
         pin=args.pin,
         config=load_config(args.config) if args.config is not None else None,
     )  # every option checked here, before a namespace is made
     if args.netns:
         if args.interface not in (None, "udp_multicast"):
             raise UserError("--netns runs on udp_multicast; leave out --interface")
-        inner = [sys.executable, "-m", "hil", "bench", *_live_argv(args), "--interface", "udp_multicast"]
+        inner = [sys.executable, "-m", "hil", "bench", *_live_argv(options, args), "--interface", "udp_multicast"]
         inner += ["--channel", args.channel or NETNS_CHANNEL]
-        return subprocess.run(netns_command(inner), check=False).returncode
+        command = netns_command(inner)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os.execvp(command[0], command)  # this process becomes the namespace's: signals reach the run itself
     summary = run_live(options)
     print(format_live(summary))
     if args.json is not None:
@@ -168,13 +170,22 @@ def run_live_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-def _live_argv(args: argparse.Namespace) -> list[str]:
-    """The options of this --live run, for the same run inside the namespace."""
-    argv = ["--live", "--duration", repr(args.duration), "--load", str(args.load), "--priority", str(args.priority)]
-    for option, value in (("--scenario", args.scenario), ("--config", args.config), ("--json", args.json)):
+def _live_argv(options, args: argparse.Namespace) -> list[str]:
+    """The options of this --live run, for the same run inside the namespace
+    (paths made absolute; a built-in scenario's name stays a name)."""
+    from plant.scenario import BUILTIN
+
+    argv = ["--live", "--duration", repr(options.duration_s), "--load", str(options.load)]
+    argv += ["--priority", str(options.priority)]
+    if options.scenario is not None:
+        argv += [
+            "--scenario",
+            options.scenario if options.scenario in BUILTIN else str(Path(options.scenario).absolute()),
+        ]
+    for option, value in (("--config", args.config), ("--json", args.json)):
         if value is not None:
-            argv += [option, str(Path(value).absolute()) if option != "--scenario" or Path(value).exists() else value]
-    if args.pin:
+            argv += [option, str(Path(value).absolute())]
+    if options.pin:
         argv.append("--pin")
     return argv
 

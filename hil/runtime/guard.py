@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import threading
 from collections.abc import Callable
 
@@ -61,6 +62,7 @@ class DeadlineGuard:
         self._thread.join(timeout=1.0)
 
     def _run(self) -> None:
+        _above_the_loop()
         with self._cond:
             while not self._stopped:
                 if self._deadline_ns is None:
@@ -74,3 +76,17 @@ class DeadlineGuard:
                 self._send(frame)
                 self._fired = command
                 self._deadline_ns = None
+
+
+def _above_the_loop() -> None:
+    """Under SCHED_FIFO (``[realtime] priority``), run one priority above the
+    thread that started the guard: on a single CPU a FIFO thread of the same
+    priority would wait until the loop blocks, i.e. never while a solve is stuck."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_FIFO:
+            return
+        priority = os.sched_getparam(0).sched_priority
+        if priority < os.sched_get_priority_max(os.SCHED_FIFO):
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority + 1))
+    except OSError:  # not allowed: the guard keeps the loop's priority
+        pass

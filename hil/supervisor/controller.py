@@ -94,6 +94,9 @@ class Controller:
         _check_against_matrix(config, self.matrix)
         self.codec = Codec(self.matrix)
         self.inputs = InputMonitor(self.matrix, config.validity)
+        #: Frames on other IDs (our own EPS_CMD and CTRL_STATUS where the bus echoes them, other
+        #: nodes' traffic) are not decoded at all: nothing here would use them.
+        self._input_ids = frozenset(self.matrix[name].frame_id for name in self.inputs.monitors)
         timing = config.timing
         self.schedule = SpeedSchedule(
             config.vehicle,
@@ -145,6 +148,8 @@ class Controller:
         valid, new camera frame, not sooner than half a period after the last
         tick. Nothing else does (junk on the camera's ID, a remote frame, a
         repeated counter, frames faster than the camera's rate)."""
+        if frame_id not in self._input_ids or is_extended:
+            return False
         decoded = self.codec.decode(frame_id, data, is_extended=is_extended, is_error=is_error, is_remote=is_remote)
         if self.inputs.on_frame(decoded, t_ns) is not Reason.OK:
             return False

@@ -72,15 +72,20 @@ class LiveOptions:
 
 def netns_command(argv: list[str]) -> list[str]:
     """``argv`` run inside a new network namespace whose loopback device carries
-    multicast. As root, a network namespace; otherwise a user namespace too
-    (where the kernel allows unprivileged ones)."""
+    multicast: a network namespace where this process may make one (root with
+    CAP_SYS_ADMIN), else one inside a user namespace (where the kernel allows
+    unprivileged ones, also in a container without CAP_SYS_ADMIN)."""
     missing = [tool for tool in ("unshare", "ip") if shutil.which(tool) is None]
     if missing:
-        raise UserError(
-            f"--netns needs {' and '.join(missing)} (Debian: util-linux and iproute2), not found on PATH"
-        )  # fmt: skip
-    unshare = ["unshare", "--net"] if os.geteuid() == 0 else ["unshare", "--net", "--map-root-user"]
-    return [*unshare, "--", "sh", "-c", f'{NETNS_SETUP} && exec "$@"', "sh", *argv]
+        raise UserError(f"--netns needs {' and '.join(missing)} (Debian: util-linux and iproute2), not found on PATH")
+    for unshare in (["unshare", "--net"], ["unshare", "--net", "--map-root-user"]):
+        probe = subprocess.run([*unshare, "--", "true"], capture_output=True, text=True, check=False)
+        if probe.returncode == 0:
+            return [*unshare, "--", "sh", "-c", f'{NETNS_SETUP} && exec "$@"', "sh", *argv]
+    raise UserError(
+        f"--netns: cannot make a network namespace here ({probe.stderr.strip() or 'unshare failed'}); it needs "
+        "CAP_SYS_ADMIN or unprivileged user namespaces"
+    )
 
 
 def network_devices() -> list[str]:
@@ -88,10 +93,33 @@ def network_devices() -> list[str]:
     return [name for _, name in socket.if_nameindex() if name != "lo"]
 
 
-def check_network(options: LiveOptions) -> None:
+def effective_bus(options: LiveOptions, config: ControllerConfig) -> dict:
+    """The bus both processes will use: the options, else the configuration's
+    ``[bus]``, else python-can's own configuration (environment, can.ini);
+    passed to both explicitly, so that they cannot end up on different buses."""
+    bus = {k: v for k, v in (config.bus or {}).items() if k in ("interface", "channel")}
+    if options.interface is not None:
+        bus = {"interface": options.interface}
+    if options.channel is not None:
+        bus["channel"] = options.channel
+    if "interface" not in bus:
+        import can
+
+        found = can.util.load_config()
+        bus = {k: found[k] for k in ("interface", "channel") if found.get(k) is not None} | bus
+    if bus.get("interface") is None:
+        raise UserError("no CAN interface: give --interface (and --channel), or --netns")
+    if bus["interface"] == "virtual":
+        raise UserError("python-can's virtual bus does not cross processes: use a real bus, or --netns")
+    if bus["interface"] == "udp_multicast":
+        bus.setdefault("channel", NETNS_CHANNEL)  # the namespace routes IPv4 multicast only
+    return bus
+
+
+def check_network(bus: dict) -> None:
     """udp_multicast sends IP multicast: with any device but loopback it could
     reach a network. Refused then; ``--netns`` makes a namespace with loopback only."""
-    if options.interface != "udp_multicast":
+    if bus.get("interface") != "udp_multicast":
         return
     devices = network_devices()
     if devices:
@@ -129,8 +157,10 @@ def _pinned(options: LiveOptions) -> tuple[tuple[int, ...], tuple[int, ...]]:
 def _plant_setup(priority: int, cpus: tuple[int, ...]):
     """The plant's real-time settings, applied in the child before it starts;
     refused ones are seen afterwards (:func:`_scheduling`)."""
+    die = _die_with_parent(signal.SIGTERM)
 
     def setup() -> None:
+        die()
         try:
             if cpus:
                 os.sched_setaffinity(0, cpus)
@@ -161,13 +191,29 @@ def _scheduling(pid: int) -> dict:
         return {}
 
 
-def _bus_args(options: LiveOptions) -> list[str]:
-    args = []
-    if options.interface is not None:
-        args += ["--interface", options.interface]
-    if options.channel is not None:
-        args += ["--channel", options.channel]
+def _bus_args(bus: dict) -> list[str]:
+    args = ["--interface", str(bus["interface"])]
+    if bus.get("channel") is not None:
+        args += ["--channel", str(bus["channel"])]
     return args
+
+
+PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent(sig: int, ignore_sigint: bool = False):
+    """A child's set-up: it gets ``sig`` when the bench dies, however it dies
+    (a SIGKILL included), so that no process of the pair or its load outlives it."""
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+
+    def setup() -> None:
+        libc.prctl(PR_SET_PDEATHSIG, sig)
+        if ignore_sigint:  # a Ctrl-C on the terminal is the bench's to handle
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    return setup
 
 
 def _tail(path: Path, lines: int = 5) -> str:
@@ -189,46 +235,81 @@ def _stop(process: subprocess.Popen) -> None:
         process.wait()
 
 
-def run_live(options: LiveOptions, work: Path | None = None) -> dict:
-    """Run the pair for ``options.duration_s`` of plant time; the figures."""
-    check_network(options)
-    work = work or Path(tempfile.mkdtemp(prefix="hil-live-"))
+class _Terminated(Exception):
+    """SIGTERM while the pair runs: stop them as a Ctrl-C would."""
+
+
+def run_live(options: LiveOptions) -> dict:
+    """Run the pair for ``options.duration_s`` of plant time; the figures. The
+    work directory (configuration, scenario, both logs) is removed after a
+    good run and kept, and named, after a failed one."""
+    work = Path(tempfile.mkdtemp(prefix="hil-live-"))
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        result = _run_live(options, work)
+    except _Terminated:
+        raise UserError(f"terminated; the run's files are in {work}") from None
+    except UserError as err:
+        raise UserError(f"{err}\n(the run's files are in {work})") from None
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    shutil.rmtree(work, ignore_errors=True)
+    return result
+
+
+def _raise_terminated(*_) -> None:
+    raise _Terminated
+
+
+def _run_live(options: LiveOptions, work: Path) -> dict:
     if options.scenario is None:
         scenario_arg = work / "live_scenario.toml"
         scenario_arg.write_text(lane_changes_toml(options.duration_s))
     else:
         scenario_arg = options.scenario
     scenario = load_scenario(str(scenario_arg))  # errors before anything starts
-    plant_cpus, controller_cpus = _pinned(options)
     config = options.config
     if config is None:
         from hil.tools.pairing import controller_config_for
 
         config = controller_config_for(scenario)
-    realtime = RealtimeConfig(priority=options.priority, cpus=controller_cpus, lock_memory=config.realtime.lock_memory)
+    bus = effective_bus(options, config)
+    check_network(bus)
+    plant_cpus, controller_cpus = _pinned(options)
+    realtime = RealtimeConfig(
+        priority=options.priority or config.realtime.priority,
+        cpus=controller_cpus or config.realtime.cpus,
+        lock_memory=config.realtime.lock_memory,
+    )
     config_path = work / "live_controller.toml"
-    config_path.write_text(dump_config(replace(config, realtime=realtime)))
+    config_path.write_text(dump_config(replace(config, realtime=realtime, bus=None)))
     summary_path = work / "live_plant.json"
-    bus = _bus_args(options)
+    bus_args = _bus_args(bus)
     ctl_log, plant_log = work / "controller.log", work / "plant.log"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     load: list[subprocess.Popen] = []
     with open(ctl_log, "wb") as ctl_out, open(plant_log, "wb") as plant_out:
         controller = subprocess.Popen(
-            [sys.executable, "-m", "hil", "run", "--config", str(config_path), *bus],
-            stdout=ctl_out, stderr=subprocess.STDOUT, env=env,
+            [sys.executable, "-m", "hil", "run", "--config", str(config_path), *bus_args],
+            stdout=ctl_out, stderr=subprocess.STDOUT, env=env, preexec_fn=_die_with_parent(signal.SIGTERM),
         )  # fmt: skip
         plant = None
         try:
             load = [
-                subprocess.Popen([sys.executable, "-c", "while True: pass"], stdin=subprocess.DEVNULL)
+                subprocess.Popen(
+                    [sys.executable, "-c", "while True: pass"],
+                    stdin=subprocess.DEVNULL,
+                    stdout=subprocess.DEVNULL,
+                    stderr=subprocess.DEVNULL,
+                    preexec_fn=_die_with_parent(signal.SIGKILL, ignore_sigint=True),
+                )  # fmt: skip
                 for _ in range(options.load)
             ]
             plant = subprocess.Popen(
                 [
                     sys.executable, "-m", "plant", "run", "--scenario", str(scenario_arg), "--realtime",
-                    "--wait-for-controller", "--startup-timeout", str(STARTUP_TIMEOUT_S),
-                    "--duration", str(options.duration_s), "--json", str(summary_path), *bus,
+                    "--wait-for-controller", "--startup-timeout", str(STARTUP_TIMEOUT_S), "--dbc", str(config.dbc),
+                    "--duration", str(options.duration_s), "--json", str(summary_path), *bus_args,
                 ],
                 stdout=plant_out, stderr=subprocess.STDOUT, env=env,
                 preexec_fn=_plant_setup(options.priority, plant_cpus),
@@ -247,28 +328,44 @@ def run_live(options: LiveOptions, work: Path | None = None) -> dict:
             for p in load:
                 p.kill()
             if plant is not None and plant.poll() is None:
-                plant.kill()
+                _stop(plant)  # it still writes its summary
             _stop(controller)
-            for p in [*load, *([plant] if plant is not None else [])]:
+            for p in load:
                 p.wait()
     if plant.returncode != 0 or not summary_path.exists():
         raise UserError(f"the plant exited with status {plant.returncode}:\n{_tail(plant_log)}")
     summary = json.loads(summary_path.read_text())
-    if summary.get("timing") is None:
-        raise UserError(f"the controller never answered (no EPS_CMD timing):\n{_tail(ctl_log)}")
+    timing = summary.get("timing")
+    if timing is None or timing["camera_to_eps_cmd_us"] is None:
+        raise UserError(f"the controller never answered a camera frame:\n{_tail(ctl_log)}")
+    requested = {"priority": realtime.priority, "pinned": options.pin}
+    refused = [
+        who
+        for who, cpus in (("controller", controller_cpus), ("plant", plant_cpus))
+        if realtime.priority
+        and scheduling.get(who, {}).get("policy") != "SCHED_FIFO"
+        or cpus
+        and scheduling.get(who, {}).get("cpus") != list(cpus)
+    ]
+    if refused:
+        log.warning(
+            "the system refused the real-time settings of the %s (SCHED_FIFO needs CAP_SYS_NICE)", " and ".join(refused)
+        )
+    cycle = summary["controller"]["cycle_us"]
     return {
-        "interface": options.interface,
-        "channel": options.channel,
+        "interface": bus["interface"],
+        "channel": bus.get("channel"),
         "duration_s": summary["duration_s"],
         "scenario": summary["scenario"],
         "load_processes": options.load,
         "cpus": len(_cpus()),
+        "requested": requested,
         "scheduling": scheduling,
-        **summary["timing"],
+        **timing,
         "commands": summary["frames"]["commands"],
         "lost_commands": summary["frames"]["lost_commands"],
         "deadline_misses": summary["controller"]["deadline_misses"],
-        "controller_cycle_us": summary["controller"]["cycle_us"],
+        "controller_cycle_us": {k: round(v, 1) for k, v in cycle.items()} if cycle else None,
         "max_eyL_error_m": summary["max_eyL_error_m"],
-        "work_dir": str(work),
+        "faults": summary["faults"],
     }
