@@ -218,7 +218,7 @@ def format_live(s: dict) -> str:
         f"EPS_CMD period: mean {period['mean']:.3f} ms ({within} 3 % of {period['nominal']:g} ms), "
         f"smallest gap {period['min']:.2f} ms, largest {period['max']:.2f} ms, "
         f"{period['gaps_over_2_periods']} gaps over two periods",
-        f"commands {s['commands']}, lost {s['lost_commands']}, camera frames unanswered within their period "
+        f"commands {s['commands']}, lost {s['lost_commands']}, camera frames unanswered "
         f"{s['unanswered_camera_frames']}; deadline misses {s['deadline_misses']}",
     ]
     return "\n".join(rows)
