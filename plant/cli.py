@@ -45,6 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="inject a fault (repeatable; added to the scenario's): e.g. loss@10+0.5:message=CAM_LANE",
     )
     run.add_argument("--dbc", type=Path, default=DEFAULT_DBC, help="CAN matrix (default: dbc/hil.dbc)")
+    run.add_argument("--keys", type=Path, help="SecOC key file, for an authenticated matrix (dbc/hil_secoc.dbc)")
+    run.add_argument("--freshness", type=Path, help="file where the plant reserves its freshness values (with --keys)")
     run.add_argument("--log", type=Path, help="write a CAN log (.log candump, .asc or .blf)")
     run.add_argument("--series", type=Path, help="write the run's time series as CSV")
     run.add_argument("--json", type=Path, help="write the summary as JSON")

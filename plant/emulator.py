@@ -14,9 +14,11 @@ from hil.control.presets import DEFAULT_PRESET
 from hil.control.presets import PRESETS as MPC_PRESETS
 from hil.control.reference import TargetFollower
 from hil.control.vehicle import PRESETS
+from hil.errors import UserError
 from hil.wire.codec import Codec
 from hil.wire.frames import LatRequest, SimStep, SteerCommand, VehicleSpeed
 from hil.wire.matrix import CanMatrix
+from hil.wire.secoc import SecOC
 from plant.eps import Eps
 from plant.faults import FaultInjector
 from plant.record import RunRecord
@@ -28,10 +30,18 @@ from plant.vehicles import LinearVehicle, NonlinearVehicle
 
 
 class Emulator:
-    def __init__(self, scenario: Scenario, matrix: CanMatrix, keep_series: bool = True) -> None:
+    def __init__(
+        self, scenario: Scenario, matrix: CanMatrix, keep_series: bool = True, secoc: SecOC | None = None
+    ) -> None:
+        """``secoc``: with an authenticated matrix, the plant's keys and freshness
+        values (:func:`hil.wire.secoc.for_node`, sending the sensors and verifying EPS_CMD)."""
         self.scenario = scenario
         self.matrix = matrix
-        self.codec = Codec(matrix)
+        if matrix.secured and secoc is None:
+            raise UserError(f"{matrix.path} is an authenticated matrix: the plant needs its keys (--keys)")
+        self.secoc = secoc
+        self.codec = Codec(matrix, secoc)
+        self._sync_ids = (matrix.sync.sync_id, matrix.sync.request_id) if matrix.sync is not None else ()
         self.period_ns = matrix["CAM_LANE"].cycle_ns
         self.dt = self.period_ns * 1e-9
         self.n_steps = int(round(scenario.duration_s / self.dt))
@@ -98,8 +108,13 @@ class Emulator:
         self._note_speed_sent(out)
         if lockstep:
             out.append(self.codec.encode(SimStep(self.k)))
+        out = self.outgoing() + out
         self.record.sent(len(out))
         return out
+
+    def outgoing(self) -> list[tuple[int, bytes]]:
+        """Freshness synchronisation to send now (requests for EPS_CMD, answers for the sensors)."""
+        return self.secoc.take_outgoing() if self.secoc is not None else []
 
     def _note_speed_sent(self, out: list[tuple[int, bytes]]) -> None:
         """The speed of the last good VEH_SPEED that went out, as the
@@ -108,7 +123,7 @@ class Emulator:
         speed_id = self.matrix["VEH_SPEED"].frame_id
         for frame_id, data in out:
             if frame_id == speed_id:
-                decoded = self.codec.decode(frame_id, data)
+                decoded = self.codec.decode(frame_id, data, verify=False)  # our own frame: no MAC to check
                 if decoded.ok and decoded.name == "VEH_SPEED":
                     self._speed_sent = decoded.record.speed_mps
 
@@ -121,6 +136,10 @@ class Emulator:
     def on_frame(self, frame_id: int, data: bytes, **flags) -> str | None:
         """Take a frame from the bus; returns the name of a valid EPS_CMD or CTRL_STATUS."""
         self.record.received()
+        if frame_id in self._sync_ids and not flags.get("is_extended") and not flags.get("is_remote"):
+            if not flags.get("is_error"):
+                self.secoc.on_sync_frame(frame_id, data)
+            return None
         decoded = self.codec.decode(frame_id, data, **flags)
         if decoded.name == "EPS_CMD":
             self.eps.on_command(decoded, self.t_ns)
@@ -154,4 +173,14 @@ class Emulator:
     def summary(self) -> dict:
         sc = self.scenario
         reports = [fault_report(f, self.record, self.k, self.dt) for f in sc.faults]
-        return self.record.summary(sc.name, sc.model, self.k, self.dt, reports)
+        summary = self.record.summary(sc.name, sc.model, self.k, self.dt, reports)
+        if self.secoc is not None:
+            rx = self.secoc.receivers["EPS_CMD"]
+            summary["secoc"] = {
+                "rejected_commands": rx.rejected,  #: EPS_CMD frames whose MAC did not verify: never applied
+                "unsynced_commands": rx.unsynced,  #: dropped while waiting for EPS_CMD's freshness value
+                "syncs": rx.syncs,
+                "sync_answers_sent": self.secoc.answers,
+                "sync_rejected": self.secoc.sync_rejected,
+            }
+        return summary

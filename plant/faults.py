@@ -24,7 +24,18 @@ Kinds (``message`` picks the frame they act on, CAM_LANE by default):
 - ``flood``: ``value`` random frames per period (default 200, at most 2000) on top: random
   IDs, lengths and payloads, and our own IDs with wrong CRCs.
 
-Only these five take a ``value``; every value is checked when the fault is made
+Attacks, for the authenticated matrix (``dbc/hil_secoc.dbc``) and against the
+CRC-only one, where they succeed; each replaces the real sender's frames, as
+an attacker who silenced it (a bus-off attack) would:
+
+- ``spoof``: the message's first signal offset by up to ``value`` (default 1, in its unit:
+  1 m of lateral offset for CAM_LANE), ramped in over the fault so that no plausibility
+  check sees a jump, with a right CRC and counter; no key, so a random MAC;
+- ``replay``: the frames of ``value`` seconds ago (default 1, 0.01..10) again, as recorded;
+- ``forge_flood``: ``value`` frames per period (default 20, at most 2000) on top, on the
+  message's ID: random payloads with a right CRC, random freshness and MAC bits.
+
+Only these eight take a ``value``; every value is checked when the fault is made
 (and against the CAN matrix when the plant starts), never found bad mid-run.
 """
 
@@ -43,11 +54,14 @@ from hil.wire.frames import EpsState
 
 KINDS = (
     "loss", "delay", "repeat", "reorder", "corrupt_crc", "counter_stuck", "counter_skip", "sensor_stuck",
-    "out_of_range", "nan", "eps_not_ready", "eps_fault", "driver_torque", "flood",
+    "out_of_range", "nan", "eps_not_ready", "eps_fault", "driver_torque", "flood", "spoof", "replay", "forge_flood",
 )  # fmt: skip
-FRAME_KINDS = KINDS[:10]
+FRAME_KINDS = (*KINDS[:10], "spoof", "replay", "forge_flood")
 TARGETS = ("CAM_LANE", "IMU", "VEH_SPEED", "EPS_STATUS", "LAT_REQUEST")
-VALUE_KINDS = ("delay", "counter_skip", "out_of_range", "driver_torque", "flood")  #: the kinds that take a value
+#: the kinds that take a value
+VALUE_KINDS = ("delay", "counter_skip", "out_of_range", "driver_torque", "flood", "spoof", "replay", "forge_flood")
+#: A replay from further back needs the plant to hold that much of the drive.
+MAX_REPLAY_S = 10.0
 #: A delay longer than a second is a lost message to any receiver (timeouts are
 #: a few periods), and the plant holds every delayed frame meanwhile.
 MAX_DELAY_PERIODS = 100
@@ -96,10 +110,13 @@ class Fault:
             )
         if self.kind == "counter_skip" and not _whole(v, 1, MAX_COUNTER_SKIP):
             raise UserError(f"fault counter_skip: value must be a whole number in 1..{MAX_COUNTER_SKIP}, got {v:g}")
-        if self.kind == "flood" and not _whole(v, 1, MAX_FLOOD_FRAMES):
+        if self.kind in ("flood", "forge_flood") and not _whole(v, 1, MAX_FLOOD_FRAMES):
             raise UserError(
-                f"fault flood: value must be a whole number of frames per period in 1..{MAX_FLOOD_FRAMES}, got {v:g}"
+                f"fault {self.kind}: value must be a whole number of frames per period in 1..{MAX_FLOOD_FRAMES}, "
+                f"got {v:g}"
             )
+        if self.kind == "replay" and not 0.01 <= v <= MAX_REPLAY_S:
+            raise UserError(f"fault replay: value must be 0.01..{MAX_REPLAY_S:g} s back, got {v:g}")
 
     @property
     def end_s(self) -> float:
@@ -124,6 +141,14 @@ def check_against(fault: Fault, matrix) -> None:
         if not lo <= fault.value <= hi:  # beyond it the controller sees an out-of-range frame, not a driver
             raise UserError(
                 f"fault driver_torque: value {fault.value:g} Nm is outside {entry.signals[i]}'s range [{lo:g}, {hi:g}]"
+            )
+    elif fault.kind == "spoof":
+        entry = matrix[fault.message]
+        i = _first_number(entry)
+        if abs(fault.value) > entry.maximum[i] - entry.minimum[i]:
+            raise UserError(
+                f"fault spoof: an offset of {fault.value:g} is more than {entry.signals[i]}'s whole range "
+                f"[{entry.minimum[i]:g}, {entry.maximum[i]:g}]"
             )
     elif fault.kind == "out_of_range":
         entry = matrix[fault.message]
@@ -190,6 +215,14 @@ class FaultInjector:
         self._held: dict[str, deque] = {}  # delayed or reordered frames, per message
         self._frozen: dict[tuple[int, str], object] = {}  # sensor_stuck: the record at the start
         self._counter: dict[tuple[int, str], int] = {}  # counter_stuck / counter_skip state
+        # replay: the frames of the last seconds, per message a replay fault targets (what an attacker records)
+        self._recorded: dict[str, deque] = {}
+        for f in faults:
+            if f.kind == "replay":
+                periods = int(round((1.0 if f.value is None else f.value) / (codec.matrix[f.message].cycle_ns * 1e-9)))
+                ring = self._recorded.get(f.message)
+                if ring is None or ring.maxlen < periods + 1:
+                    self._recorded[f.message] = deque(maxlen=max(periods, 1) + 1)
 
     def active(self, t_s: float) -> list[tuple[int, Fault]]:
         return [(i, f) for i, f in enumerate(self.faults) if f.active(t_s)]
@@ -219,6 +252,9 @@ class FaultInjector:
                 record = self._out_of_range(name, record, f.value)
             elif f.kind == "nan":
                 record = self._out_of_range(name, record, None, raw_max=True)
+            elif f.kind == "spoof":  # ramped in, as an attacker who stays under the plausibility checks would
+                share = min(1.0, (t_s - f.start_s) / f.duration_s)
+                record = self._spoofed(name, record, share * (1.0 if f.value is None else f.value))
         counter = None
         for i, f in faults:
             key = (i, name)
@@ -229,8 +265,19 @@ class FaultInjector:
                 counter = (self._counter.get(key, self.codec.next_counter(name)) + step) % e2e.COUNTER_MODULO
                 self._counter[key] = counter
         frame = self.codec.encode(record, counter, strict=False)
+        ring = self._recorded.get(name)
+        if ring is not None:
+            ring.append(frame)  # the genuine frame, before any fault
         previous = self._last.get(name)
         self._last[name] = frame
+        forged = []
+        for _, f in faults:
+            if f.kind == "spoof":
+                frame = self._without_key(frame)
+            elif f.kind == "replay":
+                frame = ring[0]  # the oldest held: value seconds ago (or the start of the run)
+            elif f.kind == "forge_flood":
+                forged += self._forgeries(name, int(20 if f.value is None else f.value))
         for _, f in faults:
             if f.kind == "repeat" and previous is not None:
                 frame = previous
@@ -257,6 +304,34 @@ class FaultInjector:
                     out = []
         if not any(f.kind in ("delay", "reorder") for _, f in faults) and self._held.get(name):
             out = list(self._held.pop(name)) + out  # a delay or reordering ended: what was held goes now
+        return forged + out
+
+    def _spoofed(self, name: str, record, offset: float):
+        """``record`` with its first numeric signal moved by ``offset``, kept in its range."""
+        entry = self.codec.matrix[name]
+        i = _first_number(entry)
+        v = min(max(record[i] + offset, entry.minimum[i]), entry.maximum[i])
+        return record._replace(**{entry.spec.fields[i].attr: v})
+
+    def _without_key(self, frame: tuple[int, bytes]) -> tuple[int, bytes]:
+        """What a forger without the key sends: the right CRC and counter, the
+        freshness a receiver expects, random MAC bits (in the CRC-only matrix, the frame as it is)."""
+        entry = self.codec.matrix.by_frame_id[frame[0]]
+        sec = entry.secured
+        if sec is None:
+            return frame
+        data = bytearray(frame[1])
+        data[sec.mac_offset : sec.mac_offset + sec.mac_bytes] = self.rng.bytes(sec.mac_bytes)
+        return frame[0], bytes(data)
+
+    def _forgeries(self, name: str, n: int) -> list[tuple[int, bytes]]:
+        """``n`` frames on ``name``'s ID with random payloads and a right CRC (and random SecOC bits)."""
+        entry = self.codec.matrix[name]
+        out = []
+        for _ in range(n):
+            data = bytearray(self.rng.bytes(entry.message.length))
+            data[0] = e2e.crc(data[:8], entry.data_id)
+            out.append((entry.frame_id, bytes(data)))
         return out
 
     def _out_of_range(self, name: str, record, value: float | None, raw_max: bool = False):

@@ -66,7 +66,9 @@ class PlantNode:
 
     def _send(self, frames) -> None:
         for frame_id, data in frames:
-            msg = can.Message(arbitration_id=frame_id, data=data, is_extended_id=False, is_rx=False)
+            msg = can.Message(
+                arbitration_id=frame_id, data=data, is_extended_id=False, is_rx=False, is_fd=len(data) > 8
+            )
             try:
                 self.bus.send(msg, timeout=0.05)
             except (can.CanError, OSError) as err:
@@ -112,6 +114,9 @@ class PlantNode:
         )
         if taken == "EPS_CMD" and not self.lockstep and self.emulator.k > 0:
             self.timing.command_received(received_ns)
+        outgoing = self.emulator.outgoing()
+        if outgoing:  # a freshness-sync answer: at once, the controller waits for it
+            self._send(outgoing)
         return taken
 
     def _log(self, msg: can.Message) -> None:

@@ -15,8 +15,9 @@ import can
 
 from hil.errors import UserError
 from hil.paths import check_writable
-from hil.wire.bus import open_bus
-from hil.wire.matrix import CanMatrix
+from hil.wire.bus import open_bus, with_fd
+from hil.wire.matrix import PROTECTED, CanMatrix
+from hil.wire.secoc import for_node
 from plant.canlog import open_log
 from plant.emulator import Emulator
 from plant.faults import parse_fault
@@ -38,7 +39,8 @@ def _check_output(path: Path, option: str, suffixes=None) -> None:
 def _check_outputs(args: argparse.Namespace) -> None:
     outputs = {"--log": args.log, "--series": args.series, "--json": args.json}
     outputs = {option: path for option, path in outputs.items() if path is not None}
-    inputs = {"the CAN matrix": args.dbc}
+    inputs = {"the CAN matrix": args.dbc, "the key file": args.keys, "the freshness file": args.freshness}
+    inputs = {what: path for what, path in inputs.items() if path is not None}
     if args.scenario not in BUILTIN:
         inputs["the scenario file"] = Path(args.scenario)
     seen: dict[Path, str] = {}
@@ -88,8 +90,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         scenario = replace(scenario, faults=scenario.faults + tuple(parse_fault(f) for f in args.fault))
     _check_outputs(args)
     matrix = CanMatrix(args.dbc)
-    emulator = Emulator(scenario, matrix)
-    bus = open_bus(bus_kwargs(args.interface, args.channel))
+    secoc = for_node(matrix, args.keys, args.freshness, sends=PROTECTED[1:], receives=("EPS_CMD",))
+    emulator = Emulator(scenario, matrix, secoc=secoc)
+    bus = open_bus(with_fd(bus_kwargs(args.interface, args.channel), matrix.fd))
     try:
         logger = open_log(args.log, args.channel) if args.log is not None else None
     except UserError:
@@ -184,6 +187,7 @@ def format_summary(s: dict) -> str:
             + (f", not sent {s['frames']['not_sent']}" if s["frames"].get("not_sent") else ""),
             f"  controller cycle: {cyc_txt}; deadline misses {s['controller']['deadline_misses']}",
             *_timing_lines(s.get("timing")),
+            *_secoc_lines(s.get("secoc")),
             *(_fault_line(f) for f in s.get("faults", [])),
         ]
     )
@@ -204,6 +208,16 @@ def _timing_lines(t: dict | None) -> list[str]:
         f"  camera frame to EPS_CMD: {response}",
         f"  EPS_CMD period: mean {p['mean']:.3f} ms ({'within' if p['mean_within_3_percent'] else 'NOT within'} 3 % "
         f"of {p['nominal']:g} ms), largest gap {p['max']:.1f} ms",
+    ]
+
+
+def _secoc_lines(a: dict | None) -> list[str]:
+    if a is None:
+        return []
+    return [
+        f"  authentication: EPS_CMD rejected {a['rejected_commands']} (never applied), dropped while "
+        f"synchronising {a['unsynced_commands']}; freshness syncs {a['syncs']}, answers sent "
+        f"{a['sync_answers_sent']}, sync frames refused {a['sync_rejected']}"
     ]
 
 

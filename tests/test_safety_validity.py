@@ -60,13 +60,14 @@ def senders(can_matrix):
 
 
 def test_reason_codes_keep_their_published_values():
+    # The codes a message's status can take (CTRL_STATUS carries them).
     published = {
         "OK": 0,
         "NEVER_RECEIVED": 1,
         "TIMEOUT": 2,
         "COUNTER_STUCK": 3,
         "WRONG_SEQUENCE": 4,
-        "WRONG_CRC": 5,
+        "NOT_AUTHENTIC": 5,  # was WRONG_CRC's, which no status ever took (a frame verdict only)
         "WRONG_LENGTH": 6,
         "OUT_OF_RANGE": 7,
         "NOT_FINITE": 8,
@@ -74,8 +75,11 @@ def test_reason_codes_keep_their_published_values():
         "LANE_LOST": 10,
         "MALFORMED": 11,
         "OUTSIDE_ENVELOPE": 12,  # VEH_SPEED only: 44 in CTRL_STATUS
+        "WRONG_CRC": 13,  # frame verdicts only, never a status
+        "NOT_SYNCED": 14,
     }
     assert {name: int(Reason[name]) for name in published} == published
+    assert len(published) == len(Reason)
     assert all(0 <= int(r) < 16 for r in Reason)  # 16 * index + reason stays unambiguous
     assert REQUIRED == ("CAM_LANE", "IMU", "VEH_SPEED", "EPS_STATUS")
 

@@ -218,3 +218,53 @@ def test_hil_demo_runs_two_processes_on_vcan0(vcan0, tmp_path):
     assert summary["frames"]["commands"] == 400 and summary["frames"]["lost_commands"] == 0
     assert summary["max_eyL_error_m"] < 0.01  # 0.5 mm in process, the same loop
     assert (out / "demo.log").is_file() and (out / "demo_series.csv").is_file()
+
+
+def test_the_authenticated_loop_as_two_processes_resynchronises_after_a_controller_restart(vcan0, tmp_path):
+    """dbc/hil_secoc.dbc over vcan0 (CAN FD frames): the controller killed in
+    the middle of the run and started again takes its freshness from a new
+    reservation; the plant's EPS refuses its first commands, asks, and follows
+    again after READY; no command of the first process is taken after it."""
+    import secrets
+    import signal
+    import threading
+    from dataclasses import replace
+
+    from hil.wire.frames import ControllerState
+    from hil.wire.matrix import PROTECTED, SECOC_DBC, CanMatrix
+    from hil.wire.secoc import for_node
+    from plant.emulator import Emulator
+    from plant.node import PlantNode
+    from plant.scenario import load_scenario
+
+    keys = tmp_path / "keys.toml"
+    keys.write_text("[keys]\n" + "".join(f'{n} = "{secrets.token_hex(16)}"\n' for n in PROTECTED))
+    keys.chmod(0o600)
+    config = tmp_path / "controller.toml"
+    config.write_text(f'dbc = "{SECOC_DBC}"\n[secoc]\nkey_file = "{keys}"\nfreshness_file = "{tmp_path / "c.fv"}"\n')
+    matrix = CanMatrix(SECOC_DBC)
+    secoc = for_node(matrix, keys, tmp_path / "plant.fv", sends=PROTECTED[1:], receives=("EPS_CMD",))
+    emulator = Emulator(replace(load_scenario("lane_change"), duration_s=4.0), matrix, secoc=secoc)
+    with can.Bus(interface="socketcan", channel=vcan0, fd=True) as bus:
+        node = PlantNode(emulator, bus, lockstep=True, command_timeout_s=0.5, startup_timeout_s=600)
+        plant = threading.Thread(target=node.run, daemon=True)
+        controller = start_controller(vcan0, "--config", str(config))
+        plant.start()
+        while emulator.k < 150 and plant.is_alive():
+            time.sleep(0.05)
+        first_rejected = secoc.receivers["EPS_CMD"].rejected
+        controller.send_signal(signal.SIGKILL)
+        controller.wait(timeout=60)
+        killed_at = emulator.k
+        while emulator.k < killed_at + 20:
+            time.sleep(0.05)
+        restarted_at = emulator.k
+        controller = start_controller(vcan0, "--config", str(config))
+        plant.join(timeout=1500)
+        rc, out = stop(controller)
+    assert not plant.is_alive()
+    assert first_rejected == 0 and secoc.receivers["EPS_CMD"].syncs >= 2, out
+    states = [emulator.record.status_log[k][0] for k in sorted(emulator.record.status_log) if k >= restarted_at]
+    assert ControllerState.ACTIVE in states, out
+    assert states[: states.index(ControllerState.ACTIVE)].count(ControllerState.READY) >= 10
+    assert emulator.eps.following

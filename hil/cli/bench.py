@@ -35,6 +35,12 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         "--log", type=Path, metavar="PATH", help="replay the frames of a CAN log (.log/.asc/.blf) instead, open loop"
     )
     p.add_argument("--json", type=Path, metavar="PATH", help="write the figures as JSON")
+    p.add_argument("--config", type=Path, help="the controller's configuration (default: built-in)")
+    p.add_argument(
+        "--auth",
+        action="store_true",
+        help="authenticated frames (dbc/hil_secoc.dbc) with throw-away keys: the cycle, and SecOC per frame",
+    )
     live = p.add_argument_group(
         "live",
         "--live runs `hil run` and `plant run --realtime` as two processes on a bus and times the loop from the "
@@ -44,7 +50,6 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     live.add_argument("--live", action="store_true", help="time a running pair of processes instead")
     live.add_argument("--duration", type=float, help="plant time to run, s (default 20)")
     live.add_argument("--scenario", help="built-in name or .toml file (default: lane changes every 10 s)")
-    live.add_argument("--config", type=Path, help="the controller's configuration (default: built-in)")
     live.add_argument("--interface", help="python-can interface (default: python-can's configuration)")
     live.add_argument("--channel", help="python-can channel")
     live.add_argument(
@@ -74,7 +79,7 @@ def cycle_count(text: str) -> int:
     return int(value)
 
 
-LIVE_ONLY = ("duration", "scenario", "config", "interface", "channel", "netns", "load", "priority", "pin")
+LIVE_ONLY = ("duration", "scenario", "interface", "channel", "netns", "load", "priority", "pin")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -94,7 +99,12 @@ def run(args: argparse.Namespace) -> int:
     if args.log is not None and not args.log.is_file():
         what = "not a file" if args.log.exists() else "no such file"
         raise UserError(f"cannot read the CAN log {args.log} (--log): {what}")
-    result = run_bench(args.cycles, model=args.plant or "linear", progress=print_progress, log=args.log)
+    from hil.config.settings import load_config
+
+    config = load_config(args.config) if args.config is not None else None
+    result = run_bench(
+        args.cycles, config, model=args.plant or "linear", progress=print_progress, log=args.log, auth=args.auth
+    )
     summary = result.summary()
     print(format_summary(summary))
     if args.json is not None:
@@ -118,6 +128,8 @@ def format_summary(s: dict) -> str:
             row(f"  {stage}", s["stages_us"][stage])
     row("PIQP alone", s["piqp_alone_us"])
     row("PIQP run_time", s["piqp_own_run_time_us"])
+    for name, d in (s.get("secoc_per_frame_us") or {}).items():
+        row(f"SecOC {name}", d)
     t = s["targets"]
     rows += [
         f"overhead beyond PIQP at the median: {s['overhead_p50_us']:.1f} us for the cycle "
@@ -152,6 +164,7 @@ def run_live_bench(args: argparse.Namespace) -> int:
         priority=args.priority or 0,
         pin=args.pin,
         config=load_config(args.config) if args.config is not None else None,
+        auth=args.auth,
     )  # every option checked here, before a namespace is made
     if args.netns:
         if args.interface not in (None, "udp_multicast"):
@@ -187,6 +200,8 @@ def _live_argv(options, args: argparse.Namespace) -> list[str]:
             argv += [option, str(Path(value).absolute())]
     if options.pin:
         argv.append("--pin")
+    if options.auth:
+        argv.append("--auth")
     return argv
 
 

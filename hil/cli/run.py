@@ -14,7 +14,7 @@ from hil.errors import UserError
 from hil.runtime import realtime
 from hil.runtime.service import Service
 from hil.supervisor.controller import Controller, warm_up
-from hil.wire.bus import open_bus
+from hil.wire.bus import open_bus, with_fd
 
 log = logging.getLogger(__name__)
 
@@ -81,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
     controller = Controller(config)
     warm_up(controller)
     realtime.apply(config.realtime)
-    bus = open_bus(config.bus)
+    bus = open_bus(with_fd(config.bus, controller.matrix.fd))
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -93,8 +93,10 @@ def run(args: argparse.Namespace) -> int:
     cycles = controller.stats
     log.info(
         "stopped after %d cycles (%d timer ticks, %d deadline misses, %d send errors, %d QP fallbacks); "
-        "frames dropped for a wrong CRC or length: %d; camera frames too early to tick: %d; SIM_STEP refused: %d",
+        "frames dropped for a wrong CRC or length: %d; not authentic: %d; camera frames too early to tick: %d; "
+        "SIM_STEP refused: %d",
         stats.cycles, stats.timer_ticks, cycles.deadline_misses, stats.send_errors, cycles.fallbacks,
-        controller.inputs.dropped, cycles.early_camera_frames, controller.steps.rejected,
+        controller.inputs.dropped, controller.inputs.not_authentic, cycles.early_camera_frames,
+        controller.steps.rejected,
     )  # fmt: skip
     return 0

@@ -110,6 +110,21 @@ class CheckConfig:
 
 
 @dataclass(frozen=True)
+class SecocConfig:
+    """Authenticated frames (``dbc/hil_secoc.dbc``): both files are required
+    with an authenticated matrix and refused without one."""
+
+    #: TOML ``[keys]`` of 128-bit keys by message; only the owner may read it.
+    key_file: Path | None = None
+    #: Where the controller reserves the freshness values of EPS_CMD (written at start-up).
+    freshness_file: Path | None = None
+
+    def __post_init__(self) -> None:
+        if (self.key_file is None) != (self.freshness_file is None):
+            raise ConfigError("secoc.key_file and secoc.freshness_file go together")
+
+
+@dataclass(frozen=True)
 class ControllerConfig:
     bus: dict[str, Any] | None = None  #: keyword arguments of ``can.Bus``; None: python-can's own config
     dbc: Path = DEFAULT_DBC
@@ -121,6 +136,7 @@ class ControllerConfig:
     timing: TimingConfig = TimingConfig()
     realtime: RealtimeConfig = RealtimeConfig()
     check: CheckConfig = CheckConfig()
+    secoc: SecocConfig = SecocConfig()
     log_level: str = "info"
 
     def __post_init__(self) -> None:
@@ -158,7 +174,8 @@ _TABLES = {
     "check": _CHECK_KINDS,
 }
 _TOP_KINDS = {"dbc": str, "lookahead_m": float, "log_level": str}
-_TOP_KEYS = {*_TOP_KINDS, "bus", *(t for t in _TABLES if "." not in t)}
+_SECOC_KEYS = {"key_file": str, "freshness_file": str}
+_TOP_KEYS = {*_TOP_KINDS, "bus", "secoc", *(t for t in _TABLES if "." not in t)}
 _BUS_VALUE_TYPES = (str, int, float, bool)
 
 
@@ -200,6 +217,18 @@ def _mpc(table: dict, period_ms: float) -> MpcConfig:
         raise ConfigError(f"[mpc] {err}") from err
 
 
+def _path(value, where: str, base_dir: Path) -> Path:
+    path = Path(_typed(value, str, where))
+    return path if path.is_absolute() else base_dir / path
+
+
+def _secoc(table, base_dir: Path) -> SecocConfig:
+    if not isinstance(table, dict):
+        raise ConfigError("secoc must be a table")
+    _check_keys(table, _SECOC_KEYS, "secoc")
+    return SecocConfig(**{k: _path(v, f"secoc.{k}", base_dir) for k, v in table.items()})
+
+
 def config_from_dict(doc: dict, base_dir: Path = Path(".")) -> ControllerConfig:
     _check_keys(doc, _TOP_KEYS, "")
     timing = _build(TimingConfig, doc.get("timing", {}), "timing", _TIMING_KINDS)
@@ -211,9 +240,7 @@ def config_from_dict(doc: dict, base_dir: Path = Path(".")) -> ControllerConfig:
             if not isinstance(v, _BUS_VALUE_TYPES):
                 raise ConfigError(f"bus.{k} must be a string, number or boolean, got {v!r}")
     dbc = doc.get("dbc")
-    dbc_path = DEFAULT_DBC if dbc is None else Path(_typed(dbc, str, "dbc"))
-    if not dbc_path.is_absolute():
-        dbc_path = base_dir / dbc_path
+    dbc_path = DEFAULT_DBC if dbc is None else _path(dbc, "dbc", base_dir)
     try:
         return ControllerConfig(
             bus=dict(bus) if bus is not None else None,
@@ -226,6 +253,7 @@ def config_from_dict(doc: dict, base_dir: Path = Path(".")) -> ControllerConfig:
             timing=timing,
             realtime=_build(RealtimeConfig, doc.get("realtime", {}), "realtime", _REALTIME_KINDS),
             check=_build(CheckConfig, doc.get("check", {}), "check", _CHECK_KINDS),
+            secoc=_secoc(doc.get("secoc", {}), base_dir),
             log_level=_typed(doc.get("log_level", "info"), str, "log_level"),
         )
     except ConfigError:
@@ -242,7 +270,11 @@ def load_config(path: str | Path) -> ControllerConfig:
 def config_keys() -> dict[str, set[str]]:
     """Every key of the configuration file, by table ("" for the top level;
     ``bus`` takes python-can's own keys)."""
-    return {"": set(_TOP_KINDS), **{table: set(kinds) - {"solver"} for table, kinds in _TABLES.items()}}
+    return {
+        "": set(_TOP_KINDS),
+        **{table: set(kinds) - {"solver"} for table, kinds in _TABLES.items()},
+        "secoc": set(_SECOC_KEYS),
+    }
 
 
 def _mpc_keys(mpc: MpcConfig) -> dict[str, Any]:
@@ -273,6 +305,9 @@ def dump_config(config: ControllerConfig) -> str:
         lines.append(f"dbc = {toml_value(str(config.dbc))}")
     if config.bus is not None:
         lines += ["", "[bus]", *(f"{k} = {toml_value(v)}" for k, v in config.bus.items())]
+    if config.secoc.key_file is not None:
+        lines += ["", "[secoc]", f"key_file = {toml_value(str(config.secoc.key_file))}",
+                  f"freshness_file = {toml_value(str(config.secoc.freshness_file))}"]  # fmt: skip
     tables = {
         "vehicle": changed_keys(config.vehicle, default.vehicle, _VEHICLE_KINDS),
         "mpc": _mpc_keys(config.mpc),

@@ -130,6 +130,11 @@ class InputMonitor:
         """Frames on our IDs that were not their sender's (wrong CRC or length)."""
         return sum(m.dropped for m in self.monitors.values())
 
+    @property
+    def not_authentic(self) -> int:
+        """Frames on our IDs whose MAC did not verify (an authenticated matrix)."""
+        return sum(m.not_authentic for m in self.monitors.values())
+
     def status(self, name: str, t_ns: int) -> Reason:
         return self.monitors[name].status(t_ns)
 

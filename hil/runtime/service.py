@@ -90,7 +90,12 @@ class Service:
             self._send(self.controller.release())
         return self.stats
 
+    def _send_outgoing(self) -> None:
+        for frame in self.controller.outgoing():  # freshness synchronisation, in an authenticated matrix
+            self._send(frame)
+
     def _loop(self, stop: threading.Event, max_cycles: int | None) -> None:
+        self._send_outgoing()  # the first FV_SYNC_REQs
         last_tick = self.clock_ns()
         sim_next_ns = 0  # lock-step time of the frames now arriving
         while not stop.is_set():
@@ -120,6 +125,7 @@ class Service:
                     is_error=msg.is_error_frame,
                     is_remote=msg.is_remote_frame,
                 )
+                self._send_outgoing()
                 if tick and not self.lockstep:  # only a valid, new camera frame
                     last_tick = now
                     self._cycle(now)
@@ -150,12 +156,13 @@ class Service:
         elapsed = self.clock_ns() - start
         missed = fallback is not None or elapsed > self.deadline_ns  # counted where it is published
         self._send(self.controller.status(elapsed // 1000, missed))
+        self._send_outgoing()
         self.stats.cycles += 1
         self._collector.slack()
 
     def _send(self, frame: tuple[int, bytes]) -> None:
         frame_id, data = frame
-        msg = can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
+        msg = can.Message(arbitration_id=frame_id, data=data, is_extended_id=False, is_fd=len(data) > 8)
         error: can.CanError | None = None
         for _ in range(SEND_ATTEMPTS):
             try:

@@ -37,6 +37,7 @@ from hil.tables import ConfigError
 from hil.wire.codec import Codec
 from hil.wire.frames import ControllerState, ControllerStatus, EpsState, SteerCommand
 from hil.wire.matrix import CanMatrix
+from hil.wire.secoc import for_node
 
 log = logging.getLogger(__name__)
 
@@ -92,11 +93,24 @@ class Controller:
         self._probe = probe
         self.matrix = matrix if matrix is not None else CanMatrix(config.dbc)
         _check_against_matrix(config, self.matrix)
-        self.codec = Codec(self.matrix)
         self.inputs = InputMonitor(self.matrix, config.validity)
+        #: Authenticated matrix: the freshness values and keys; FV_SYNC_REQs for every input queued.
+        self.secoc = for_node(
+            self.matrix,
+            config.secoc.key_file,
+            config.secoc.freshness_file,
+            sends=("EPS_CMD",),
+            receives=tuple(self.inputs.monitors),
+        )
+        self.codec = Codec(self.matrix, self.secoc)
         #: Frames on other IDs (our own EPS_CMD and CTRL_STATUS where the bus echoes them, other
         #: nodes' traffic) are not decoded at all: nothing here would use them.
         self._input_ids = frozenset(self.matrix[name].frame_id for name in self.inputs.monitors)
+        if self.matrix.sync is not None:
+            self._sync_ids = frozenset((self.matrix.sync.sync_id, self.matrix.sync.request_id))
+            self._input_ids |= self._sync_ids
+        else:
+            self._sync_ids = frozenset()
         timing = config.timing
         self.schedule = SpeedSchedule(
             config.vehicle,
@@ -150,6 +164,10 @@ class Controller:
         repeated counter, frames faster than the camera's rate)."""
         if frame_id not in self._input_ids or is_extended:
             return False
+        if frame_id in self._sync_ids:
+            if not (is_error or is_remote):
+                self.secoc.on_sync_frame(frame_id, data)  # answers go out with :meth:`outgoing`
+            return False
         decoded = self.codec.decode(frame_id, data, is_extended=is_extended, is_error=is_error, is_remote=is_remote)
         if self.inputs.on_frame(decoded, t_ns) is not Reason.OK:
             return False
@@ -172,6 +190,11 @@ class Controller:
                 lane.curvature_1pm if lane is not None else 0.0,
             )
         return False
+
+    def outgoing(self) -> list[tuple[int, bytes]]:
+        """Frames to send besides the cycle's own: freshness synchronisation
+        (requests for our inputs, answers for EPS_CMD). Empty without SecOC."""
+        return self.secoc.take_outgoing() if self.secoc is not None else []
 
     def on_sim_step(self, data: bytes) -> int | None:
         """Lock-step: the step of a SIM_STEP frame to tick at, or None

@@ -24,6 +24,7 @@ from __future__ import annotations
 import logging
 import resource
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -39,8 +40,11 @@ from hil.runtime.guard import DeadlineGuard
 from hil.runtime.realtime import QuietCollector
 from hil.supervisor.controller import Controller, warm_up
 from hil.supervisor.probe import Probe
-from hil.wire.frames import ControllerStatus, SteerCommand
-from hil.wire.matrix import CanMatrix
+from hil.tools.pairing import plant_secoc_for, with_throwaway_keys
+from hil.wire.codec import Codec
+from hil.wire.frames import CameraLane, ControllerStatus, LaneQuality, SteerCommand
+from hil.wire.matrix import DEFAULT_DBC, CanMatrix
+from hil.wire.secoc import for_node
 from plant.emulator import Emulator
 from plant.scenario import BUILTIN, Request
 
@@ -67,9 +71,9 @@ def bench_scenario(cycles: int, model: str = "linear"):
 class PlantStream:
     """Periods of frames from the plant models, in closed loop with the commands."""
 
-    def __init__(self, cycles: int, model: str, matrix: CanMatrix) -> None:
+    def __init__(self, cycles: int, model: str, matrix: CanMatrix, secoc=None) -> None:
         self.scenario = bench_scenario(cycles, model)
-        self.emulator = Emulator(self.scenario, matrix, keep_series=False)
+        self.emulator = Emulator(self.scenario, matrix, keep_series=False, secoc=secoc)
 
     def period(self) -> tuple[int, list[tuple[int, bytes]]] | None:
         return self.emulator.t_ns, self.emulator.frames(lockstep=False)
@@ -78,6 +82,11 @@ class PlantStream:
         for frame in frames:
             self.emulator.on_frame(*frame)
         self.emulator.advance()
+
+    def answer_sync(self, frames) -> None:
+        """The controller's first freshness requests (the plant's answers come with the next period)."""
+        for frame in frames:
+            self.emulator.on_frame(*frame)
 
 
 class LogStream:
@@ -123,6 +132,9 @@ class LogStream:
     def answer(self, *frames: tuple[int, bytes]) -> None:
         pass
 
+    def answer_sync(self, frames) -> None:
+        pass
+
 
 @dataclass
 class BenchResult:
@@ -138,13 +150,10 @@ class BenchResult:
     cpu_ns_per_cycle: float
     peak_rss_kib: int  #: of the whole process (controller, plant, the recorded timings)
     rss_growth_kib: int  #: peak during the timed loop minus peak before it
+    secoc_us: dict | None = None  #: SecOC per frame, with authentication on (:func:`time_secoc`)
 
     def summary(self) -> dict:
-        def pct(a: np.ndarray) -> dict:
-            us = a / 1e3
-            out = {f"p{p:g}".replace(".", "_"): round(float(np.percentile(us, p)), 2) for p in PERCENTILES}
-            out["max"] = round(float(us.max()), 2)
-            return out
+        pct = _percentiles
 
         overhead = float(np.median(self.cycle_ns) - np.median(self.piqp_ns)) / 1e3
         critical_overhead = float(np.median(self.critical_ns) - np.median(self.piqp_ns)) / 1e3
@@ -165,6 +174,8 @@ class BenchResult:
             "deadline_ms": self.deadline_ms,
             "deadline_misses": self.deadline_misses,
             "cycles_over_10ms": int((self.cycle_ns > 10_000_000).sum()),
+            "authenticated": self.secoc_us is not None,
+            "secoc_per_frame_us": self.secoc_us,
             "targets": {
                 "cycle_p99_under_500us": bool(np.percentile(self.cycle_ns, 99) < 500_000),
                 "cycle_p99_9_under_1ms": bool(np.percentile(self.cycle_ns, 99.9) < 1_000_000),
@@ -182,21 +193,38 @@ def run_bench(
     cpu_ns: Callable[[], int] = time.process_time_ns,
     progress: Callable[[int, int], None] | None = None,
     log: Path | None = None,
+    auth: bool = False,
 ) -> BenchResult:
     """Time ``cycles`` cycles on the plant's stream, or on the periods of a
-    recorded CAN log (``log``; then at most as many as it holds)."""
-    config = config or ControllerConfig()
+    recorded CAN log (``log``; then at most as many as it holds). ``auth``:
+    on the authenticated matrix, with throw-away keys."""
+    with tempfile.TemporaryDirectory(prefix="hil-bench-") as work:
+        config = config or ControllerConfig()
+        if auth:
+            config = with_throwaway_keys(config, Path(work))
+        elif config.secoc.key_file is not None:  # the configuration's keys, freshness files of our own
+            config = replace(config, secoc=replace(config.secoc, freshness_file=Path(work) / "controller.fv"))
+        return _run_bench(cycles, config, model, clock_ns, cpu_ns, progress, log, Path(work))
+
+
+def _run_bench(cycles, config, model, clock_ns, cpu_ns, progress, log, work: Path) -> BenchResult:
     matrix = CanMatrix(config.dbc)
     if log is not None:
+        if matrix.secured:
+            raise UserError(
+                "a CAN log cannot be replayed authenticated: its freshness values are spent (that is the point)"
+            )
         stream = LogStream(log, matrix)
         cycles = min(cycles, len(stream.periods) - WARM_UP_CYCLES)
     else:
-        stream = PlantStream(cycles, model, matrix)
+        stream = PlantStream(cycles, model, matrix, plant_secoc_for(config) if matrix.secured else None)
         config = replace(config, lookahead_m=stream.scenario.lookahead_m)
     probe = Stopwatch(clock_ns)
     marks = probe.marks
     controller = Controller(config, matrix, probe=probe)
     warm_up(controller)
+    stream.answer_sync(controller.outgoing())
+    secoc_us = time_secoc(matrix, config.secoc.key_file, work) if matrix.secured else None
     rss_start_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
     total = cycles + WARM_UP_CYCLES
@@ -247,7 +275,7 @@ def run_bench(
                     previous = t
                 iterations[k] = controller.stats.iterations
                 probe.keep_next = (k + 1) % PIQP_SAMPLE == 0
-                stream.answer(command_frame, status)
+                stream.answer(command_frame, status, *controller.outgoing())
                 collector.slack()  # untimed, as in the service: after the command is out
                 if progress is not None and k % 1000 == 999:
                     progress(k + 1, total)
@@ -271,7 +299,55 @@ def run_bench(
         cpu_ns_per_cycle=cpu,
         peak_rss_kib=peak_rss_kib,
         rss_growth_kib=peak_rss_kib - rss_start_kib,
+        secoc_us=secoc_us,
     )
+
+
+def time_secoc(matrix: CanMatrix, key_file: Path, work: Path, n: int = 5000) -> dict:
+    """What authentication costs per frame, on CAM_LANE (a sender and a
+    receiver of their own): the freshness and MAC alone (``secure``,
+    ``verify``), and encode and decode with them and on the CRC-only matrix."""
+    sender = for_node(matrix, key_file, work / "secoc_timing.fv", sends=("CAM_LANE",), receives=())
+    receiver = for_node(matrix, key_file, None, sends=(), receives=("CAM_LANE",))
+    secured, checker, plain = Codec(matrix, sender), Codec(matrix, receiver), Codec(CanMatrix(DEFAULT_DBC))
+    lane = CameraLane(0.1, 0.01, 0.001, LaneQuality.HIGH)
+    camera_id = matrix["CAM_LANE"].frame_id
+    clock = time.perf_counter_ns
+
+    def timed(fn, args) -> np.ndarray:
+        times = np.empty(len(args), dtype=np.int64)
+        for i, a in enumerate(args):
+            t0 = clock()
+            fn(a)
+            times[i] = clock() - t0
+        return times
+
+    buf = bytearray(secured.encode(lane)[1])
+    figures = {"secure": timed(lambda b: sender.secure("CAM_LANE", b), [buf] * n)}
+    figures["encode"] = timed(secured.encode, [lane] * n)
+    figures["encode_crc_only"] = timed(plain.encode, [lane] * n)
+    # Synchronised now, then 2n frames in sequence: each verifies once.
+    for frame in receiver.take_outgoing():
+        sender.on_sync_frame(*frame)
+    for frame in sender.take_outgoing():
+        receiver.on_sync_frame(*frame)
+    stream = [secured.encode(lane)[1] for _ in range(2 * n)]
+    figures["verify"] = timed(lambda d: receiver.verify("CAM_LANE", d), stream[:n])
+    decoded = []
+    figures["decode"] = timed(lambda d: decoded.append(checker.decode(camera_id, d).ok), stream[n:])
+    if not all(decoded):
+        raise RuntimeError("a frame in sequence did not verify")  # the figures would time the failure path
+    plain_frame = plain.encode(lane)[1]
+    figures["decode_crc_only"] = timed(lambda d: plain.decode(camera_id, d), [plain_frame] * n)
+    sender.close()
+    return {name: _percentiles(t) for name, t in figures.items()}
+
+
+def _percentiles(ns: np.ndarray) -> dict:
+    us = ns / 1e3
+    out = {f"p{p:g}".replace(".", "_"): round(float(np.percentile(us, p)), 2) for p in PERCENTILES}
+    out["max"] = round(float(us.max()), 2)
+    return out
 
 
 @contextmanager

@@ -34,6 +34,7 @@ from pathlib import Path
 from hil.config.settings import ControllerConfig, RealtimeConfig, dump_config
 from hil.errors import UserError
 from hil.tables import toml_value
+from hil.tools.pairing import controller_config_for, plant_secoc_options, with_throwaway_keys
 from plant.scenario import MAX_DURATION_S, load_scenario
 
 log = logging.getLogger(__name__)
@@ -57,6 +58,7 @@ class LiveOptions:
     priority: int = 0  #: SCHED_FIFO priority of both processes; 0: the default scheduler
     pin: bool = False  #: the plant on the first CPU, the controller on the last
     config: ControllerConfig | None = None  #: the controller's; default: the built-in one for the scenario
+    auth: bool = False  #: on the authenticated matrix, with throw-away keys in the work directory
 
     def __post_init__(self) -> None:
         if not MIN_DURATION_S <= self.duration_s <= MAX_DURATION_S:  # also refuses NaN
@@ -270,9 +272,11 @@ def _run_live(options: LiveOptions, work: Path) -> dict:
     scenario = load_scenario(str(scenario_arg))  # errors before anything starts
     config = options.config
     if config is None:
-        from hil.tools.pairing import controller_config_for
-
         config = controller_config_for(scenario)
+    if options.auth:
+        config = with_throwaway_keys(config, work)
+    elif config.secoc.key_file is not None:  # the configuration's keys; freshness files of this run's own
+        config = replace(config, secoc=replace(config.secoc, freshness_file=work / "controller.fv"))
     bus = effective_bus(options, config)
     check_network(bus)
     plant_cpus, controller_cpus = _pinned(options)
@@ -308,7 +312,7 @@ def _run_live(options: LiveOptions, work: Path) -> dict:
             plant = subprocess.Popen(
                 [
                     sys.executable, "-m", "plant", "run", "--scenario", str(scenario_arg), "--realtime",
-                    "--wait-for-controller", "--startup-timeout", str(STARTUP_TIMEOUT_S), "--dbc", str(config.dbc),
+                    "--wait-for-controller", "--startup-timeout", str(STARTUP_TIMEOUT_S), *plant_secoc_options(config),
                     "--duration", str(options.duration_s), "--json", str(summary_path), *bus_args,
                 ],
                 stdout=plant_out, stderr=subprocess.STDOUT, env=env,

@@ -9,6 +9,8 @@ In one process they run lock-step (or real time) on python-can's in-process
 from __future__ import annotations
 
 import json
+import os
+import secrets
 import subprocess
 import sys
 import tempfile
@@ -16,13 +18,15 @@ import threading
 from dataclasses import replace
 from pathlib import Path
 
-from hil.config.settings import ControllerConfig, dump_config
+from hil.config.settings import ControllerConfig, SecocConfig, dump_config
 from hil.control.estimator import EstimatorConfig
 from hil.control.vehicle import PRESETS
 from hil.errors import UserError
 from hil.runtime.service import Service
 from hil.supervisor.controller import Controller, warm_up
 from hil.wire.bus import open_bus
+from hil.wire.matrix import PROTECTED, SECOC_DBC, CanMatrix
+from hil.wire.secoc import for_node
 from plant.canlog import open_log
 from plant.emulator import Emulator
 from plant.node import PlantNode
@@ -71,7 +75,7 @@ def run_pair(
     thread = threading.Thread(target=service.run, args=(stop_controller,), name="controller", daemon=True)
     thread.start()
     logger = open_log(log_path, channel) if log_path is not None else None
-    emulator = Emulator(scenario, controller.matrix, keep_series=keep_series)
+    emulator = Emulator(scenario, controller.matrix, keep_series=keep_series, secoc=plant_secoc_for(config))
     # Commands are counted against the limits the controller was configured
     # with, the angle limit at the car's speed.
     mpc, vehicle = config.mpc, config.vehicle
@@ -88,6 +92,39 @@ def run_pair(
         ctrl_bus.shutdown()
         plant_bus.shutdown()
     return summary, emulator, service
+
+
+def plant_freshness_file(config: ControllerConfig) -> Path | None:
+    """Where a plant paired with ``config``'s controller keeps its freshness
+    values: next to the controller's (each sender needs its own file)."""
+    path = config.secoc.freshness_file
+    return None if path is None else path.with_name(path.name + ".plant")
+
+
+def plant_secoc_for(config: ControllerConfig):
+    """The plant's SecOC layer for a controller of ``config``: the same keys, its own freshness file."""
+    matrix = CanMatrix(config.dbc)
+    return for_node(
+        matrix, config.secoc.key_file, plant_freshness_file(config), sends=PROTECTED[1:], receives=("EPS_CMD",)
+    )
+
+
+def with_throwaway_keys(config: ControllerConfig, directory: Path) -> ControllerConfig:
+    """``config`` on the authenticated matrix with fresh random keys written to
+    ``directory`` (a benchmark's or a test's: never a car's)."""
+    keys = directory / "throwaway_keys.toml"
+    fd = os.open(keys, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as fh:
+        fh.write("[keys]\n" + "".join(f'{name} = "{secrets.token_hex(16)}"\n' for name in PROTECTED))
+    return replace(config, dbc=SECOC_DBC, secoc=SecocConfig(keys, directory / "controller.fv"))
+
+
+def plant_secoc_options(config: ControllerConfig) -> list[str]:
+    """``plant run`` options for the matrix and keys of ``config``'s controller."""
+    options = ["--dbc", str(config.dbc)]
+    if config.secoc.key_file is not None:
+        options += ["--keys", str(config.secoc.key_file), "--freshness", str(plant_freshness_file(config))]
+    return options
 
 
 def run_in_process(
@@ -117,7 +154,8 @@ def run_two_processes(
         plant = subprocess.run(
             [
                 sys.executable, "-m", "plant", "run", "--scenario", scenario, *bus, "--lockstep",
-                "--json", str(summary_path), "--series", str(series), "--log", str(work / "demo.log"), *extra,
+                "--json", str(summary_path), "--series", str(series), "--log", str(work / "demo.log"),
+                *plant_secoc_options(config), *extra,
             ],
             check=False,
         )  # fmt: skip

@@ -10,6 +10,15 @@ import can
 from hil.errors import UserError
 
 
+def with_fd(kwargs: dict[str, Any] | None, fd: bool) -> dict[str, Any] | None:
+    """``kwargs`` for a matrix with CAN FD frames (``fd``): the bus must carry
+    them (socketcan's ``fd`` option), unless the configuration says otherwise.
+    python-can's own configuration still supplies what is not given."""
+    if not fd:
+        return kwargs
+    return {**(kwargs or {}), "fd": (kwargs or {}).get("fd", True)}
+
+
 def open_bus(kwargs: dict[str, Any] | None) -> can.BusABC:
     """``can.Bus(**kwargs)``; with ``None``, python-can's own configuration
     (``CAN_INTERFACE``/``CAN_CHANNEL``, ``~/can.ini``) decides."""

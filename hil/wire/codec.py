@@ -5,6 +5,11 @@ Decoding never raises on bus input: every frame comes back as a
 status is ``OK`` (right ID, length and CRC, every signal inside its DBC range).
 Whether the counter is in sequence is for the receiver to judge
 (:mod:`hil.inputs.validity`), because it needs the history.
+
+In an authenticated matrix the codec also secures what it sends and verifies
+what it receives through its :class:`hil.wire.secoc.SecOC` (which keeps the
+freshness values): a frame that does not verify comes back ``NOT_AUTHENTIC``
+(or ``NOT_SYNCED`` while the receiver has no freshness value for it yet).
 """
 
 from __future__ import annotations
@@ -15,8 +20,10 @@ from typing import NamedTuple
 
 from cantools.database.errors import DecodeError, EncodeError
 
+from hil.errors import UserError
 from hil.wire import e2e, frames
 from hil.wire.matrix import CanMatrix, MessageEntry, Overflow
+from hil.wire.secoc import SecOC, Verdict
 
 
 class DecodeStatus(enum.Enum):
@@ -27,6 +34,8 @@ class DecodeStatus(enum.Enum):
     WRONG_CRC = "wrong_crc"
     OUT_OF_RANGE = "out_of_range"  #: a signal outside its DBC [min|max] or an unknown enum value
     MALFORMED = "malformed"  #: cantools could not decode it
+    NOT_AUTHENTIC = "not_authentic"  #: its MAC does not verify (a forgery, a replay, a wrong key)
+    NOT_SYNCED = "not_synced"  #: authenticated, but no freshness value known for it yet
 
 
 class Decoded(NamedTuple):
@@ -49,10 +58,13 @@ _UNKNOWN = Decoded(DecodeStatus.UNKNOWN_ID)
 
 
 class Codec:
-    """Stateless decoder and counter-keeping encoder over one :class:`CanMatrix`."""
+    """Decoder and counter-keeping encoder over one :class:`CanMatrix`; with an
+    authenticated matrix, ``secoc`` secures and verifies (without it, no
+    secured frame is ever accepted, and none can be sent)."""
 
-    def __init__(self, matrix: CanMatrix) -> None:
+    def __init__(self, matrix: CanMatrix, secoc: SecOC | None = None) -> None:
         self.matrix = matrix
+        self.secoc = secoc
         self._counters = {name: 0 for name in matrix.by_name}
 
     # -- receive -----------------------------------------------------------
@@ -65,7 +77,10 @@ class Codec:
         is_extended: bool = False,
         is_error: bool = False,
         is_remote: bool = False,
+        verify: bool = True,
     ) -> Decoded:
+        """``verify=False`` skips the MAC (and keeps the freshness state as it
+        is): for looking at frames a node sent itself or logged, never for acting on them."""
         if is_error or is_remote:
             return _NOT_DATA
         entry = None if is_extended else self.matrix.by_frame_id.get(frame_id)
@@ -73,9 +88,15 @@ class Codec:
             return _UNKNOWN
         if len(data) != entry.message.length:
             return Decoded(DecodeStatus.WRONG_LENGTH, entry.name)
-        if not e2e.crc_ok(data, entry.data_id):
+        secured = entry.secured
+        if not e2e.crc_ok(data[:8] if secured is not None else data, entry.data_id):
             return Decoded(DecodeStatus.WRONG_CRC, entry.name)
         counter = e2e.counter_of(data)
+        if secured is not None and verify:
+            verdict = self.secoc.verify(entry.name, data) if self.secoc is not None else Verdict.NOT_AUTHENTIC
+            if verdict is not Verdict.OK:
+                status = DecodeStatus.NOT_SYNCED if verdict is Verdict.NOT_SYNCED else DecodeStatus.NOT_AUTHENTIC
+                return Decoded(status, entry.name, None, counter)
         try:
             values = entry.message.decode(bytes(data), decode_choices=False, scaling=True)
         except (DecodeError, ValueError):
@@ -100,6 +121,8 @@ class Codec:
         """
         entry = self.matrix.by_record[type(record)]
         values = {entry.crc_signal: 0, entry.counter_signal: 0}
+        for extra in entry.extra_signals:
+            values[extra] = 0
         for field, signal, lo, hi, value in zip(entry.spec.fields, entry.signals, entry.minimum, entry.maximum, record):
             values[signal] = _wire_value(field.overflow, signal, value, lo, hi, strict)
         # The ranges are checked above; cantools' own strict check would cost
@@ -111,7 +134,15 @@ class Codec:
         if counter is None:
             counter = self._counters[entry.name]
             self._counters[entry.name] = (counter + 1) % e2e.COUNTER_MODULO
-        e2e.protect(buf, entry.data_id, counter)
+        if entry.secured is None:
+            e2e.protect(buf, entry.data_id, counter)
+        else:
+            if self.secoc is None:
+                raise UserError(f"{entry.name} is authenticated in {self.matrix.path}: sending it needs the keys")
+            head = buf[:8]
+            e2e.protect(head, entry.data_id, counter)  # E2E on the authentic PDU, then SecOC over it
+            buf[:8] = head
+            self.secoc.secure(entry.name, buf)
         return entry.frame_id, bytes(buf)
 
 

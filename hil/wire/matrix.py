@@ -12,9 +12,18 @@ from cantools.database.can import Message
 
 from hil.errors import UserError
 from hil.wire import frames
+from hil.wire.secoc import Secured, SyncLayout
 
-DEFAULT_DBC = Path(__file__).resolve().parents[2] / "dbc" / "hil.dbc"
-FRAME_LENGTH = 8
+DBC_DIR = Path(__file__).resolve().parents[2] / "dbc"
+DEFAULT_DBC = DBC_DIR / "hil.dbc"
+#: The authenticated variant: the same signals, SecOC on the messages that can move the steering.
+SECOC_DBC = DBC_DIR / "hil_secoc.dbc"
+FRAME_LENGTH = 8  #: classic frames, and the authentic PDU of a secured one
+#: The messages that can move the steering: in an authenticated matrix, every one of them is.
+PROTECTED = ("EPS_CMD", "CAM_LANE", "IMU", "VEH_SPEED", "EPS_STATUS", "LAT_REQUEST")
+#: SecOC profile 1 truncates the MAC to 24 bits; fewer let a flood forge a frame within hours.
+MIN_MAC_BITS = 24
+FD_LENGTHS = (12, 16, 20, 24, 32, 48, 64)
 
 
 class MatrixError(UserError):
@@ -113,6 +122,8 @@ class MessageEntry:
     crc_signal: str
     counter_signal: str
     converters: tuple  #: per field, from the decoded number to the record's type
+    secured: Secured | None = None  #: SecOC fields, in an authenticated matrix
+    extra_signals: tuple[str, ...] = ()  #: signals filled in after encoding (freshness, MAC)
 
     @property
     def name(self) -> str:
@@ -144,6 +155,22 @@ class CanMatrix:
         self.by_name = {e.name: e for e in entries}
         self.by_frame_id = {e.frame_id: e for e in entries}
         self.by_record = {e.spec.record: e for e in entries}
+        secured = [e.name for e in entries if e.secured is not None]
+        #: True for an authenticated matrix: SecOC on every PROTECTED message
+        self.secured = bool(secured)
+        self.sync: SyncLayout | None = None
+        if secured:
+            if sorted(secured) != sorted(PROTECTED):
+                raise MatrixError(
+                    f"{self.path}: an authenticated matrix secures exactly {', '.join(PROTECTED)} "
+                    f"(here: {', '.join(secured)})"
+                )
+            self.sync = self._sync_layout(db)
+            ids = [e.secured.secoc_data_id for e in entries if e.secured] + [self.sync.sync_data_id]
+            if len(set(ids)) != len(ids):
+                raise MatrixError(f"{self.path}: every secured message needs its own SecOCDataID")
+        #: The bus must carry CAN FD frames
+        self.fd = any(m.is_fd for m in db.messages)
 
     def __getitem__(self, name: str) -> MessageEntry:
         return self.by_name[name]
@@ -154,7 +181,9 @@ class CanMatrix:
             msg = db.get_message_by_name(spec.name)
         except KeyError:
             raise MatrixError(f"{where} is missing") from None
-        if msg.length != FRAME_LENGTH or msg.is_extended_frame or msg.is_fd:
+        attrs = msg.dbc.attributes if msg.dbc is not None else {}
+        secured = self._secured(msg, attrs, where) if "SecOCDataID" in attrs else None
+        if secured is None and (msg.length != FRAME_LENGTH or msg.is_extended_frame or msg.is_fd):
             raise MatrixError(f"{where} must be a classic 8-byte frame with an 11-bit ID")
         crc = self._signal(msg, f"{spec.name}_CRC", where)
         counter = self._signal(msg, f"{spec.name}_Counter", where)
@@ -162,7 +191,6 @@ class CanMatrix:
             raise MatrixError(f"{where}: {crc.name} must be the unsigned byte 0 (0|8@1+)")
         if (counter.start, counter.length, counter.byte_order, counter.is_signed) != (8, 4, "little_endian", False):
             raise MatrixError(f"{where}: {counter.name} must be the low nibble of byte 1 (8|4@1+)")
-        attrs = msg.dbc.attributes if msg.dbc is not None else {}
         if "E2EDataID" not in attrs:
             raise MatrixError(f"{where} has no E2EDataID attribute")
         if not msg.cycle_time:
@@ -176,6 +204,8 @@ class CanMatrix:
                 )
             if sig.minimum is None or sig.maximum is None:
                 raise MatrixError(f"{where}: {sig.name} needs a [min|max] range")
+            if sig.start + sig.length > FRAME_LENGTH * 8 and sig.byte_order == "little_endian":
+                raise MatrixError(f"{where}: {sig.name} must be in bytes 0-7 (the authentic PDU)")
             names.append(sig.name)
             lows.append(float(sig.minimum))
             highs.append(float(sig.maximum))
@@ -191,7 +221,55 @@ class CanMatrix:
             crc_signal=crc.name,
             counter_signal=counter.name,
             converters=tuple(_converter(f.kind) for f in spec.fields),
+            secured=secured,
+            extra_signals=(f"{spec.name}_Freshness", f"{spec.name}_MAC") if secured is not None else (),
         )
+
+    def _secured(self, msg: Message, attrs, where: str) -> Secured:
+        """A SecOC-secured message: a CAN FD frame of the authentic PDU (bytes
+        0-7), the freshness value's low byte, then the MAC's first bytes, MSB first."""
+        if not msg.is_fd or msg.is_extended_frame or msg.length not in FD_LENGTHS:
+            raise MatrixError(f"{where} has a SecOCDataID: it must be a CAN FD frame with an 11-bit ID")
+        fv = self._signal(msg, f"{msg.name}_Freshness", where)
+        mac = self._signal(msg, f"{msg.name}_MAC", where)
+        if (fv.start, fv.length, fv.byte_order, fv.is_signed) != (64, 8, "little_endian", False):
+            raise MatrixError(f"{where}: {fv.name} must be the unsigned byte 8 (64|8@1+)")
+        # Motorola: the start bit is the MSB's, bit 7 of byte 9.
+        if (mac.start, mac.byte_order, mac.is_signed) != (79, "big_endian", False) or mac.length % 8:
+            raise MatrixError(f"{where}: {mac.name} must start at byte 9, big-endian, whole bytes (79|N@0+)")
+        if mac.length < MIN_MAC_BITS or 9 + mac.length // 8 > msg.length:
+            raise MatrixError(f"{where}: {mac.name} must have at least {MIN_MAC_BITS} bits and fit the frame")
+        return Secured(int(attrs["SecOCDataID"].value), FRAME_LENGTH, 8, 8, 9, mac.length // 8)
+
+    def _sync_layout(self, db) -> SyncLayout:
+        """FV_SYNC and FV_SYNC_REQ at the places :mod:`hil.wire.secoc` writes them."""
+        wanted = {
+            "FV_SYNC": {"DataID": (0, 16, "little_endian"), "Freshness": (16, 64, "little_endian"),
+                        "Nonce": (80, 64, "little_endian"), "MAC": (151, 64, "big_endian")},
+            "FV_SYNC_REQ": {"DataID": (0, 16, "little_endian"), "Nonce": (16, 64, "little_endian")},
+        }  # fmt: skip
+        msgs = {}
+        for name, signals in wanted.items():
+            where = f"{self.path}: message {name}"
+            try:
+                msg = db.get_message_by_name(name)
+            except KeyError:
+                raise MatrixError(f"{where} is missing (an authenticated matrix needs it)") from None
+            if not msg.is_fd or msg.is_extended_frame:
+                raise MatrixError(f"{where} must be a CAN FD frame with an 11-bit ID")
+            for short, layout in signals.items():
+                sig = self._signal(msg, f"{name}_{short}", where)
+                if (sig.start, sig.length, sig.byte_order) != layout or sig.is_signed:
+                    raise MatrixError(f"{where}: {sig.name} must be {layout[1]} unsigned bits at {layout[0]}")
+            msgs[name] = msg
+        sync, request = msgs["FV_SYNC"], msgs["FV_SYNC_REQ"]
+        attrs = sync.dbc.attributes if sync.dbc is not None else {}
+        if "SecOCDataID" not in attrs:
+            raise MatrixError(f"{self.path}: message FV_SYNC has no SecOCDataID attribute")
+        if sync.length < 26 or request.length < 10:
+            raise MatrixError(f"{self.path}: FV_SYNC needs 26 bytes and FV_SYNC_REQ 10")
+        return SyncLayout(sync.frame_id, sync.length, int(attrs["SecOCDataID"].value), request.frame_id,
+                          request.length, 8)  # fmt: skip
 
     @staticmethod
     def _signal(msg: Message, name: str, where: str):

@@ -1,12 +1,15 @@
 """The receive side of the wire, per message: is its latest frame fresh, in
-sequence and its sender's? A message is valid when its last accepted frame is
+sequence, its sender's and (in an authenticated matrix) authentic? A message is valid when its last accepted frame is
 fresh (younger than ``timeout_cycles`` cycle times), and no fault has been seen
 since the last ``recover_frames`` consecutive good frames. Faults of the sender,
 in frames whose CRC is right: a counter out of sequence, a signal outside its
 range or not finite, a lost lane. A frame with a wrong CRC or length is not the
 sender's (noise, a babbling node, a forgery): it is dropped and counted, and if
 the sender's own frames stop getting through, the message times out within two
-missed periods. A repeated counter is not a fault by itself but brings no new
+missed periods. A frame whose MAC does not verify is dropped the same way, and
+if the message then times out, its reason is ``NOT_AUTHENTIC``, not
+``TIMEOUT``: someone sends on its ID without the key (or with another), which
+is an attack (or a wrong key), not a loss. A repeated counter is not a fault by itself but brings no new
 data, so a stuck sender times out (with the reason ``COUNTER_STUCK``).
 
 Used by the controller (:mod:`hil.inputs.validity`) and by the plant's EPS for
@@ -30,7 +33,11 @@ class Reason(enum.IntEnum):
     TIMEOUT = 2
     COUNTER_STUCK = 3
     WRONG_SEQUENCE = 4
-    WRONG_CRC = 5
+    #: Frames arrive for it but none verifies, in an authenticated matrix. (5
+    #: was WRONG_CRC, which never went into CTRL_STATUS: a wrong CRC is a frame
+    #: verdict, the message then times out. Every value left that the codes of
+    #: EPS_STATUS, index 3, can take without colliding with 60-63 was in use.)
+    NOT_AUTHENTIC = 5
     WRONG_LENGTH = 6
     OUT_OF_RANGE = 7
     NOT_FINITE = 8
@@ -42,6 +49,9 @@ class Reason(enum.IntEnum):
     #: CTRL_STATUS code is then 44 (values of 12 and up would collide with the
     #: controller's own codes 60-63 for EPS_STATUS, index 3).
     OUTSIDE_ENVELOPE = 12
+    #: Frame verdicts only (a message's status is never one of these): dropped frames.
+    WRONG_CRC = 13
+    NOT_SYNCED = 14  #: authenticated, and the receiver waits for the freshness value
 
 
 _FROM_DECODE = {DecodeStatus.OUT_OF_RANGE: Reason.OUT_OF_RANGE}
@@ -50,6 +60,7 @@ _DROPPED = {
     DecodeStatus.WRONG_CRC: Reason.WRONG_CRC,
     DecodeStatus.WRONG_LENGTH: Reason.WRONG_LENGTH,
     DecodeStatus.MALFORMED: Reason.MALFORMED,
+    DecodeStatus.NOT_SYNCED: Reason.NOT_SYNCED,
 }
 
 
@@ -78,9 +89,15 @@ class MessageMonitor:
         self._good_run = 0
         self._repeats = 0
         self.dropped = 0  #: frames with a wrong CRC or length
+        self.not_authentic = 0  #: frames whose MAC did not verify
+        self._forged = False  #: a frame failed verification since the last accepted one
 
     def on_frame(self, decoded: Decoded, t_ns: int) -> Reason:
         """Take one frame of this message; returns the frame's own verdict."""
+        if decoded.status is DecodeStatus.NOT_AUTHENTIC:
+            self.not_authentic += 1
+            self._forged = True
+            return Reason.NOT_AUTHENTIC
         dropped = _DROPPED.get(decoded.status)
         if dropped is not None:
             self.dropped += 1
@@ -103,6 +120,7 @@ class MessageMonitor:
             return self._reject(Reason.LANE_LOST)
         self.latest = record
         self.last_ok_ns = t_ns
+        self._forged = False
         self._good_run += 1
         if self._fault is not Reason.OK and self._good_run >= self._recover:
             self._fault = Reason.OK
@@ -119,12 +137,16 @@ class MessageMonitor:
 
     def status(self, t_ns: int) -> Reason:
         if self.last_ok_ns is None:
-            return self._fault if self._fault is not Reason.OK else Reason.NEVER_RECEIVED
+            if self._fault is not Reason.OK:
+                return self._fault
+            return Reason.NOT_AUTHENTIC if self._forged else Reason.NEVER_RECEIVED
         if self._fault is not Reason.OK:
             return self._fault
         age = t_ns - self.last_ok_ns
         # A frame newer than the question is a clock out of order (lock-step
         # time from a bad SIM_STEP): its age is unknown, so it is not fresh.
         if age > self.timeout_ns or age < 0:
+            if self._forged:
+                return Reason.NOT_AUTHENTIC
             return Reason.COUNTER_STUCK if self._repeats else Reason.TIMEOUT
         return Reason.OK

@@ -1,0 +1,211 @@
+"""The authenticated loop closed: controller and plant on dbc/hil_secoc.dbc, a
+wrong key, restarts of either side, and the attacks of plant/faults.py
+against both matrices."""
+
+import secrets
+from dataclasses import replace
+
+from hil.config.settings import SecocConfig
+from hil.inputs.validity import input_code
+from hil.supervisor.controller import Controller
+from hil.tools.pairing import controller_config_for, plant_freshness_file, run_pair
+from hil.wire.frames import ControllerState as S
+from hil.wire.frames import EpsState
+from hil.wire.matrix import PROTECTED, SECOC_DBC, CanMatrix
+from hil.wire.receive import Reason
+from hil.wire.secoc import for_node
+from plant.emulator import Emulator
+from plant.faults import parse_fault
+from plant.scenario import load_scenario
+
+NOT_AUTHENTIC_CAM = input_code("CAM_LANE", Reason.NOT_AUTHENTIC)
+
+
+def write_keys(path, mode=0o600):
+    path.write_text("[keys]\n" + "".join(f'{n} = "{secrets.token_hex(16)}"\n' for n in PROTECTED))
+    path.chmod(mode)
+    return path
+
+
+def scenario(duration_s=16.0, faults=()):
+    return replace(load_scenario("lane_change"), duration_s=duration_s, faults=tuple(parse_fault(f) for f in faults))
+
+
+def secured(config, tmp_path, keys=None):
+    keys = keys or write_keys(tmp_path / "keys.toml")
+    return replace(config, dbc=SECOC_DBC, secoc=SecocConfig(keys, tmp_path / "controller.fv"))
+
+
+MATRIX = CanMatrix(SECOC_DBC)
+
+
+def plant_secoc(config, keys=None):
+    """The plant's layer: the controller's keys (or ``keys``), its own freshness file."""
+    return for_node(
+        MATRIX, keys or config.secoc.key_file, plant_freshness_file(config), sends=PROTECTED[1:], receives=("EPS_CMD",)
+    )
+
+
+class Loop:
+    """Controller and emulator exchanging frames directly, in lock-step (no bus)."""
+
+    def __init__(self, config, sc, plant_layer):
+        self.ctl = Controller(config)
+        self.em = Emulator(sc, self.ctl.matrix, secoc=plant_layer)
+        self.states, self.reasons = [], []
+        self.commands = []  # every EPS_CMD sent, as a frame
+        self._to_plant(self.ctl.outgoing())  # the first requests, as the service sends them at start
+
+    def _to_controller(self, frames):
+        for frame_id, data in frames:
+            self.ctl.on_frame(frame_id, data, self.em.t_ns)
+            self._to_plant(self.ctl.outgoing())
+
+    def _to_plant(self, frames):
+        for frame_id, data in frames:
+            self.em.on_frame(frame_id, data)
+            self._to_controller(self.em.outgoing())
+
+    def step(self, extra=()):
+        self._to_controller(self.em.frames(lockstep=False))
+        self._to_controller(extra)
+        result = self.ctl.tick(self.em.t_ns)
+        self.commands.append(result.frame)
+        self._to_plant([result.frame, self.ctl.status(100, False)])
+        self._to_plant(self.ctl.outgoing())
+        self.states.append(result.state)
+        self.reasons.append(result.reason)
+        self.em.advance()
+
+    def run(self, n):
+        for _ in range(n):
+            self.step()
+
+
+def test_authentication_changes_nothing_in_the_steering(tmp_path):
+    sc = scenario(16.0)
+    base = controller_config_for(sc)
+    plain = Loop(base, sc, None)
+    config = secured(base, tmp_path)
+    auth = Loop(config, sc, plant_secoc(config))
+    plain.run(1600)
+    auth.run(1600)
+    assert auth.states == plain.states and S.ACTIVE in auth.states
+    angles = [c.angle_rad for c in auth.em.record.command_log.values()]
+    assert angles == [c.angle_rad for c in plain.em.record.command_log.values()]
+    assert auth.ctl.secoc.rejected == 0 and auth.em.secoc.receivers["EPS_CMD"].rejected == 0
+
+
+def test_a_wrong_key_never_reaches_active_and_the_eps_never_follows(tmp_path):
+    sc = scenario(3.0)
+    config = secured(controller_config_for(sc), tmp_path)
+    other = write_keys(tmp_path / "other.toml")
+    loop = Loop(config, sc, plant_secoc(config, keys=other))
+    loop.run(300)
+    assert S.ACTIVE not in loop.states and S.READY not in loop.states
+    assert set(loop.reasons[5:]) == {NOT_AUTHENTIC_CAM}  # told apart from a loss (2) in CTRL_STATUS
+    assert loop.em.eps.following is False and loop.em.eps.state is not EpsState.ACTIVE
+    summary = loop.em.summary()
+    assert summary["secoc"]["rejected_commands"] >= 290 and summary["secoc"]["syncs"] == 0
+
+
+def test_a_restarted_controller_resynchronises_and_returns_through_ready(tmp_path):
+    sc = scenario(12.0)
+    config = secured(controller_config_for(sc), tmp_path)
+    loop = Loop(config, sc, plant_secoc(config))
+    loop.run(400)
+    assert loop.states[-1] is S.ACTIVE and loop.em.eps.following
+    old_commands = list(loop.commands[-200:])
+    loop.ctl.secoc.close()
+    loop.ctl = Controller(config)  # a new process: its freshness reserved anew, its inputs' unknown
+    loop._to_plant(loop.ctl.outgoing())
+    before = loop.em.secoc.receivers["EPS_CMD"].rejected
+    loop.states.clear()
+    loop.run(300)
+    assert S.READY in loop.states and loop.states[-1] is S.ACTIVE
+    assert loop.states.index(S.READY) < loop.states.index(S.ACTIVE)
+    assert loop.em.eps.following
+    # The old controller's commands, replayed to the plant: every one is refused.
+    last = loop.em.last_command
+    rejected = loop.em.secoc.receivers["EPS_CMD"].rejected
+    for frame in old_commands:
+        assert loop.em.on_frame(*frame) is None
+    assert loop.em.secoc.receivers["EPS_CMD"].rejected == rejected + len(old_commands)
+    assert loop.em.last_command == last and rejected >= before
+
+
+def test_a_restarted_plant_resynchronises_and_its_recorded_frames_stay_refused(tmp_path):
+    sc = scenario(12.0)
+    config = secured(controller_config_for(sc), tmp_path)
+    loop = Loop(config, sc, plant_secoc(config))
+    recorded = []
+    for _ in range(400):
+        frames = loop.em.frames(lockstep=False)
+        recorded += frames
+        loop._to_controller(frames)
+        result = loop.ctl.tick(loop.em.t_ns)
+        loop._to_plant([result.frame, loop.ctl.status(100, False)])
+        loop.states.append(result.state)
+        loop.em.advance()
+    assert loop.states[-1] is S.ACTIVE
+    k = loop.em.k
+    loop.em.secoc.close()
+    loop.em = Emulator(sc, loop.ctl.matrix, secoc=plant_secoc(config))  # a new plant process
+    loop.em.k = k  # its clock goes on (lock-step time never goes back)
+    rejected = loop.ctl.secoc.rejected
+    loop.states.clear()
+    loop.run(300)
+    assert S.READY in loop.states and loop.states[-1] is S.ACTIVE
+    assert loop.states.index(S.READY) < len(loop.states) - loop.states[::-1].index(S.ACTIVE)
+    assert loop.ctl.secoc.rejected > rejected  # the first frames after the restart, until the answer
+    # The first plant's frames, replayed (sync answers included): none gets in.
+    accepted_before = {n: m.last_ok_ns for n, m in loop.ctl.inputs.monitors.items()}
+    loop._to_controller(recorded[-600:])
+    assert {n: m.last_ok_ns for n, m in loop.ctl.inputs.monitors.items()} == accepted_before
+
+
+# -- attacks, against both matrices (run_pair: the services on the virtual bus) -------
+
+
+def run(tmp_path, faults, authenticated, channel):
+    sc = scenario(16.0, faults)
+    config = controller_config_for(sc)
+    if authenticated:
+        config = secured(config, tmp_path)
+    summary, emulator, service = run_pair(sc, channel, config=config)
+    return summary, emulator, service
+
+
+def test_a_spoofed_camera_is_refused_with_authentication_and_steers_the_car_without(tmp_path):
+    fault = "spoof@3+2:value=1"  # 1 m of lateral offset, ramped in over 2 s, on the straight before the lane change
+    auth, _, _ = run(tmp_path, [fault], True, "spoof-a")
+    (report,) = auth["faults"]
+    assert report["detected"] and report["detection_reason"] == NOT_AUTHENTIC_CAM
+    assert report["detection_latency_s"] <= 0.03 and not report["limit_violations"]
+    assert report["back_through_ready"]
+    plain, _, _ = run(tmp_path, [fault], False, "spoof-p")
+    (report,) = plain["faults"]
+    # A right CRC and counter, no jump: believed until the spoof stops (the jump back is seen).
+    assert not report["detected"] or report["detection_latency_s"] >= 2.0
+    assert plain["max_eyL_error_m"] > 0.9 > 0.1 > auth["max_eyL_error_m"]
+
+
+def test_a_replay_is_refused_then_the_sender_is_resynchronised(tmp_path):
+    auth, _, service = run(tmp_path, ["replay@12+3:value=2"], True, "replay-a")
+    (report,) = auth["faults"]
+    assert report["detected"] and report["detection_reason"] == NOT_AUTHENTIC_CAM
+    assert report["back_to_active_s"] is not None and report["back_through_ready"]
+    cam = service.controller.secoc.receivers["CAM_LANE"]
+    assert cam.rejected >= 290 and cam.syncs >= 2  # 3 s of frames more than the window behind: resynchronised
+
+
+def test_a_flood_of_right_crcs_and_random_macs_changes_nothing(tmp_path):
+    flooded, em_flooded, service = run(tmp_path, ["forge_flood@12+0.5:value=200"], True, "forge-a")
+    (report,) = flooded["faults"]
+    assert not report["detected"]
+    assert service.controller.secoc.receivers["CAM_LANE"].rejected == 200 * 50
+    (tmp_path / "clean").mkdir()
+    _, em_clean, _ = run(tmp_path / "clean", [], True, "forge-c")
+    assert [c.angle_rad for c in em_flooded.record.command_log.values()] == [
+        c.angle_rad for c in em_clean.record.command_log.values()
+    ]
