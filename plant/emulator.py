@@ -138,9 +138,9 @@ class Emulator:
         self.record.received()
         if frame_id in self._sync_ids and not flags.get("is_extended") and not flags.get("is_remote"):
             if not flags.get("is_error"):
-                self.secoc.on_sync_frame(frame_id, data)
+                self.secoc.on_sync_frame(frame_id, data, self.t_ns)
             return None
-        decoded = self.codec.decode(frame_id, data, **flags)
+        decoded = self.codec.decode(frame_id, data, **flags, t_ns=self.t_ns)
         if decoded.name == "EPS_CMD":
             self.eps.on_command(decoded, self.t_ns)
             if decoded.ok:
@@ -182,5 +182,6 @@ class Emulator:
                 "syncs": rx.syncs,
                 "sync_answers_sent": self.secoc.answers,
                 "sync_rejected": self.secoc.sync_rejected,
+                "sync_requests_unanswered": self.secoc.sync_unanswered,
             }
         return summary

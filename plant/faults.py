@@ -215,14 +215,12 @@ class FaultInjector:
         self._held: dict[str, deque] = {}  # delayed or reordered frames, per message
         self._frozen: dict[tuple[int, str], object] = {}  # sensor_stuck: the record at the start
         self._counter: dict[tuple[int, str], int] = {}  # counter_stuck / counter_skip state
-        # replay: the frames of the last seconds, per message a replay fault targets (what an attacker records)
-        self._recorded: dict[str, deque] = {}
-        for f in faults:
+        # replay: per replay fault, the frames of its message over its last seconds (what an attacker records)
+        self._recorded: dict[int, deque] = {}
+        for i, f in enumerate(faults):
             if f.kind == "replay":
                 periods = int(round((1.0 if f.value is None else f.value) / (codec.matrix[f.message].cycle_ns * 1e-9)))
-                ring = self._recorded.get(f.message)
-                if ring is None or ring.maxlen < periods + 1:
-                    self._recorded[f.message] = deque(maxlen=max(periods, 1) + 1)
+                self._recorded[i] = deque(maxlen=max(periods, 1) + 1)
 
     def active(self, t_s: float) -> list[tuple[int, Fault]]:
         return [(i, f) for i, f in enumerate(self.faults) if f.active(t_s)]
@@ -265,17 +263,17 @@ class FaultInjector:
                 counter = (self._counter.get(key, self.codec.next_counter(name)) + step) % e2e.COUNTER_MODULO
                 self._counter[key] = counter
         frame = self.codec.encode(record, counter, strict=False)
-        ring = self._recorded.get(name)
-        if ring is not None:
-            ring.append(frame)  # the genuine frame, before any fault
+        for i, ring in self._recorded.items():
+            if self.faults[i].message == name:
+                ring.append(frame)  # the genuine frame, before any fault
         previous = self._last.get(name)
         self._last[name] = frame
         forged = []
-        for _, f in faults:
+        for i, f in faults:
             if f.kind == "spoof":
                 frame = self._without_key(frame)
             elif f.kind == "replay":
-                frame = ring[0]  # the oldest held: value seconds ago (or the start of the run)
+                frame = self._recorded[i][0]  # the oldest held: value seconds ago (or the start of the run)
             elif f.kind == "forge_flood":
                 forged += self._forgeries(name, int(20 if f.value is None else f.value))
         for _, f in faults:

@@ -1,6 +1,7 @@
 """Authenticated frames (hil/wire/secoc.py, dbc/hil_secoc.dbc): MACs, freshness,
 synchronisation, keys, and what a forger, a replayer and a wrong key get."""
 
+import json
 import os
 import secrets
 import subprocess
@@ -20,6 +21,7 @@ from hil.wire import e2e
 from hil.wire import frames as F
 from hil.wire.codec import Codec, DecodeStatus
 from hil.wire.matrix import DEFAULT_DBC, PROTECTED, SECOC_DBC, CanMatrix, MatrixError
+from hil.wire.receive import Reason
 from hil.wire.secoc import (
     MAX_FRESHNESS,
     RESERVATION,
@@ -28,6 +30,7 @@ from hil.wire.secoc import (
     FreshnessStore,
     KeyFileError,
     for_node,
+    init_freshness,
     load_keys,
 )
 
@@ -52,13 +55,24 @@ def keys(tmp_path):
     return write_keys(tmp_path / "keys.toml")
 
 
+def fresh(path, keys, start=None):
+    """A freshness file under ``keys`` (counters at 0, or at ``start``), unless there is one."""
+    if not path.exists():
+        init_freshness(path, load_keys(keys, ()), PROTECTED)
+    if start is not None:
+        doc = json.loads(path.read_text())
+        doc["CAM_LANE"]["next"] = start
+        path.write_text(json.dumps(doc))
+    return path
+
+
 def sensor_side(matrix, keys, path):
     """The sensors' node (the plant's role): sends the inputs, verifies EPS_CMD."""
-    return for_node(matrix, keys, path, sends=SENSORS, receives=("EPS_CMD",))
+    return for_node(matrix, keys, fresh(path, keys), sends=SENSORS, receives=("EPS_CMD",))
 
 
 def controller_side(matrix, keys, path):
-    return for_node(matrix, keys, path, sends=("EPS_CMD",), receives=SENSORS)
+    return for_node(matrix, keys, fresh(path, keys), sends=("EPS_CMD",), receives=SENSORS)
 
 
 def exchange(a, b):
@@ -210,8 +224,7 @@ def test_lost_frames_within_the_window_verify_and_beyond_it_a_resync_recovers(ma
 
 @pytest.mark.parametrize("start", [253, (1 << 32) - 3, (1 << 48) - 2], ids=["byte", "32-bit", "48-bit"])
 def test_freshness_carries_across_its_truncation_and_32_bits(matrix, keys, tmp_path, start):
-    (tmp_path / "tx.fv").write_text(f'{{"CAM_LANE": {start}}}')
-    (tmp_path / "tx.fv").chmod(0o600)
+    fresh(tmp_path / "tx.fv", keys, start)
     tx = Codec(matrix, sensor_side(matrix, keys, tmp_path / "tx.fv"))
     rx = Codec(matrix, controller_side(matrix, keys, tmp_path / "rx.fv"))
     exchange(tx.secoc, rx.secoc)
@@ -222,15 +235,17 @@ def test_freshness_carries_across_its_truncation_and_32_bits(matrix, keys, tmp_p
 
 
 def test_an_exhausted_freshness_is_refused_not_reused(matrix, keys, tmp_path):
-    path = tmp_path / "tx.fv"
-    path.write_text(f'{{"CAM_LANE": {MAX_FRESHNESS - 2}}}')
-    path.chmod(0o600)
+    path = fresh(tmp_path / "tx.fv", keys, MAX_FRESHNESS - 2)
     tx = Codec(matrix, sensor_side(matrix, keys, path))
     rx = Codec(matrix, controller_side(matrix, keys, tmp_path / "rx.fv"))
     exchange(tx.secoc, rx.secoc)
     assert all(rx.decode(*tx.encode(LANE)).ok for _ in range(3))  # ... up to 2^64 - 1
     with pytest.raises(FreshnessError, match="exhausted"):
         tx.encode(LANE)
+    rx.secoc.request("CAM_LANE")
+    for frame in rx.secoc.take_outgoing():
+        tx.secoc.on_sync_frame(*frame)  # a request at the end of the counter: no answer, no crash
+    assert not [f for f in tx.secoc.take_outgoing() if f[0] == matrix.sync.sync_id]
     tx.secoc.close()
     with pytest.raises(FreshnessError, match="exhausted"):
         sensor_side(matrix, keys, path)
@@ -277,7 +292,7 @@ def test_a_recorded_or_forged_sync_answer_is_refused(matrix, keys, tmp_path):
     rx_cam = again.receivers["CAM_LANE"]
     data = bytearray(sync.sync_length)
     data[0:2] = matrix["CAM_LANE"].secured.secoc_data_id.to_bytes(2, "little")
-    data[10:18] = rx_cam.nonce
+    data[10:18] = rx_cam.nonces[-1]
     again.on_sync_frame(sync.sync_id, bytes(data))
     assert rx_cam.floor is None and rx_cam.sync_failed
     codec = Codec(matrix, again)
@@ -306,6 +321,82 @@ def test_a_sync_answer_never_moves_the_freshness_back(matrix, keys, tmp_path, pa
     tx.secoc._senders["CAM_LANE"].peek = 10
     exchange(tx.secoc, rx.secoc)
     assert rx.secoc.receivers["CAM_LANE"].floor == floor
+
+
+MS = 1_000_000
+
+
+def test_plain_loss_beyond_the_window_is_a_timeout_not_an_attack(matrix, pair):
+    from hil.wire.receive import MessageMonitor
+
+    tx, rx = pair
+    monitor = MessageMonitor("CAM_LANE", 10 * MS, timeout_cycles=2.5, max_delta_counter=3, recover_frames=3)
+    for k in range(10):
+        assert monitor.on_frame(rx.decode(*tx.encode(LANE), t_ns=k * 10 * MS), k * 10 * MS) is Reason.OK
+    for _ in range(300):
+        tx.encode(LANE)  # 3 s lost
+    t = 3100 * MS
+    assert rx.decode(*tx.encode(LANE), t_ns=t).status is DecodeStatus.NOT_SYNCED  # out of step, and asked
+    monitor.on_frame(rx.decode(*tx.encode(LANE), t_ns=t + 10 * MS), t + 10 * MS)
+    assert monitor.status(t + 10 * MS) is Reason.TIMEOUT  # CTRL_STATUS 2, not 5
+    for frame in rx.secoc.take_outgoing():
+        tx.secoc.on_sync_frame(*frame)
+    for frame in tx.secoc.take_outgoing():
+        rx.secoc.on_sync_frame(*frame, t + 15 * MS)
+    back = rx.decode(*tx.encode(LANE), t_ns=t + 20 * MS)
+    assert back.ok  # authentic again; the E2E counter jumped, as after any loss
+    assert monitor.on_frame(back, t + 20 * MS) is Reason.WRONG_SEQUENCE
+    assert monitor.status(t + 20 * MS) is not Reason.NOT_AUTHENTIC
+
+
+def test_forged_frames_between_the_genuine_ones_make_no_requests(matrix, pair):
+    tx, rx = pair
+    entry = matrix["CAM_LANE"]
+    rx.secoc.take_outgoing()
+    for k in range(100):
+        t = k * 10 * MS
+        for _ in range(50):
+            data = bytearray(secrets.token_bytes(12))
+            data[0] = e2e.crc(data[:8], entry.data_id)
+            assert rx.decode(entry.frame_id, bytes(data), t_ns=t).status is DecodeStatus.NOT_AUTHENTIC
+        assert rx.decode(*tx.encode(LANE), t_ns=t).ok
+    assert rx.secoc.take_outgoing() == []
+
+
+def test_forged_frames_cannot_keep_a_restarted_receiver_from_synchronising(matrix, keys, tmp_path):
+    """Frames that fail verification make it ask again, but by its clock, and
+    the last few nonces stay valid: the sender's answer still counts."""
+    tx = Codec(matrix, sensor_side(matrix, keys, tmp_path / "tx.fv"))
+    rx = Codec(matrix, controller_side(matrix, keys, tmp_path / "rx.fv"))
+    entry = matrix["CAM_LANE"]
+    accepted = 0
+    for k in range(100):
+        t = k * 10 * MS
+        requests = rx.secoc.take_outgoing()
+        for frame in requests:
+            tx.secoc.on_sync_frame(*frame)
+        answers = tx.secoc.take_outgoing()
+        for _ in range(10):  # ahead of each answer (a lower ID wins arbitration)
+            data = bytearray(secrets.token_bytes(12))
+            data[0] = e2e.crc(data[:8], entry.data_id)
+            rx.decode(entry.frame_id, bytes(data), t_ns=t)
+        for frame in answers:
+            rx.secoc.on_sync_frame(*frame, t)
+        accepted += rx.decode(*tx.encode(LANE), t_ns=t).ok
+    assert accepted >= 98
+
+
+def test_a_flood_of_requests_gets_one_answer_per_frame_sent(matrix, pair):
+    tx, rx = pair
+    data_id = matrix["CAM_LANE"].secured.secoc_data_id
+    tx.encode(LANE)
+    tx.secoc.take_outgoing()
+    for _ in range(500):
+        tx.secoc.on_sync_frame(matrix.sync.request_id, data_id.to_bytes(2, "little") + secrets.token_bytes(10))
+    assert len(tx.secoc.take_outgoing()) == 1 and tx.secoc.sync_unanswered == 499
+    tx.encode(LANE)
+    tx.secoc.on_sync_frame(matrix.sync.request_id, data_id.to_bytes(2, "little") + secrets.token_bytes(10))
+    assert len(tx.secoc.take_outgoing()) == 1
 
 
 # -- keys and files ---------------------------------------------------------------
@@ -354,29 +445,71 @@ def test_keys_do_not_show_in_their_repr(keys):
     assert all(line.split('"')[1] not in repr(loaded) for line in text.splitlines()[1:])
 
 
-@pytest.mark.parametrize("content", ["{", "[1, 2]", '{"CAM_LANE": -1}', '{"CAM_LANE": 1.5}', '{"CAM_LANE": true}'])
-def test_a_damaged_freshness_file_is_refused_not_reset(tmp_path, content):
+@pytest.mark.parametrize(
+    "content",
+    ["{", "[1, 2]", '{"CAM_LANE": -1}', '{"CAM_LANE": {"next": 1.5, "key": "x"}}',
+     '{"CAM_LANE": {"next": true, "key": "x"}}', '{"CAM_LANE": {"next": 1}}', '{"CAM_LANE": {"next": -1, "key": "x"}}'],
+)  # fmt: skip
+def test_a_damaged_freshness_file_is_refused_not_reset(tmp_path, keys, content):
     path = tmp_path / "fv.json"
     path.write_text(content)
     path.chmod(0o600)
     with pytest.raises(FreshnessError):
-        FreshnessStore(path)
+        FreshnessStore(path, load_keys(keys, ()))
 
 
-def test_a_freshness_file_is_one_process_s_and_private(tmp_path):
+def test_a_missing_freshness_file_is_refused_not_started_at_zero(keys, tmp_path):
+    """A counter started again under the same key would make every recorded
+    frame acceptable to a receiver that restarts: a lost file means new keys."""
+    with pytest.raises(FreshnessError, match="no such freshness file"):
+        FreshnessStore(tmp_path / "lost.fv", load_keys(keys, ()))
+    with pytest.raises(FreshnessError, match="directory does not exist"):
+        FreshnessStore(tmp_path / "no" / "fv.json", load_keys(keys, ()))
+
+
+def test_a_freshness_file_of_other_keys_is_refused(tmp_path, keys):
     path = tmp_path / "fv.json"
-    store = FreshnessStore(path)
+    other = write_keys(tmp_path / "other.toml")
+    init_freshness(path, load_keys(other, ()), PROTECTED)
+    with pytest.raises(FreshnessError, match="under this key"):
+        FreshnessStore(path, load_keys(keys, ())).reserve("EPS_CMD")
+    with pytest.raises(FreshnessError, match="exists"):
+        init_freshness(path, load_keys(keys, ()), PROTECTED)  # made once, for new keys
+
+
+def test_a_freshness_file_is_one_process_s_private_and_followed_by_no_link(tmp_path, keys):
+    loaded = load_keys(keys, ())
+    path = tmp_path / "fv.json"
+    init_freshness(path, loaded, PROTECTED)
+    store = FreshnessStore(path, loaded)
     assert store.reserve("EPS_CMD") == (0, RESERVATION)
     assert (path.stat().st_mode & 0o777) == 0o600
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".fv.json")] == []  # no temporary left
     with pytest.raises(FreshnessError, match="in use"):
-        FreshnessStore(path)
+        FreshnessStore(path, loaded)
     store.close()
-    assert FreshnessStore(path).reserve("EPS_CMD") == (RESERVATION, 2 * RESERVATION)
+    again = FreshnessStore(path, loaded)
+    assert again.reserve("EPS_CMD") == (RESERVATION, 2 * RESERVATION)
+    again.close()
     path.chmod(0o644)
     with pytest.raises(FreshnessError, match="chmod 600"):
-        FreshnessStore(path)
-    with pytest.raises(FreshnessError, match="directory does not exist"):
-        FreshnessStore(tmp_path / "no" / "fv.json")
+        FreshnessStore(path, loaded)
+    path.chmod(0o600)
+    link = tmp_path / "link.fv"
+    link.symlink_to(path)
+    with pytest.raises(FreshnessError, match="symbolic link"):
+        FreshnessStore(link, loaded)
+
+
+def test_a_key_file_of_another_user_or_behind_a_link_is_refused(tmp_path, keys):
+    link = tmp_path / "link.toml"
+    link.symlink_to(keys)
+    with pytest.raises(KeyFileError, match="symbolic link"):
+        load_keys(link, ())
+    if os.geteuid() == 0:  # only root can give a file away
+        os.chown(keys, 4242, -1)
+        with pytest.raises(KeyFileError, match="another user"):
+            load_keys(keys, ())
 
 
 # -- configuration ------------------------------------------------------------------
@@ -429,13 +562,6 @@ def test_a_mac_shorter_than_24_bits_is_refused(tmp_path):
         CanMatrix(path)
 
 
-def test_the_freshness_file_keeps_its_reservations_readable(tmp_path):
-    store = FreshnessStore(tmp_path / "fv.json")
-    store.reserve("IMU")
-    store.close()
-    assert os.path.exists(tmp_path / "fv.json") and not os.path.exists(tmp_path / "fv.json.tmp")
-
-
 def test_hostile_frames_on_every_id_never_raise_in_either_node(matrix, keys, tmp_path):
     """Random lengths and bytes on the secured and the sync IDs, and each node's
     own frames echoed back to it (udp_multicast does that)."""
@@ -445,6 +571,7 @@ def test_hostile_frames_on_every_id_never_raise_in_either_node(matrix, keys, tmp
     from plant.scenario import load_scenario
 
     config = replace(ControllerConfig(), dbc=SECOC_DBC, secoc=SecocConfig(keys, tmp_path / "c.fv"))
+    fresh(tmp_path / "c.fv", keys)
     ctl = Controller(config)
     em = Emulator(load_scenario("lane_change"), matrix, secoc=sensor_side(matrix, keys, tmp_path / "p.fv"))
     rng = random.Random(5)
@@ -460,4 +587,47 @@ def test_hostile_frames_on_every_id_never_raise_in_either_node(matrix, keys, tmp
     for frame in (result.frame, *ctl.outgoing()):
         ctl.on_frame(*frame, 5_000_000_000)  # its own EPS_CMD and requests, echoed
     assert ctl.state is not F.ControllerState.FAULT
-    assert ctl.secoc.rejected + ctl.secoc.sync_rejected > 0 and em.summary()["secoc"]["rejected_commands"] >= 0
+    assert ctl.secoc.rejected + ctl.secoc.sync_rejected + ctl.secoc.receivers["CAM_LANE"].unsynced > 0
+    assert em.eps.watchdog.dropped > 0
+    assert em.last_command is None  # nothing random was ever applied
+
+
+def test_hil_keys_makes_private_keys_and_their_freshness_files_and_overwrites_nothing(tmp_path):
+    def hil(*args):
+        return subprocess.run([sys.executable, "-m", "hil", "keys", *args], capture_output=True, text=True, timeout=120)
+
+    keys, ctl, plant = tmp_path / "k.toml", tmp_path / "c.fv", tmp_path / "p.fv"
+    proc = hil("new", str(keys), "--freshness", str(ctl))
+    assert proc.returncode == 0, proc.stderr
+    assert (keys.stat().st_mode & 0o777) == 0o600 and (ctl.stat().st_mode & 0o777) == 0o600
+    assert load_keys(keys, PROTECTED) is not None
+    assert keys.read_text().split('"')[1] not in proc.stdout + proc.stderr
+    again = hil("new", str(keys))
+    assert again.returncode == 2 and "error:" in again.stderr and "exists" in again.stderr
+    assert hil("freshness", str(keys), str(plant)).returncode == 0  # the plant's node, from the copied keys
+    again = hil("freshness", str(keys), str(plant))
+    assert again.returncode == 2 and "exists" in again.stderr and "Traceback" not in again.stderr
+    store = FreshnessStore(plant, load_keys(keys, ()))
+    assert store.reserve("CAM_LANE") == (0, RESERVATION)
+
+
+@pytest.mark.parametrize("case", ["no-keys", "no-freshness", "open-keys", "lost-freshness", "keys-on-classic"])
+def test_plant_run_refuses_bad_keys_with_an_error(tmp_path, case):
+    keys = write_keys(tmp_path / "keys.toml", mode=0o644 if case == "open-keys" else 0o600)
+    fv = tmp_path / "plant.fv"
+    if case != "lost-freshness":
+        fresh(fv, keys) if case != "open-keys" else None
+    args = {
+        "no-keys": ["--dbc", str(SECOC_DBC)],
+        "no-freshness": ["--dbc", str(SECOC_DBC), "--keys", str(keys)],
+        "open-keys": ["--dbc", str(SECOC_DBC), "--keys", str(keys), "--freshness", str(fv)],
+        "lost-freshness": ["--dbc", str(SECOC_DBC), "--keys", str(keys), "--freshness", str(fv)],
+        "keys-on-classic": ["--keys", str(keys), "--freshness", str(fv)],
+    }[case]
+    proc = subprocess.run(
+        [sys.executable, "-m", "plant", "run", "--interface", "virtual", "--lockstep", "--duration", "0.1", *args],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert "error:" in proc.stderr and "Traceback" not in proc.stderr
+    assert keys.read_text().split('"')[1] not in proc.stderr

@@ -2,18 +2,16 @@
 wrong key, restarts of either side, and the attacks of plant/faults.py
 against both matrices."""
 
-import secrets
 from dataclasses import replace
 
-from hil.config.settings import SecocConfig
 from hil.inputs.validity import input_code
 from hil.supervisor.controller import Controller
-from hil.tools.pairing import controller_config_for, plant_freshness_file, run_pair
+from hil.tools.pairing import controller_config_for, plant_freshness_file, run_pair, with_throwaway_keys
 from hil.wire.frames import ControllerState as S
 from hil.wire.frames import EpsState
 from hil.wire.matrix import PROTECTED, SECOC_DBC, CanMatrix
 from hil.wire.receive import Reason
-from hil.wire.secoc import for_node
+from hil.wire.secoc import for_node, init_freshness, load_keys, write_new_keys
 from plant.emulator import Emulator
 from plant.faults import parse_fault
 from plant.scenario import load_scenario
@@ -21,9 +19,11 @@ from plant.scenario import load_scenario
 NOT_AUTHENTIC_CAM = input_code("CAM_LANE", Reason.NOT_AUTHENTIC)
 
 
-def write_keys(path, mode=0o600):
-    path.write_text("[keys]\n" + "".join(f'{n} = "{secrets.token_hex(16)}"\n' for n in PROTECTED))
-    path.chmod(mode)
+def write_keys(path, freshness=()):
+    """New keys, and a freshness file under them for each of ``freshness``."""
+    write_new_keys(path, PROTECTED)
+    for fv in freshness:
+        init_freshness(fv, load_keys(path, ()), PROTECTED)
     return path
 
 
@@ -31,18 +31,22 @@ def scenario(duration_s=16.0, faults=()):
     return replace(load_scenario("lane_change"), duration_s=duration_s, faults=tuple(parse_fault(f) for f in faults))
 
 
-def secured(config, tmp_path, keys=None):
-    keys = keys or write_keys(tmp_path / "keys.toml")
-    return replace(config, dbc=SECOC_DBC, secoc=SecocConfig(keys, tmp_path / "controller.fv"))
+def secured(config, tmp_path):
+    """``config`` on the authenticated matrix, keys and both freshness files in ``tmp_path``."""
+    return with_throwaway_keys(config, tmp_path)
 
 
 MATRIX = CanMatrix(SECOC_DBC)
 
 
-def plant_secoc(config, keys=None):
-    """The plant's layer: the controller's keys (or ``keys``), its own freshness file."""
+def plant_secoc(config, keys=None, freshness=None):
+    """The plant's layer: the controller's keys and the paired freshness file (or ``keys``, ``freshness``)."""
     return for_node(
-        MATRIX, keys or config.secoc.key_file, plant_freshness_file(config), sends=PROTECTED[1:], receives=("EPS_CMD",)
+        MATRIX,
+        keys or config.secoc.key_file,
+        freshness or plant_freshness_file(config),
+        sends=PROTECTED[1:],
+        receives=("EPS_CMD",),
     )
 
 
@@ -99,8 +103,8 @@ def test_authentication_changes_nothing_in_the_steering(tmp_path):
 def test_a_wrong_key_never_reaches_active_and_the_eps_never_follows(tmp_path):
     sc = scenario(3.0)
     config = secured(controller_config_for(sc), tmp_path)
-    other = write_keys(tmp_path / "other.toml")
-    loop = Loop(config, sc, plant_secoc(config, keys=other))
+    other = write_keys(tmp_path / "other.toml", [tmp_path / "other.fv"])
+    loop = Loop(config, sc, plant_secoc(config, keys=other, freshness=tmp_path / "other.fv"))
     loop.run(300)
     assert S.ACTIVE not in loop.states and S.READY not in loop.states
     assert set(loop.reasons[5:]) == {NOT_AUTHENTIC_CAM}  # told apart from a loss (2) in CTRL_STATUS
@@ -196,7 +200,8 @@ def test_a_replay_is_refused_then_the_sender_is_resynchronised(tmp_path):
     assert report["detected"] and report["detection_reason"] == NOT_AUTHENTIC_CAM
     assert report["back_to_active_s"] is not None and report["back_through_ready"]
     cam = service.controller.secoc.receivers["CAM_LANE"]
-    assert cam.rejected >= 290 and cam.syncs >= 2  # 3 s of frames more than the window behind: resynchronised
+    # 3 s of old frames: refused (after a silence, as out of step, asking again), then resynchronised
+    assert cam.rejected >= 5 and cam.rejected + cam.unsynced >= 290 and cam.syncs >= 2
 
 
 def test_a_flood_of_right_crcs_and_random_macs_changes_nothing(tmp_path):

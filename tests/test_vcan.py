@@ -225,21 +225,21 @@ def test_the_authenticated_loop_as_two_processes_resynchronises_after_a_controll
     the middle of the run and started again takes its freshness from a new
     reservation; the plant's EPS refuses its first commands, asks, and follows
     again after READY; no command of the first process is taken after it."""
-    import secrets
     import signal
     import threading
     from dataclasses import replace
 
     from hil.wire.frames import ControllerState
     from hil.wire.matrix import PROTECTED, SECOC_DBC, CanMatrix
-    from hil.wire.secoc import for_node
+    from hil.wire.secoc import for_node, init_freshness, load_keys, write_new_keys
     from plant.emulator import Emulator
     from plant.node import PlantNode
     from plant.scenario import load_scenario
 
     keys = tmp_path / "keys.toml"
-    keys.write_text("[keys]\n" + "".join(f'{n} = "{secrets.token_hex(16)}"\n' for n in PROTECTED))
-    keys.chmod(0o600)
+    write_new_keys(keys, PROTECTED)
+    for fv in ("c.fv", "plant.fv"):
+        init_freshness(tmp_path / fv, load_keys(keys, ()), PROTECTED)
     config = tmp_path / "controller.toml"
     config.write_text(f'dbc = "{SECOC_DBC}"\n[secoc]\nkey_file = "{keys}"\nfreshness_file = "{tmp_path / "c.fv"}"\n')
     matrix = CanMatrix(SECOC_DBC)

@@ -166,9 +166,11 @@ class Controller:
             return False
         if frame_id in self._sync_ids:
             if not (is_error or is_remote):
-                self.secoc.on_sync_frame(frame_id, data)  # answers go out with :meth:`outgoing`
+                self.secoc.on_sync_frame(frame_id, data, t_ns)  # answers go out with :meth:`outgoing`
             return False
-        decoded = self.codec.decode(frame_id, data, is_extended=is_extended, is_error=is_error, is_remote=is_remote)
+        decoded = self.codec.decode(
+            frame_id, data, is_extended=is_extended, is_error=is_error, is_remote=is_remote, t_ns=t_ns
+        )
         if self.inputs.on_frame(decoded, t_ns) is not Reason.OK:
             return False
         if decoded.name == "CAM_LANE":

@@ -44,7 +44,7 @@ from hil.tools.pairing import plant_secoc_for, with_throwaway_keys
 from hil.wire.codec import Codec
 from hil.wire.frames import CameraLane, ControllerStatus, LaneQuality, SteerCommand
 from hil.wire.matrix import DEFAULT_DBC, CanMatrix
-from hil.wire.secoc import for_node
+from hil.wire.secoc import for_node, init_freshness, load_keys
 from plant.emulator import Emulator
 from plant.scenario import BUILTIN, Request
 
@@ -200,10 +200,10 @@ def run_bench(
     on the authenticated matrix, with throw-away keys."""
     with tempfile.TemporaryDirectory(prefix="hil-bench-") as work:
         config = config or ControllerConfig()
-        if auth:
+        # Never the configuration's own keys: counters started again under them would
+        # make frames that a replay could use later. Its matrix and the rest, our keys.
+        if auth or config.secoc.key_file is not None:
             config = with_throwaway_keys(config, Path(work))
-        elif config.secoc.key_file is not None:  # the configuration's keys, freshness files of our own
-            config = replace(config, secoc=replace(config.secoc, freshness_file=Path(work) / "controller.fv"))
         return _run_bench(cycles, config, model, clock_ns, cpu_ns, progress, log, Path(work))
 
 
@@ -307,6 +307,7 @@ def time_secoc(matrix: CanMatrix, key_file: Path, work: Path, n: int = 5000) -> 
     """What authentication costs per frame, on CAM_LANE (a sender and a
     receiver of their own): the freshness and MAC alone (``secure``,
     ``verify``), and encode and decode with them and on the CRC-only matrix."""
+    init_freshness(work / "secoc_timing.fv", load_keys(key_file, ()), ("CAM_LANE",))
     sender = for_node(matrix, key_file, work / "secoc_timing.fv", sends=("CAM_LANE",), receives=())
     receiver = for_node(matrix, key_file, None, sends=(), receives=("CAM_LANE",))
     secured, checker, plain = Codec(matrix, sender), Codec(matrix, receiver), Codec(CanMatrix(DEFAULT_DBC))

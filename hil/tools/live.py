@@ -273,10 +273,10 @@ def _run_live(options: LiveOptions, work: Path) -> dict:
     config = options.config
     if config is None:
         config = controller_config_for(scenario)
-    if options.auth:
+    # Never the configuration's own keys: counters started again under them would
+    # make frames that a replay could use later. Its matrix and the rest, our keys.
+    if options.auth or config.secoc.key_file is not None:
         config = with_throwaway_keys(config, work)
-    elif config.secoc.key_file is not None:  # the configuration's keys; freshness files of this run's own
-        config = replace(config, secoc=replace(config.secoc, freshness_file=work / "controller.fv"))
     bus = effective_bus(options, config)
     check_network(bus)
     plant_cpus, controller_cpus = _pinned(options)

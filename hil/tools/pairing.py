@@ -9,8 +9,6 @@ In one process they run lock-step (or real time) on python-can's in-process
 from __future__ import annotations
 
 import json
-import os
-import secrets
 import subprocess
 import sys
 import tempfile
@@ -26,7 +24,7 @@ from hil.runtime.service import Service
 from hil.supervisor.controller import Controller, warm_up
 from hil.wire.bus import open_bus
 from hil.wire.matrix import PROTECTED, SECOC_DBC, CanMatrix
-from hil.wire.secoc import for_node
+from hil.wire.secoc import for_node, init_freshness, load_keys, write_new_keys
 from plant.canlog import open_log
 from plant.emulator import Emulator
 from plant.node import PlantNode
@@ -110,13 +108,16 @@ def plant_secoc_for(config: ControllerConfig):
 
 
 def with_throwaway_keys(config: ControllerConfig, directory: Path) -> ControllerConfig:
-    """``config`` on the authenticated matrix with fresh random keys written to
-    ``directory`` (a benchmark's or a test's: never a car's)."""
+    """``config`` on the authenticated matrix with fresh random keys and
+    freshness files (the controller's and its paired plant's) in ``directory``:
+    a benchmark's or a test's, never a car's."""
     keys = directory / "throwaway_keys.toml"
-    fd = os.open(keys, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    with os.fdopen(fd, "w") as fh:
-        fh.write("[keys]\n" + "".join(f'{name} = "{secrets.token_hex(16)}"\n' for name in PROTECTED))
-    return replace(config, dbc=SECOC_DBC, secoc=SecocConfig(keys, directory / "controller.fv"))
+    write_new_keys(keys, PROTECTED)
+    config = replace(config, dbc=SECOC_DBC, secoc=SecocConfig(keys, directory / "controller.fv"))
+    loaded = load_keys(keys, PROTECTED)
+    for path in (config.secoc.freshness_file, plant_freshness_file(config)):
+        init_freshness(path, loaded, PROTECTED)
+    return config
 
 
 def plant_secoc_options(config: ControllerConfig) -> list[str]:

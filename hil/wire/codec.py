@@ -78,9 +78,11 @@ class Codec:
         is_error: bool = False,
         is_remote: bool = False,
         verify: bool = True,
+        t_ns: int | None = None,
     ) -> Decoded:
         """``verify=False`` skips the MAC (and keeps the freshness state as it
-        is): for looking at frames a node sent itself or logged, never for acting on them."""
+        is): for looking at frames a node sent itself or logged, never for
+        acting on them. ``t_ns``, the receiver's clock, paces its freshness requests."""
         if is_error or is_remote:
             return _NOT_DATA
         entry = None if is_extended else self.matrix.by_frame_id.get(frame_id)
@@ -93,7 +95,7 @@ class Codec:
             return Decoded(DecodeStatus.WRONG_CRC, entry.name)
         counter = e2e.counter_of(data)
         if secured is not None and verify:
-            verdict = self.secoc.verify(entry.name, data) if self.secoc is not None else Verdict.NOT_AUTHENTIC
+            verdict = self.secoc.verify(entry.name, data, t_ns) if self.secoc is not None else Verdict.NOT_AUTHENTIC
             if verdict is not Verdict.OK:
                 status = DecodeStatus.NOT_SYNCED if verdict is Verdict.NOT_SYNCED else DecodeStatus.NOT_AUTHENTIC
                 return Decoded(status, entry.name, None, counter)

@@ -24,13 +24,19 @@ writing the latter when a reservation runs out); no clock.
 
 from __future__ import annotations
 
+import contextlib
 import enum
+import errno
 import fcntl
-import itertools
+import hmac
 import json
 import os
+import secrets
 import stat
+import tempfile
+import threading
 import tomllib
+from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,9 +53,14 @@ MAX_FRESHNESS = (1 << 64) - 1
 #: reservation. 2^32 frames are 497 days of a 10 ms message, so the file is
 #: written once per start; 2^32 starts exhaust the 64-bit counter.
 RESERVATION = 1 << 32
-#: A receiver asks for the freshness value again after this many frames of the
-#: message failed verification since its last request (100 ms of a 10 ms message).
-RETRY_FRAMES = 10
+#: A receiver without a freshness value asks again after this many of the
+#: message's frames could not be verified since its last request.
+RETRY_FRAMES = 3
+#: A receiver asks again only when no frame of the message has verified (and
+#: no answer come) for this long (the sender restarted into a new reservation,
+#: or more than the window was lost), and then at most this often: a flood of
+#: forged frames between the sender's genuine ones never makes it ask.
+RESYNC_NS = 50_000_000
 NONCE_BYTES = 8
 
 
@@ -83,22 +94,60 @@ class Keys:
         except KeyError:
             raise KeyFileError(f"{self.source}: no key for {name}") from None
 
+    def fingerprint(self, name: str) -> str:
+        """What a freshness file records of the key it counts under: 64 bits of
+        a CMAC of a fixed text, which tells keys apart and reveals nothing of them."""
+        c = cmac.CMAC(algorithms.AES128(self.key(name)))
+        c.update(b"hil freshness file")
+        return c.finalize()[:8].hex()
 
-def check_private(path: Path, what: str, error: type[UserError]) -> os.stat_result:
-    """A regular file that neither group nor others may read or write."""
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(self._keys)
+
+
+def read_private(path: Path, what: str, error: type[UserError]) -> bytes:
+    """The contents of a regular file of ours that neither group nor others
+    may read or write, checked on the open file (no symlink, no race between
+    the check and the read)."""
     try:
-        st = path.stat()
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
     except FileNotFoundError:
         raise error(f"{path}: no such {what}") from None
     except OSError as err:
+        if err.errno == errno.ELOOP:
+            raise error(f"{path}: the {what} is a symbolic link; name the file itself") from None
         raise error(f"{path}: cannot read the {what}: {err.strerror or err}") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise error(f"{path}: the {what} must be a regular file")
-    if st.st_mode & 0o077:
-        raise error(
-            f"{path}: the {what} is open to group or others (mode {stat.S_IMODE(st.st_mode):04o}); chmod 600 it"
-        )
-    return st
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise error(f"{path}: the {what} must be a regular file")
+        if st.st_uid != os.geteuid():
+            raise error(f"{path}: the {what} belongs to another user (uid {st.st_uid})")
+        if st.st_mode & 0o077:
+            raise error(
+                f"{path}: the {what} is open to group or others (mode {stat.S_IMODE(st.st_mode):04o}); chmod 600 it"
+            )
+        with os.fdopen(os.dup(fd), "rb") as fh:
+            return fh.read()
+    except OSError as err:
+        raise error(f"{path}: cannot read the {what}: {err.strerror or err}") from None
+    finally:
+        os.close(fd)
+
+
+def write_new_keys(path: Path, names: Iterable[str]) -> None:
+    """A key file of fresh random keys (``secrets``), created with mode 600,
+    never over an existing file."""
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
+    except FileExistsError:
+        raise KeyFileError(f"{path}: exists; new keys go into a new file") from None
+    except OSError as err:
+        raise KeyFileError(f"{path}: cannot write the key file: {err.strerror or err}") from None
+    with os.fdopen(fd, "w", encoding="utf-8") as fh:
+        fh.write("# SecOC keys (AES-128), one per message: never share, never log\n[keys]\n")
+        fh.write("".join(f'{name} = "{secrets.token_hex(16)}"\n' for name in names))
 
 
 def load_keys(path: str | Path, needed: Iterable[str]) -> Keys:
@@ -107,11 +156,11 @@ def load_keys(path: str | Path, needed: Iterable[str]) -> Keys:
     or others, a malformed one, a missing, short, repeated or all-zero key.
     No message ever contains a key."""
     path = Path(path)
-    check_private(path, "key file", KeyFileError)
+    raw = read_private(path, "key file", KeyFileError)
     try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError) as err:
-        raise KeyFileError(f"{path}: cannot read the key file: {err}") from None
+        doc = tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise KeyFileError(f"{path}: the key file is not UTF-8 text") from None
     except tomllib.TOMLDecodeError:
         # The decoder's message can quote the offending line: a key.
         raise KeyFileError(f"{path}: the key file is not valid TOML") from None
@@ -143,70 +192,127 @@ def load_keys(path: str | Path, needed: Iterable[str]) -> Keys:
 
 
 class FreshnessStore:
-    """The sender's reservations: ``{message: first value not yet reserved}`` in
-    a JSON file, replaced atomically. A missing file starts every counter at 0
-    (a new key: see the README's key rotation)."""
+    """A sender's reservations, per message: the first value not yet reserved,
+    and the fingerprint of the key it counts under, in a JSON file that
+    :func:`init_freshness` creates and that is replaced atomically.
 
-    def __init__(self, path: str | Path) -> None:
+    A missing file is refused, not taken as zero: a counter that starts again
+    under the same key would send values its receivers have seen, and a
+    receiver that restarts would take recordings of them. A file of other keys
+    is refused too."""
+
+    def __init__(self, path: str | Path, keys: Keys) -> None:
         self.path = Path(path)
-        self._next: dict[str, int] = {}
+        self.keys = keys
         if not self.path.parent.is_dir():
             raise FreshnessError(f"{self.path}: its directory does not exist")
         self._lock = self._take_lock()
-        if self.path.exists():
-            check_private(self.path, "freshness file", FreshnessError)
-            try:
-                doc = json.loads(self.path.read_text(encoding="utf-8"))
-            except (OSError, UnicodeDecodeError, ValueError) as err:
-                # Starting again at 0 would send values the receivers have seen: refuse.
-                raise FreshnessError(f"{self.path}: the freshness file cannot be read: {err}") from None
-            if not isinstance(doc, dict) or not all(
-                isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= MAX_FRESHNESS + 1 for v in doc.values()
-            ):
-                raise FreshnessError(f"{self.path}: the freshness file must map messages to counters 0..2^64")
-            self._next = dict(doc)
+        try:
+            raw = read_private(self.path, "freshness file", FreshnessError)
+            self._doc = _parse_freshness(self.path, raw)
+        except FreshnessError as err:
+            self.close()
+            if "no such" in str(err):
+                raise FreshnessError(
+                    f"{self.path}: no such freshness file. A new key starts its freshness values at 0: "
+                    "`hil keys new` makes both; a lost file under an old key means a new key"
+                ) from None
+            raise
 
     def _take_lock(self):
         """Two processes on one file would each write back the other's old
         reservations, and a value would be used twice: the second is refused."""
         lock = self.path.with_name(self.path.name + ".lock")
         try:
-            fh = open(lock, "a")  # noqa: SIM115 - held for the life of the store
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
         except OSError as err:
             raise FreshnessError(f"{lock}: cannot open the lock file: {err.strerror or err}") from None
         try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
-            fh.close()
+            os.close(fd)
             raise FreshnessError(f"{self.path}: the freshness file is in use by another process") from None
-        return fh
+        return fd
 
     def close(self) -> None:
         """Release the file for another process (a restart in the same one, in tests)."""
-        self._lock.close()
+        if self._lock is not None:
+            os.close(self._lock)
+            self._lock = None
 
     def reserve(self, name: str) -> tuple[int, int]:
         """``(first, end)``: values ``first <= v < end`` are this sender's to use;
         written to the file before it returns."""
-        first = self._next.get(name, 0)
+        entry = self._doc.get(name)
+        fingerprint = self.keys.fingerprint(name)
+        if entry is None or entry["key"] != fingerprint:
+            raise FreshnessError(
+                f"{self.path}: the freshness file holds no counter of {name} under this key; "
+                "a new key needs a new file (`hil keys new`)"
+            )
+        first = entry["next"]
         if first > MAX_FRESHNESS:
             raise FreshnessError(f"{self.path}: the freshness of {name} is exhausted; rotate its key")
         end = min(first + RESERVATION, MAX_FRESHNESS + 1)
-        self._next[name] = end
-        self._write()
+        entry["next"] = end
+        _write_private(self.path, self._doc, FreshnessError)
         return first, end
 
-    def _write(self) -> None:
-        tmp = self.path.with_name(self.path.name + ".tmp")
+
+def _parse_freshness(path: Path, raw: bytes) -> dict:
+    try:
+        doc = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as err:
+        # Starting again at 0 would send values the receivers have seen: refuse.
+        raise FreshnessError(f"{path}: the freshness file cannot be read: {err}") from None
+    ok = isinstance(doc, dict) and all(
+        isinstance(v, dict)
+        and set(v) == {"next", "key"}
+        and isinstance(v["next"], int)
+        and not isinstance(v["next"], bool)
+        and 0 <= v["next"] <= MAX_FRESHNESS + 1
+        and isinstance(v["key"], str)
+        for v in doc.values()
+    )
+    if not ok:
+        raise FreshnessError(f'{path}: the freshness file must map messages to {{"next": 0..2^64, "key": "..."}}')
+    return doc
+
+
+def _write_private(path: Path, doc: dict, error: type[UserError]) -> None:
+    """Write ``doc`` as JSON through a new private file in the same directory,
+    fsync it, rename it over ``path`` and fsync the directory: after a crash
+    the file is the old one or the new one, never a mix, and the rename holds."""
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
         try:
-            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
             with os.fdopen(fd, "w", encoding="utf-8") as fh:
-                json.dump(self._next, fh, sort_keys=True)
+                json.dump(doc, fh, sort_keys=True)
                 fh.flush()
                 os.fsync(fh.fileno())
-            os.replace(tmp, self.path)
-        except OSError as err:
-            raise FreshnessError(f"{self.path}: cannot write the freshness file: {err.strerror or err}") from None
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
+        dirfd = os.open(path.parent, os.O_RDONLY | os.O_DIRECTORY)
+        try:
+            os.fsync(dirfd)
+        finally:
+            os.close(dirfd)
+    except OSError as err:
+        raise error(f"{path}: cannot write the freshness file: {err.strerror or err}") from None
+
+
+def init_freshness(path: str | Path, keys: Keys, names: Iterable[str]) -> None:
+    """A new freshness file for ``names`` under ``keys``, every counter at 0:
+    only for new keys (refused if the file exists)."""
+    path = Path(path)
+    if os.path.lexists(path):
+        raise FreshnessError(f"{path}: exists; a freshness file is made once, for new keys")
+    if not path.parent.is_dir():
+        raise FreshnessError(f"{path}: its directory does not exist")
+    _write_private(path, {name: {"next": 0, "key": keys.fingerprint(name)} for name in names}, FreshnessError)
 
 
 class _Sender:
@@ -216,18 +322,17 @@ class _Sender:
         self.name = name
         self.store = store
         first, self._end = store.reserve(name)
-        self._count = itertools.count(first)  # next() is atomic: the deadline guard's thread may encode too
-        self.peek = first
+        self._next = first
+        self.peek = first  #: the value the next frame will carry
+        self._lock = threading.Lock()  # the deadline guard's thread encodes EPS_CMD too
 
     def next(self) -> int:
-        value = next(self._count)
-        if value >= self._end:  # once per 2^32 frames
-            first, self._end = self.store.reserve(self.name)
-            if value < first:  # the store's next value is the end of ours
-                value = first
-            self._count = itertools.count(value + 1)
-        self.peek = value + 1
-        return value
+        with self._lock:
+            value = self._next
+            if value >= self._end:  # once per 2^32 frames
+                value, self._end = self.store.reserve(self.name)
+            self._next = self.peek = value + 1
+            return value
 
 
 # -- the layer ------------------------------------------------------------------
@@ -269,8 +374,13 @@ class _Receiver:
     def __init__(self, name: str) -> None:
         self.name = name
         self.floor: int | None = None  #: the smallest value still acceptable; None: not synchronised
-        self.nonce: bytes | None = None  #: of the outstanding FV_SYNC_REQ
+        #: of the outstanding FV_SYNC_REQs: the last few stay valid, so that
+        #: frames that make us ask again cannot make every answer stale
+        self.nonces: deque[bytes] = deque(maxlen=3)
         self.failures = 0  #: frames that failed since the last request
+        self.last_ok_ns: int | None = None  #: the receiver's time of the last verified frame
+        self.synced_ns: int | None = None  #: of the last FV_SYNC taken
+        self.requested_ns: int | None = None  #: of the last request
         self.sync_failed = False  #: an FV_SYNC for it did not verify (a wrong key)
         self.rejected = 0  #: frames whose MAC did not verify
         self.unsynced = 0  #: frames dropped while not synchronised
@@ -315,6 +425,10 @@ class SecOC:
         self.receivers = {name: _Receiver(name) for name in receives}
         self._sync_prefix = layout.sync_data_id.to_bytes(2, "big")
         self._outgoing: list[tuple[int, bytes]] = []
+        #: at most one FV_SYNC per message between two of its frames: a flood of
+        #: requests (anyone may send one) costs one answer a period, not one each
+        self._answered: set[str] = set()
+        self.sync_unanswered = 0  #: requests left for a later one, over that budget
         self.sync_rejected = 0  #: FV_SYNC frames that did not verify or answered no request of ours
         self.answers = 0  #: FV_SYNC frames this node sent
 
@@ -333,6 +447,7 @@ class SecOC:
         place; the authentic PDU must be final)."""
         _, prefix, sec = self._auth[name]
         fv = self._senders[name].next()
+        self._answered.discard(name)
         buf[sec.fv_offset] = fv & ((1 << sec.fv_bits) - 1)
         pdu = bytes(buf[: sec.authentic_length])
         buf[sec.mac_offset : sec.mac_offset + sec.mac_bytes] = self._mac(
@@ -344,16 +459,17 @@ class SecOC:
 
     # -- receive ---------------------------------------------------------------
 
-    def verify(self, name: str, data: bytes) -> str:
+    def verify(self, name: str, data: bytes, t_ns: int | None = None) -> Verdict:
         """Verify a frame of ``name``; on success its freshness becomes the last
-        accepted. A message this node does not receive (its own, echoed by the
-        bus) is never authentic here: there is no freshness to judge it by."""
+        accepted. ``t_ns`` is the receiver's clock (it paces the requests). A
+        message this node does not receive (its own, echoed by the bus) is never
+        authentic here: there is no freshness to judge it by."""
         rx = self.receivers.get(name)
         if rx is None:
             return Verdict.NOT_AUTHENTIC
         _, prefix, sec = self._auth[name]
         if rx.floor is None:
-            self._failed(rx)
+            self._failed(rx, t_ns, True)
             if rx.sync_failed:
                 rx.rejected += 1
                 return Verdict.NOT_AUTHENTIC
@@ -367,29 +483,52 @@ class SecOC:
             expected = self._mac(
                 name, prefix + bytes(data[: sec.authentic_length]) + fv.to_bytes(FRESHNESS_BYTES, "big"), sec.mac_bytes
             )
-            if expected == bytes(data[sec.mac_offset : sec.mac_offset + sec.mac_bytes]):
+            if hmac.compare_digest(expected, bytes(data[sec.mac_offset : sec.mac_offset + sec.mac_bytes])):
                 rx.floor = fv + 1
                 rx.failures = 0
+                rx.last_ok_ns = t_ns
                 return Verdict.OK
+        stale = self._stale(rx, t_ns)
+        self._failed(rx, t_ns, stale)
+        if stale:  # after a silence longer than the window may hold: out of step, not forged
+            rx.unsynced += 1
+            return Verdict.NOT_SYNCED
         rx.rejected += 1
-        self._failed(rx)
         return Verdict.NOT_AUTHENTIC
 
-    def _failed(self, rx: _Receiver) -> None:
-        """Ask for the freshness value at once if never asked, then again every ``RETRY_FRAMES`` failures."""
-        rx.failures += 1
-        if rx.nonce is None or rx.failures >= RETRY_FRAMES:
-            self.request(rx.name)
+    @staticmethod
+    def _stale(rx: _Receiver, t_ns: int | None) -> bool:
+        """Nothing verified and no answer taken for ``RESYNC_NS``: the sender
+        may have restarted, or more frames than the window were lost."""
+        known = [since for since in (rx.last_ok_ns, rx.synced_ns) if since is not None]
+        return t_ns is not None and bool(known) and all(t_ns - since >= RESYNC_NS for since in known)
 
-    def request(self, name: str) -> None:
-        """Queue an FV_SYNC_REQ for ``name`` (a new nonce: an older answer no longer counts)."""
+    def _failed(self, rx: _Receiver, t_ns: int | None, lost: bool) -> None:
+        """Ask for the freshness value when it may be ``lost`` (not synchronised,
+        or stale): every ``RESYNC_NS`` of the receiver's clock, so that forged
+        frames cannot make it ask faster (where the clock stands still, as in
+        lock-step while the plant waits for its controller, the first failing
+        frame asks, and comes from a sender that is up to answer); without a
+        clock, every ``RETRY_FRAMES`` failures."""
+        rx.failures += 1
+        if t_ns is None:
+            if not rx.nonces or rx.failures >= RETRY_FRAMES:
+                self.request(rx.name, t_ns)
+            return
+        if lost and (rx.requested_ns is None or not 0 <= t_ns - rx.requested_ns < RESYNC_NS):
+            self.request(rx.name, t_ns)
+
+    def request(self, name: str, t_ns: int | None = None) -> None:
+        """Queue an FV_SYNC_REQ for ``name`` with a new nonce."""
         rx = self.receivers[name]
-        rx.nonce = self._nonce(NONCE_BYTES)
+        nonce = self._nonce(NONCE_BYTES)
+        rx.nonces.append(nonce)
         rx.failures = 0
+        rx.requested_ns = t_ns
         _, _, sec = self._auth[name]
         data = bytearray(self.layout.request_length)
         data[0:2] = sec.secoc_data_id.to_bytes(2, "little")
-        data[2:10] = rx.nonce
+        data[2:10] = nonce
         self._outgoing.append((self.layout.request_id, bytes(data)))
 
     def start(self) -> None:
@@ -397,7 +536,7 @@ class SecOC:
         for name in self.receivers:
             self.request(name)
 
-    def on_sync_frame(self, frame_id: int, data: bytes) -> bool:
+    def on_sync_frame(self, frame_id: int, data: bytes, t_ns: int | None = None) -> bool:
         """Take an FV_SYNC_REQ or FV_SYNC; False if ``frame_id`` is neither."""
         lay = self.layout
         if frame_id == lay.request_id:
@@ -406,7 +545,7 @@ class SecOC:
             return True
         if frame_id == lay.sync_id:
             if len(data) == lay.sync_length:
-                self._take_sync(data)
+                self._take_sync(data, t_ns)
             else:
                 self.sync_rejected += 1
             return True
@@ -421,6 +560,12 @@ class SecOC:
         if name not in self._senders:
             return  # another sender's message, or none
         fv = self._senders[name].peek
+        if fv > MAX_FRESHNESS:
+            return  # exhausted: nothing more will be sent under this key
+        if name in self._answered:
+            self.sync_unanswered += 1  # the asker asks again (RESYNC_NS)
+            return
+        self._answered.add(name)
         data = bytearray(self.layout.sync_length)
         data[0:2] = data_id.to_bytes(2, "little")
         data[2:10] = fv.to_bytes(FRESHNESS_BYTES, "little")
@@ -429,24 +574,27 @@ class SecOC:
         self._outgoing.append((self.layout.sync_id, bytes(data)))
         self.answers += 1
 
-    def _take_sync(self, data: bytes) -> None:
+    def _take_sync(self, data: bytes, t_ns: int | None) -> None:
         data_id = int.from_bytes(data[0:2], "little")
         name = self._by_data_id.get(data_id)
         rx = self.receivers.get(name) if name is not None else None
         if rx is None:
             return  # an answer for another receiver's message
         nonce = bytes(data[10:18])
-        if rx.nonce is None or nonce != rx.nonce:
-            self.sync_rejected += 1  # not an answer to our outstanding request: old, or someone else's
+        if nonce not in rx.nonces:
+            self.sync_rejected += 1  # not an answer to a request of ours: old, or someone else's
             return
         fv = int.from_bytes(data[2:10], "little")
-        if self._sync_mac(name, data_id, fv, nonce) != bytes(data[18 : 18 + self.layout.mac_bytes]):
+        if not hmac.compare_digest(
+            self._sync_mac(name, data_id, fv, nonce), bytes(data[18 : 18 + self.layout.mac_bytes])
+        ):
             self.sync_rejected += 1
-            rx.sync_failed = True
+            rx.sync_failed = True  # (the nonce stays: the sender's own answer may still come)
             return
-        rx.nonce = None
+        rx.nonces.clear()
         rx.sync_failed = False
         rx.syncs += 1
+        rx.synced_ns = t_ns
         # Only forward: an answer never makes a value acceptable again.
         rx.floor = fv if rx.floor is None else max(rx.floor, fv)
 
@@ -488,7 +636,7 @@ def for_node(
         raise UserError(f"{matrix.path} is an authenticated matrix: it needs a key file and a freshness file")
     sends, receives = tuple(sends), tuple(receives)
     keys = load_keys(key_file, (*sends, *receives))
-    store = FreshnessStore(freshness_file) if sends else None
+    store = FreshnessStore(freshness_file, keys) if sends else None
     secoc = SecOC(matrix.by_name, matrix.sync, keys, store, sends=sends, receives=receives, nonce=nonce)
     secoc.start()
     return secoc
