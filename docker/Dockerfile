@@ -34,7 +34,7 @@ WORKDIR /app
 # The installed package looks for the DBC beside its sources, which pip does not
 # install: the commands name /app/dbc/hil.dbc (docker/hil.toml, the plant's --dbc).
 COPY dbc ./dbc
-COPY docker/hil.toml ./docker/hil.toml
+COPY docker/hil.toml docker/hil_secoc.toml ./docker/
 
 FROM base AS plant
 RUN --mount=type=bind,from=build,source=/wheels,target=/wheels \

@@ -34,6 +34,45 @@ services:
               "--dbc", "/app/dbc/hil.dbc"]
     depends_on:
       - controller
+  # Authenticated frames (README, "Authenticated frames"), instead of the two above:
+  #   docker compose -f docker/compose.yaml --profile auth up --build controller-auth plant-auth
+  # Keys and freshness files are made once on the host (`hil keys new`, `hil keys freshness`):
+  # the controller's owned by root, the plant's by nobody (65534), each mode 600.
+  controller-auth:
+    profiles: [auth]
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+      target: controller
+    network_mode: host
+    cap_add:
+      - NET_RAW
+      - SYS_NICE
+      - IPC_LOCK
+    command: ["--config", "/app/docker/hil_secoc.toml"]
+    volumes:
+      - /etc/hil:/etc/hil:ro           # keys.toml
+      - /var/lib/hil:/var/lib/hil      # controller.fv: its reservations must survive the container
+    stop_signal: SIGTERM
+    stop_grace_period: 5s
+    restart: on-failure
+  plant-auth:
+    profiles: [auth]
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+      target: plant
+    network_mode: host
+    cap_add:
+      - NET_RAW
+    command: ["--interface", "socketcan", "--channel", "vcan0", "--realtime", "--scenario", "lane_change",
+              "--dbc", "/app/dbc/hil_secoc.dbc", "--keys", "/etc/hil-plant/keys.toml",
+              "--freshness", "/var/lib/hil-plant/plant.fv"]
+    volumes:
+      - /etc/hil-plant:/etc/hil-plant:ro
+      - /var/lib/hil-plant:/var/lib/hil-plant
+    depends_on:
+      - controller-auth
   scheduler:
     profiles: [campaign]
     build:

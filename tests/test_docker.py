@@ -191,3 +191,16 @@ def test_what_must_be_built_has_an_sdist_and_its_build_tools_have_aarch64_wheels
     for f in pip_download("--only-binary=:all:", *AARCH64, *tools, dest=tmp_path / "tools"):
         platforms = wheel_platforms(f)
         assert platforms == {"any"} or all("aarch64" in p for p in platforms), f.name
+
+
+def test_the_authenticated_configuration_loads_and_the_auth_services_use_it():
+    from hil.config.settings import load_config
+
+    config = load_config(ROOT / "docker" / "hil_secoc.toml")
+    assert str(config.dbc) == "/app/dbc/hil_secoc.dbc" and config.bus["fd"] is True
+    assert str(config.secoc.key_file).startswith("/etc/hil/") and str(config.secoc.freshness_file).startswith("/var/")
+    controller, plant = COMPOSE["services"]["controller-auth"], COMPOSE["services"]["plant-auth"]
+    assert controller["command"] == ["--config", "/app/docker/hil_secoc.toml"]
+    assert {"/app/dbc/hil_secoc.dbc", "--keys", "--freshness"} <= set(plant["command"])
+    mounted = {v.split(":")[1] for v in controller["volumes"]}
+    assert config.secoc.key_file.parent.as_posix() in mounted and config.secoc.freshness_file.parent.as_posix() in mounted

@@ -10,12 +10,13 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import tempfile
 from dataclasses import replace
 from pathlib import Path
 
 from hil.config.settings import load_config
 from hil.paths import check_writable, make_output_dir
-from hil.tools.pairing import controller_config_for, run_in_process, run_two_processes
+from hil.tools.pairing import controller_config_for, run_in_process, run_two_processes, with_throwaway_keys
 from hil.wire.bus import host_has_vcan
 from plant.faults import parse_fault
 from plant.scenario import BUILTIN, load_scenario
@@ -41,6 +42,11 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--channel", default="vcan0", help="SocketCAN channel to use when the host has it (default vcan0)")
     p.add_argument("--in-process", action="store_true", help="use the in-process virtual bus even if vcan0 exists")
     p.add_argument(
+        "--auth",
+        action="store_true",
+        help="authenticated frames (dbc/hil_secoc.dbc) with throw-away keys (also the rule for a --config with [secoc])",
+    )
+    p.add_argument(
         "--fault",
         action="append",
         default=[],
@@ -61,13 +67,18 @@ def run(args: argparse.Namespace) -> int:
         make_output_dir(out, "--out")
     if args.json is not None:
         check_writable(args.json, "--json")
-    if not args.in_process and host_has_vcan(args.channel):
-        print(f"{args.channel} found: plant and controller run as two processes on SocketCAN")
-        faults = [arg for f in args.fault for arg in ("--fault", f)]
-        summary, series = run_two_processes(args.scenario, config, args.channel, out, faults)
-    else:
-        print("no vcan0 on this host: plant and controller run in this process on python-can's virtual bus")
-        summary, series = run_in_process(scenario, out, config=config)
+    with tempfile.TemporaryDirectory(prefix="hil-demo-keys-") as keys_dir:
+        # A simulation never uses a configuration's own keys: its plant's counters, started
+        # at 0 under them, would make frames a replay could use against the real nodes.
+        if args.auth or config.secoc.key_file is not None:
+            config = with_throwaway_keys(config, Path(keys_dir))
+        if not args.in_process and host_has_vcan(args.channel):
+            print(f"{args.channel} found: plant and controller run as two processes on SocketCAN")
+            faults = [arg for f in args.fault for arg in ("--fault", f)]
+            summary, series = run_two_processes(args.scenario, config, args.channel, out, faults)
+        else:
+            print("no vcan0 on this host: plant and controller run in this process on python-can's virtual bus")
+            summary, series = run_in_process(scenario, out, config=config)
     from plant.run import format_summary
 
     print(format_summary(summary))

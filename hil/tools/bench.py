@@ -338,8 +338,7 @@ def time_secoc(matrix: CanMatrix, key_file: Path, work: Path, n: int = 5000) -> 
     figures["decode"] = timed(lambda d: decoded.append(checker.decode(camera_id, d).ok), stream[n:])
     if not all(decoded):
         raise RuntimeError("a frame in sequence did not verify")  # the figures would time the failure path
-    plain_frame = plain.encode(lane)[1]
-    figures["decode_crc_only"] = timed(lambda d: plain.decode(camera_id, d), [plain_frame] * n)
+    figures["decode_crc_only"] = timed(lambda d: plain.decode(camera_id, d), [plain.encode(lane)[1] for _ in range(n)])
     sender.close()
     return {name: _percentiles(t) for name, t in figures.items()}
 
