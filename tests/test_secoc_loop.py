@@ -214,3 +214,35 @@ def test_a_flood_of_right_crcs_and_random_macs_changes_nothing(tmp_path):
     assert [c.angle_rad for c in em_flooded.record.command_log.values()] == [
         c.angle_rad for c in em_clean.record.command_log.values()
     ]
+
+
+def test_the_benchmark_runs_authenticated_and_never_with_a_configuration_s_own_keys(tmp_path):
+    from hil.tools.bench import run_bench
+
+    summary = run_bench(150, auth=True).summary()
+    assert summary["authenticated"] and summary["deadline_misses"] >= 0
+    assert set(summary["secoc_per_frame_us"]) == {"secure", "verify", "encode", "encode_crc_only", "decode",
+                                                  "decode_crc_only"}  # fmt: skip
+    own = secured(controller_config_for(scenario()), tmp_path)
+    before = own.secoc.freshness_file.read_bytes()
+    assert run_bench(150, own).summary()["authenticated"]
+    assert own.secoc.freshness_file.read_bytes() == before  # its counters untouched: other keys were used
+
+
+def test_hil_demo_auth_steers_on_the_authenticated_matrix(tmp_path, capsys):
+    from hil.cli.main import main
+
+    scenario_file = tmp_path / "s.toml"
+    scenario_file.write_text("duration_s = 2.0\nrequests = [{t_s = 0.3, target_m = -0.3, duration_s = 1.5}]\n")
+    assert (
+        main(["demo", "--in-process", "--auth", "--scenario", str(scenario_file), "--json", str(tmp_path / "d.json")])
+        == 0
+    )
+    out = capsys.readouterr().out
+    assert "authentication: EPS_CMD rejected 0" in out
+    import json
+
+    summary = json.loads((tmp_path / "d.json").read_text())
+    assert summary["secoc"]["syncs"] >= 1 and summary["frames"]["lost_commands"] == 0
+    assert summary["frames"]["commands"] == 200 and summary["secoc"]["rejected_commands"] == 0
+    assert summary["max_abs_steer_rad"] > 0  # it steered: ACTIVE on authenticated frames
