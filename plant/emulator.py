@@ -18,6 +18,7 @@ from hil.errors import UserError
 from hil.wire.codec import Codec
 from hil.wire.frames import LatRequest, SimStep, SteerCommand, VehicleSpeed
 from hil.wire.matrix import CanMatrix
+from hil.wire.receive import Reason
 from hil.wire.secoc import SecOC
 from plant.eps import Eps
 from plant.faults import FaultInjector
@@ -131,19 +132,26 @@ class Emulator:
         """The frames of step 0 once more, while waiting for a controller to start."""
         if self.k != 0:
             raise RuntimeError("only step 0 is repeated")
+        if self.secoc is not None:
+            # Our first request may have gone out before the controller was up: ask again with
+            # each repetition, so that its first command, which may be its only one, verifies.
+            self.secoc.request_unsynced()
         return self.frames(lockstep=lockstep)
 
-    def on_frame(self, frame_id: int, data: bytes, **flags) -> str | None:
-        """Take a frame from the bus; returns the name of a valid EPS_CMD or CTRL_STATUS."""
+    def on_frame(self, frame_id: int, data: bytes, now_ns: int | None = None, **flags) -> str | None:
+        """Take a frame from the bus; returns the name of a valid EPS_CMD or CTRL_STATUS.
+        ``now_ns``: the shell's clock, which paces the freshness requests (the
+        emulator's own time stands still while it waits for a controller)."""
         self.record.received()
+        pace = self.t_ns if now_ns is None else now_ns
         if frame_id in self._sync_ids and not flags.get("is_extended") and not flags.get("is_remote"):
             if not flags.get("is_error"):
-                self.secoc.on_sync_frame(frame_id, data, self.t_ns)
+                self.secoc.on_sync_frame(frame_id, data, pace)
             return None
-        decoded = self.codec.decode(frame_id, data, **flags, t_ns=self.t_ns)
+        decoded = self.codec.decode(frame_id, data, **flags, t_ns=pace)
         if decoded.name == "EPS_CMD":
-            self.eps.on_command(decoded, self.t_ns)
-            if decoded.ok:
+            # A repeated counter is no new command (the controller's repeat of a step-0 command).
+            if self.eps.on_command(decoded, self.t_ns) is not Reason.COUNTER_STUCK and decoded.ok:
                 self.last_command = decoded.record
                 # Judged at the speed the controller was told: its limits follow what it knows.
                 self.record.command(self.k, decoded.record, decoded.counter, self._speed_sent)
@@ -183,5 +191,6 @@ class Emulator:
                 "sync_answers_sent": self.secoc.answers,
                 "sync_rejected": self.secoc.sync_rejected,
                 "sync_requests_unanswered": self.secoc.sync_unanswered,
+                "sync_requests_refused": self.secoc.requests_refused,  #: forged or replayed
             }
         return summary

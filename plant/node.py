@@ -108,6 +108,7 @@ class PlantNode:
         taken = self.emulator.on_frame(
             msg.arbitration_id,
             bytes(msg.data),
+            now_ns=received_ns,
             is_extended=msg.is_extended_id,
             is_error=msg.is_error_frame,
             is_remote=msg.is_remote_frame,

@@ -203,4 +203,6 @@ def test_the_authenticated_configuration_loads_and_the_auth_services_use_it():
     assert controller["command"] == ["--config", "/app/docker/hil_secoc.toml"]
     assert {"/app/dbc/hil_secoc.dbc", "--keys", "--freshness"} <= set(plant["command"])
     mounted = {v.split(":")[1] for v in controller["volumes"]}
-    assert config.secoc.key_file.parent.as_posix() in mounted and config.secoc.freshness_file.parent.as_posix() in mounted
+    assert (
+        config.secoc.key_file.parent.as_posix() in mounted and config.secoc.freshness_file.parent.as_posix() in mounted
+    )

@@ -170,7 +170,10 @@ def test_a_replayed_drive_is_rejected_frame_by_frame(matrix, keys, tmp_path, pai
     tx, rx = pair
     drive = [tx.encode(LANE._replace(lat_offset_m=0.001 * i)) for i in range(300)]
     assert all(rx.decode(*f).ok for f in drive)
-    assert [rx.decode(*f).status for f in drive] == [DecodeStatus.NOT_AUTHENTIC] * 300
+    assert [rx.decode(*f).status for f in drive[:-1]] == [DecodeStatus.NOT_AUTHENTIC] * 299
+    # The last one is byte for byte the frame last accepted: no new data (its E2E counter repeats).
+    last = rx.decode(*drive[-1])
+    assert last.record == rx.decode(*drive[-1]).record and last.counter == e2e.counter_of(drive[-1][1])
     # ... and by a receiver restarted since: it synchronises on the sender's present value.
     rx.secoc.close()
     again = Codec(matrix, controller_side(matrix, keys, tmp_path / "rx.fv"))
@@ -386,17 +389,89 @@ def test_forged_frames_cannot_keep_a_restarted_receiver_from_synchronising(matri
     assert accepted >= 98
 
 
-def test_a_flood_of_requests_gets_one_answer_per_frame_sent(matrix, pair):
+def test_requests_are_authenticated_answered_once_each_and_once_per_frame_sent(matrix, pair):
     tx, rx = pair
-    data_id = matrix["CAM_LANE"].secured.secoc_data_id
     tx.encode(LANE)
     tx.secoc.take_outgoing()
-    for _ in range(500):
-        tx.secoc.on_sync_frame(matrix.sync.request_id, data_id.to_bytes(2, "little") + secrets.token_bytes(10))
-    assert len(tx.secoc.take_outgoing()) == 1 and tx.secoc.sync_unanswered == 499
+    request_id, data_id = matrix.sync.request_id, matrix["CAM_LANE"].secured.secoc_data_id
+    for _ in range(500):  # forged: anyone may send a request, nobody without the key is answered
+        tx.secoc.on_sync_frame(request_id, data_id.to_bytes(2, "little") + secrets.token_bytes(18))
+    assert tx.secoc.take_outgoing() == [] and tx.secoc.requests_refused == 500
+    for _ in range(50):  # authentic: one answer until the next frame of the message
+        rx.secoc.request("CAM_LANE")
+    requests = rx.secoc.take_outgoing()
+    for frame in requests:
+        tx.secoc.on_sync_frame(*frame)
+    assert len(tx.secoc.take_outgoing()) == 1 and tx.secoc.sync_unanswered == 49
     tx.encode(LANE)
-    tx.secoc.on_sync_frame(matrix.sync.request_id, data_id.to_bytes(2, "little") + secrets.token_bytes(10))
-    assert len(tx.secoc.take_outgoing()) == 1
+    tx.secoc.on_sync_frame(*requests[0])  # recorded and replayed: answered once already
+    tx.secoc.on_sync_frame(*requests[1])
+    assert len(tx.secoc.take_outgoing()) == 1 and tx.secoc.requests_refused == 501
+
+
+def test_a_frame_repeated_byte_for_byte_is_a_stuck_sender_not_an_attack(matrix, pair):
+    from hil.wire.receive import MessageMonitor
+
+    tx, rx = pair
+    monitor = MessageMonitor("CAM_LANE", 10 * MS, timeout_cycles=2.5, max_delta_counter=3, recover_frames=3)
+    frame = tx.encode(LANE)
+    assert monitor.on_frame(rx.decode(*frame, t_ns=0), 0) is Reason.OK
+    for k in range(1, 10):
+        assert monitor.on_frame(rx.decode(*frame, t_ns=k * 10 * MS), k * 10 * MS) is Reason.COUNTER_STUCK
+    assert monitor.status(90 * MS) is Reason.COUNTER_STUCK and rx.secoc.rejected == 0  # 3, as on the CRC-only matrix
+
+
+def test_a_spoof_on_a_slow_message_or_after_a_silence_is_still_an_attack(matrix, keys, tmp_path, pair):
+    """LAT_REQUEST comes every 100 ms: a forgery 100 ms after its last frame is
+    not "out of step". After a silence, the receiver asks; once the answer is
+    due and has not come (the sender silenced), failures are forgeries again."""
+    from hil.wire.receive import MessageMonitor
+
+    tx, rx = pair
+    entry = matrix["LAT_REQUEST"]
+    request = F.LatRequest(0.0, 1.0)
+    assert rx.decode(*tx.encode(request), t_ns=0).ok
+    forged = bytearray(tx.encode(request._replace(target_offset_m=3.0))[1])
+    forged[9:12] = bytes(3)
+    assert rx.decode(entry.frame_id, bytes(forged), t_ns=100 * MS).status is DecodeStatus.NOT_AUTHENTIC
+    # CAM_LANE silenced for 60 ms, then spoofed by a node that does not answer for it.
+    monitor = MessageMonitor("CAM_LANE", 10 * MS, timeout_cycles=2.5, max_delta_counter=3, recover_frames=3)
+    assert monitor.on_frame(rx.decode(*tx.encode(LANE), t_ns=0), 0) is Reason.OK
+    statuses = []
+    for k in range(6, 30):
+        t = k * 10 * MS
+        data = bytearray(tx.encode(LANE._replace(lat_offset_m=1.0))[1])
+        data[9:12] = secrets.token_bytes(3)
+        monitor.on_frame(rx.decode(matrix["CAM_LANE"].frame_id, bytes(data), t_ns=t), t)
+        statuses.append(monitor.status(t))
+    rx.secoc.take_outgoing()  # the requests, which nobody answers
+    assert statuses[-1] is Reason.NOT_AUTHENTIC and statuses.count(Reason.NOT_AUTHENTIC) >= 15
+
+
+def test_bad_files_never_hang_or_raise_past_the_error(tmp_path, keys):
+    deep = tmp_path / "deep.json"
+    deep.write_text("[" * 100_000)
+    deep.chmod(0o600)
+    with pytest.raises(FreshnessError):
+        FreshnessStore(deep, load_keys(keys, ()))
+    deep_keys = tmp_path / "deep.toml"
+    deep_keys.write_text("x = " + "[" * 100_000)
+    deep_keys.chmod(0o600)
+    with pytest.raises(KeyFileError):
+        load_keys(deep_keys, ())
+    fifo = tmp_path / "fifo.toml"
+    os.mkfifo(fifo, 0o600)
+    with pytest.raises(KeyFileError, match="regular file"):
+        load_keys(fifo, ())  # no writer: opening it must not wait for one
+
+
+def test_the_key_fingerprint_is_no_mac_under_the_key(keys):
+    loaded = load_keys(keys, ())
+    key = loaded.key("CAM_LANE")
+    c = cmac.CMAC(algorithms.AES128(key))
+    c.update(b"hil freshness file")
+    assert loaded.fingerprint("CAM_LANE") != c.finalize()[:8].hex()
+    assert len({loaded.fingerprint(n) for n in PROTECTED}) == len(PROTECTED)
 
 
 # -- keys and files ---------------------------------------------------------------
@@ -597,18 +672,22 @@ def test_hil_keys_makes_private_keys_and_their_freshness_files_and_overwrites_no
         return subprocess.run([sys.executable, "-m", "hil", "keys", *args], capture_output=True, text=True, timeout=120)
 
     keys, ctl, plant = tmp_path / "k.toml", tmp_path / "c.fv", tmp_path / "p.fv"
-    proc = hil("new", str(keys), "--freshness", str(ctl))
+    proc = hil("new", str(keys), "--controller", str(ctl))
     assert proc.returncode == 0, proc.stderr
     assert (keys.stat().st_mode & 0o777) == 0o600 and (ctl.stat().st_mode & 0o777) == 0o600
-    assert load_keys(keys, PROTECTED) is not None
+    assert set(json.loads(ctl.read_text())) == {"EPS_CMD"}  # the counters of what the controller sends, only
     assert keys.read_text().split('"')[1] not in proc.stdout + proc.stderr
     again = hil("new", str(keys))
     assert again.returncode == 2 and "error:" in again.stderr and "exists" in again.stderr
-    assert hil("freshness", str(keys), str(plant)).returncode == 0  # the plant's node, from the copied keys
-    again = hil("freshness", str(keys), str(plant))
+    assert hil("freshness", str(keys), str(plant), "--for", "plant").returncode == 0  # the plant's node
+    assert set(json.loads(plant.read_text())) == set(PROTECTED[1:])
+    again = hil("freshness", str(keys), str(plant), "--for", "plant")
     assert again.returncode == 2 and "exists" in again.stderr and "Traceback" not in again.stderr
     store = FreshnessStore(plant, load_keys(keys, ()))
     assert store.reserve("CAM_LANE") == (0, RESERVATION)
+    with pytest.raises(FreshnessError, match="no counter of EPS_CMD"):
+        store.reserve("EPS_CMD")
+    store.close()
 
 
 @pytest.mark.parametrize("case", ["no-keys", "no-freshness", "open-keys", "lost-freshness", "keys-on-classic"])

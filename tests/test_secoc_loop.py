@@ -4,6 +4,8 @@ against both matrices."""
 
 from dataclasses import replace
 
+import pytest
+
 from hil.inputs.validity import input_code
 from hil.supervisor.controller import Controller
 from hil.tools.pairing import controller_config_for, plant_freshness_file, run_pair, with_throwaway_keys
@@ -246,3 +248,49 @@ def test_hil_demo_auth_steers_on_the_authenticated_matrix(tmp_path, capsys):
     assert summary["secoc"]["syncs"] >= 1 and summary["frames"]["lost_commands"] == 0
     assert summary["frames"]["commands"] == 200 and summary["secoc"]["rejected_commands"] == 0
     assert summary["max_abs_steer_rad"] > 0  # it steered: ACTIVE on authenticated frames
+
+
+@pytest.mark.parametrize("plant_first", [True, False], ids=["plant-first", "controller-first"])
+def test_lock_step_starts_in_either_order(tmp_path, plant_first):
+    """The plant's first request may go out before the controller is up, and
+    the controller answers step 0 once: the plant asks again with each
+    repetition of step 0, and the controller repeats its step-0 command under
+    a new freshness value, so the run starts within a repetition or two."""
+    import threading
+    import time
+
+    from hil.runtime.service import Service
+    from hil.tools.pairing import plant_secoc_for
+    from hil.wire.bus import open_bus
+    from plant.node import PlantNode
+
+    sc = scenario(0.5)
+    config = secured(controller_config_for(sc), tmp_path)
+    channel = f"order-{plant_first}"
+    em = Emulator(sc, MATRIX, secoc=plant_secoc_for(config))
+    plant_bus = open_bus({"interface": "virtual", "channel": channel})
+    node = PlantNode(em, plant_bus, lockstep=True, startup_timeout_s=60.0, command_timeout_s=5.0)
+    controller = Controller(config)
+    ctl_bus = open_bus({"interface": "virtual", "channel": channel})
+    stop = threading.Event()
+    service = Service(controller, ctl_bus, lockstep=True)
+    plant = threading.Thread(target=node.run, daemon=True)
+    ctl = threading.Thread(target=service.run, args=(stop,), daemon=True)
+    first, second = (plant, ctl) if plant_first else (ctl, plant)
+    try:
+        first.start()
+        time.sleep(0.5)
+        started = time.monotonic()
+        second.start()
+        plant.join(timeout=60)
+        assert not plant.is_alive()
+    finally:
+        stop.set()
+        ctl.join(timeout=5)
+        plant_bus.shutdown()
+        ctl_bus.shutdown()
+    assert em.k == 50 and em.record.commands_received >= 50
+    assert em.summary()["frames"]["lost_commands"] == 0
+    assert time.monotonic() - started < 30  # not the 60 s start-up timeout
+    controller.secoc.close()
+    em.secoc.close()

@@ -44,7 +44,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--auth",
         action="store_true",
-        help="authenticated frames (dbc/hil_secoc.dbc) with throw-away keys (also the rule for a --config with [secoc])",
+        help="authenticated frames (dbc/hil_secoc.dbc) with throw-away keys (as for a --config with [secoc])",
     )
     p.add_argument(
         "--fault",

@@ -115,6 +115,10 @@ class Service:
                     if step is not None:
                         sim_next_ns = (step + 1) * self.period_ns
                         self._cycle(step * self.period_ns)
+                    else:
+                        again = self.controller.repeat_command()
+                        if again is not None:
+                            self._send(again)
                     continue
                 t = sim_next_ns if self.lockstep else now
                 tick = self.controller.on_frame(
@@ -124,6 +128,7 @@ class Service:
                     is_extended=msg.is_extended_id,
                     is_error=msg.is_error_frame,
                     is_remote=msg.is_remote_frame,
+                    clock_ns=now,
                 )
                 self._send_outgoing()
                 if tick and not self.lockstep:  # only a valid, new camera frame

@@ -34,6 +34,7 @@ from hil.supervisor.probe import NO_PROBE, Probe
 from hil.supervisor.requests import LateralRequests
 from hil.supervisor.states import Mode, Supervisor, Tick
 from hil.tables import ConfigError
+from hil.wire import e2e
 from hil.wire.codec import Codec
 from hil.wire.frames import ControllerState, ControllerStatus, EpsState, SteerCommand
 from hil.wire.matrix import CanMatrix
@@ -157,19 +158,27 @@ class Controller:
         is_extended: bool = False,
         is_error: bool = False,
         is_remote: bool = False,
+        clock_ns: int | None = None,
     ) -> bool:
         """Take one received frame; True if it starts a control cycle now: a
         valid, new camera frame, not sooner than half a period after the last
         tick. Nothing else does (junk on the camera's ID, a remote frame, a
-        repeated counter, frames faster than the camera's rate)."""
+        repeated counter, frames faster than the camera's rate). ``clock_ns``
+        is the shell's own clock, if ``t_ns`` is another (lock-step): it paces
+        the freshness requests of an authenticated matrix, a real round trip."""
         if frame_id not in self._input_ids or is_extended:
             return False
         if frame_id in self._sync_ids:
             if not (is_error or is_remote):
-                self.secoc.on_sync_frame(frame_id, data, t_ns)  # answers go out with :meth:`outgoing`
+                self.secoc.on_sync_frame(frame_id, data, t_ns if clock_ns is None else clock_ns)  # see outgoing()
             return False
         decoded = self.codec.decode(
-            frame_id, data, is_extended=is_extended, is_error=is_error, is_remote=is_remote, t_ns=t_ns
+            frame_id,
+            data,
+            is_extended=is_extended,
+            is_error=is_error,
+            is_remote=is_remote,
+            t_ns=t_ns if clock_ns is None else clock_ns,
         )
         if self.inputs.on_frame(decoded, t_ns) is not Reason.OK:
             return False
@@ -202,6 +211,16 @@ class Controller:
         """Lock-step: the step of a SIM_STEP frame to tick at, or None
         (:class:`hil.supervisor.lockstep.StepClock`)."""
         return self.steps.take(data)
+
+    def repeat_command(self) -> tuple[int, bytes] | None:
+        """Lock-step, authenticated: the plant repeated the step already
+        answered, so our command did not count there (it came before the plant
+        had EPS_CMD's freshness value). The same command with the same E2E
+        counter again, under a new freshness value; None otherwise."""
+        if self.secoc is None or not self.steps.repeated or self.stats.ticks == 0:
+            return None
+        counter = (self.codec.next_counter("EPS_CMD") - 1) % e2e.COUNTER_MODULO
+        return self.codec.encode(self.output.last, counter)
 
     # -- one cycle -----------------------------------------------------------
 

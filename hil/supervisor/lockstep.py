@@ -20,11 +20,13 @@ class StepClock:
         self._step: int | None = None  #: the last step taken
         self._counter: int | None = None
         self.rejected = 0  #: SIM_STEP frames that were not the plant's next step
+        self.repeated = False  #: the last frame repeated the step already answered
 
     def take(self, data: bytes) -> int | None:
         """The step of a SIM_STEP frame to tick at, or None if the frame is not
         the plant's next step (a bad CRC, a counter out of sequence, a step that
         jumps or goes back) or a step already answered."""
+        self.repeated = False
         decoded = self.codec.decode(self._frame_id, data)
         if not decoded.ok:
             return self._reject(f"a SIM_STEP frame that is not valid ({decoded.status.value})")
@@ -37,6 +39,7 @@ class StepClock:
             # already (a second cycle would put the plant's count of steps and
             # commands off by one, and the run would depend on who started first).
             self._counter = decoded.counter
+            self.repeated = True
             return None
         # A lost frame skips a step (as many as the counter tolerates).
         if self._step is not None and not self._step < step <= self._step + self.max_delta:

@@ -59,11 +59,21 @@ def run_pair(
     of ``channel``; returns the plant's summary, the emulator and the service.
 
     The controller runs ``config`` (default: :func:`controller_config_for`
-    the scenario). Setting ``stop`` ends the run within a bus poll, with the
-    summary of the steps done.
+    the scenario); an authenticated one with throw-away keys, as every
+    simulation (a configuration's own keys, with counters started again for
+    a simulated plant, would make frames a replay could use). Setting
+    ``stop`` ends the run within a bus poll, with the summary of the steps done.
     """
     if config is None:
         config = controller_config_for(scenario)
+    if config.secoc.key_file is None:
+        return _run_pair(scenario, channel, lockstep, keep_series, log_path, config, stop)
+    with tempfile.TemporaryDirectory(prefix="hil-pair-keys-") as keys_dir:
+        config = with_throwaway_keys(config, Path(keys_dir))
+        return _run_pair(scenario, channel, lockstep, keep_series, log_path, config, stop)
+
+
+def _run_pair(scenario, channel, lockstep, keep_series, log_path, config, stop):
     controller = Controller(config)
     warm_up(controller)
     ctrl_bus = open_bus({"interface": "virtual", "channel": channel})
@@ -89,6 +99,9 @@ def run_pair(
             logger.stop()
         ctrl_bus.shutdown()
         plant_bus.shutdown()
+        for layer in (controller.secoc, emulator.secoc):
+            if layer is not None:
+                layer.close()  # the freshness files' locks: another run may take them
     return summary, emulator, service
 
 
@@ -115,8 +128,8 @@ def with_throwaway_keys(config: ControllerConfig, directory: Path) -> Controller
     write_new_keys(keys, PROTECTED)
     config = replace(config, dbc=SECOC_DBC, secoc=SecocConfig(keys, directory / "controller.fv"))
     loaded = load_keys(keys, PROTECTED)
-    for path in (config.secoc.freshness_file, plant_freshness_file(config)):
-        init_freshness(path, loaded, PROTECTED)
+    init_freshness(config.secoc.freshness_file, loaded, PROTECTED[:1])
+    init_freshness(plant_freshness_file(config), loaded, PROTECTED[1:])
     return config
 
 

@@ -96,7 +96,7 @@ class Codec:
         counter = e2e.counter_of(data)
         if secured is not None and verify:
             verdict = self.secoc.verify(entry.name, data, t_ns) if self.secoc is not None else Verdict.NOT_AUTHENTIC
-            if verdict is not Verdict.OK:
+            if verdict is not Verdict.OK and verdict is not Verdict.REPEATED:  # a repeat: the counter tells
                 status = DecodeStatus.NOT_SYNCED if verdict is Verdict.NOT_SYNCED else DecodeStatus.NOT_AUTHENTIC
                 return Decoded(status, entry.name, None, counter)
         try:

@@ -166,7 +166,10 @@ class CanMatrix:
                     f"(here: {', '.join(secured)})"
                 )
             self.sync = self._sync_layout(db)
-            ids = [e.secured.secoc_data_id for e in entries if e.secured] + [self.sync.sync_data_id]
+            ids = [e.secured.secoc_data_id for e in entries if e.secured] + [
+                self.sync.sync_data_id,
+                self.sync.request_data_id,
+            ]
             if len(set(ids)) != len(ids):
                 raise MatrixError(f"{self.path}: every secured message needs its own SecOCDataID")
         #: The bus must carry CAN FD frames
@@ -246,7 +249,8 @@ class CanMatrix:
         wanted = {
             "FV_SYNC": {"DataID": (0, 16, "little_endian"), "Freshness": (16, 64, "little_endian"),
                         "Nonce": (80, 64, "little_endian"), "MAC": (151, 64, "big_endian")},
-            "FV_SYNC_REQ": {"DataID": (0, 16, "little_endian"), "Nonce": (16, 64, "little_endian")},
+            "FV_SYNC_REQ": {"DataID": (0, 16, "little_endian"), "Nonce": (16, 64, "little_endian"),
+                            "MAC": (87, 64, "big_endian")},
         }  # fmt: skip
         msgs = {}
         for name, signals in wanted.items():
@@ -263,13 +267,15 @@ class CanMatrix:
                     raise MatrixError(f"{where}: {sig.name} must be {layout[1]} unsigned bits at {layout[0]}")
             msgs[name] = msg
         sync, request = msgs["FV_SYNC"], msgs["FV_SYNC_REQ"]
-        attrs = sync.dbc.attributes if sync.dbc is not None else {}
-        if "SecOCDataID" not in attrs:
-            raise MatrixError(f"{self.path}: message FV_SYNC has no SecOCDataID attribute")
-        if sync.length < 26 or request.length < 10:
-            raise MatrixError(f"{self.path}: FV_SYNC needs 26 bytes and FV_SYNC_REQ 10")
-        return SyncLayout(sync.frame_id, sync.length, int(attrs["SecOCDataID"].value), request.frame_id,
-                          request.length, 8)  # fmt: skip
+        ids = []
+        for msg in (sync, request):
+            attrs = msg.dbc.attributes if msg.dbc is not None else {}
+            if "SecOCDataID" not in attrs:
+                raise MatrixError(f"{self.path}: message {msg.name} has no SecOCDataID attribute")
+            ids.append(int(attrs["SecOCDataID"].value))
+        if sync.length < 26 or request.length < 18:
+            raise MatrixError(f"{self.path}: FV_SYNC needs 26 bytes and FV_SYNC_REQ 18")
+        return SyncLayout(sync.frame_id, sync.length, ids[0], request.frame_id, request.length, 8, ids[1])
 
     @staticmethod
     def _signal(msg: Message, name: str, where: str):

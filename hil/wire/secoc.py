@@ -28,6 +28,7 @@ import contextlib
 import enum
 import errno
 import fcntl
+import hashlib
 import hmac
 import json
 import os
@@ -53,14 +54,22 @@ MAX_FRESHNESS = (1 << 64) - 1
 #: reservation. 2^32 frames are 497 days of a 10 ms message, so the file is
 #: written once per start; 2^32 starts exhaust the 64-bit counter.
 RESERVATION = 1 << 32
-#: A receiver without a freshness value asks again after this many of the
-#: message's frames could not be verified since its last request.
+#: Without a clock (tests), a receiver asks again after this many failures.
 RETRY_FRAMES = 3
-#: A receiver asks again only when no frame of the message has verified (and
-#: no answer come) for this long (the sender restarted into a new reservation,
-#: or more than the window was lost), and then at most this often: a flood of
-#: forged frames between the sender's genuine ones never makes it ask.
+#: A receiver takes its message as out of step when nothing of it has verified
+#: (and no answer come) for this long, or three of its cycle times if longer
+#: (LAT_REQUEST's 100 ms), and then asks; no more often than that either. A
+#: flood of forgeries between the sender's genuine frames never makes it ask.
 RESYNC_NS = 50_000_000
+#: After asking, failures count as out of step (not forged) this long: the
+#: answer's round trip. Failures after an answer, or with none by then, are forgeries.
+ANSWER_WAIT_NS = 20_000_000
+#: Requests a receiver without a freshness value makes, while its message's
+#: frames keep arriving, before it calls them not authentic (a wrong key).
+UNANSWERED_REQUESTS = 3
+#: The nonces of answered requests a sender remembers: a recorded request
+#: replayed gets no second answer.
+SEEN_NONCES = 64
 NONCE_BYTES = 8
 
 
@@ -96,10 +105,9 @@ class Keys:
 
     def fingerprint(self, name: str) -> str:
         """What a freshness file records of the key it counts under: 64 bits of
-        a CMAC of a fixed text, which tells keys apart and reveals nothing of them."""
-        c = cmac.CMAC(algorithms.AES128(self.key(name)))
-        c.update(b"hil freshness file")
-        return c.finalize()[:8].hex()
+        SHA-256 over a label and the key (no MAC under the traffic key, whose
+        input could look like a frame's), which tells keys apart and reveals nothing."""
+        return hashlib.sha256(b"hil freshness file key fingerprint\x00" + self.key(name)).hexdigest()[:16]
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -111,7 +119,7 @@ def read_private(path: Path, what: str, error: type[UserError]) -> bytes:
     may read or write, checked on the open file (no symlink, no race between
     the check and the read)."""
     try:
-        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC | os.O_NONBLOCK)  # a FIFO must not block
     except FileNotFoundError:
         raise error(f"{path}: no such {what}") from None
     except OSError as err:
@@ -161,7 +169,7 @@ def load_keys(path: str | Path, needed: Iterable[str]) -> Keys:
         doc = tomllib.loads(raw.decode("utf-8"))
     except UnicodeDecodeError:
         raise KeyFileError(f"{path}: the key file is not UTF-8 text") from None
-    except tomllib.TOMLDecodeError:
+    except (tomllib.TOMLDecodeError, RecursionError, MemoryError):
         # The decoder's message can quote the offending line: a key.
         raise KeyFileError(f"{path}: the key file is not valid TOML") from None
     if set(doc) != {"keys"} or not isinstance(doc["keys"], dict):
@@ -262,7 +270,7 @@ class FreshnessStore:
 def _parse_freshness(path: Path, raw: bytes) -> dict:
     try:
         doc = json.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, ValueError) as err:
+    except (UnicodeDecodeError, ValueError, RecursionError, MemoryError) as err:
         # Starting again at 0 would send values the receivers have seen: refuse.
         raise FreshnessError(f"{path}: the freshness file cannot be read: {err}") from None
     ok = isinstance(doc, dict) and all(
@@ -359,21 +367,27 @@ class SyncLayout:
     sync_data_id: int  #: FV_SYNC's own SecOCDataID: its MACs cannot pass as a frame's
     request_id: int
     request_length: int
-    mac_bytes: int  #: of FV_SYNC's MAC
+    mac_bytes: int  #: of FV_SYNC's and FV_SYNC_REQ's MACs
+    request_data_id: int  #: FV_SYNC_REQ's own SecOCDataID
 
 
 class Verdict(enum.Enum):
     OK = "ok"
     NOT_SYNCED = "not_synced"  #: no freshness value for the message yet: dropped, not counted as an attack
     NOT_AUTHENTIC = "not_authentic"  #: the MAC does not verify: a forgery, a replay or a wrong key
+    #: byte for byte the last frame accepted: a stuck sender or gateway (no new data: the E2E counter says so)
+    REPEATED = "repeated"
 
 
 class _Receiver:
     """What a receiver knows of one message's freshness."""
 
-    def __init__(self, name: str) -> None:
+    def __init__(self, name: str, cycle_ns: int) -> None:
         self.name = name
+        self.stale_after_ns = max(RESYNC_NS, 3 * cycle_ns)
         self.floor: int | None = None  #: the smallest value still acceptable; None: not synchronised
+        self.last_data: bytes | None = None  #: the last frame accepted
+        self.answer_due_ns: int | None = None  #: asked because out of step: the answer is due by then
         #: of the outstanding FV_SYNC_REQs: the last few stay valid, so that
         #: frames that make us ask again cannot make every answer stale
         self.nonces: deque[bytes] = deque(maxlen=3)
@@ -382,6 +396,7 @@ class _Receiver:
         self.synced_ns: int | None = None  #: of the last FV_SYNC taken
         self.requested_ns: int | None = None  #: of the last request
         self.sync_failed = False  #: an FV_SYNC for it did not verify (a wrong key)
+        self.unanswered = 0  #: requests since the last answer taken
         self.rejected = 0  #: frames whose MAC did not verify
         self.unsynced = 0  #: frames dropped while not synchronised
         self.syncs = 0  #: FV_SYNC answers taken
@@ -422,13 +437,16 @@ class SecOC:
             self._by_data_id[sec.secoc_data_id] = name
         self._store = store
         self._senders = {name: _Sender(name, store) for name in sends}
-        self.receivers = {name: _Receiver(name) for name in receives}
+        self.receivers = {name: _Receiver(name, entries[name].cycle_ns) for name in receives}
         self._sync_prefix = layout.sync_data_id.to_bytes(2, "big")
+        self._request_prefix = layout.request_data_id.to_bytes(2, "big")
+        self._seen: dict[str, deque[bytes]] = {name: deque(maxlen=SEEN_NONCES) for name in sends}
         self._outgoing: list[tuple[int, bytes]] = []
-        #: at most one FV_SYNC per message between two of its frames: a flood of
-        #: requests (anyone may send one) costs one answer a period, not one each
+        #: at most one FV_SYNC per message between two of its frames, whatever
+        #: the requests (authentic ones, recorded and replayed, included)
         self._answered: set[str] = set()
-        self.sync_unanswered = 0  #: requests left for a later one, over that budget
+        self.sync_unanswered = 0  #: authentic requests left for a later one, over that budget
+        self.requests_refused = 0  #: FV_SYNC_REQs that did not verify, or replayed
         self.sync_rejected = 0  #: FV_SYNC frames that did not verify or answered no request of ours
         self.answers = 0  #: FV_SYNC frames this node sent
 
@@ -461,74 +479,93 @@ class SecOC:
 
     def verify(self, name: str, data: bytes, t_ns: int | None = None) -> Verdict:
         """Verify a frame of ``name``; on success its freshness becomes the last
-        accepted. ``t_ns`` is the receiver's clock (it paces the requests). A
-        message this node does not receive (its own, echoed by the bus) is never
-        authentic here: there is no freshness to judge it by."""
+        accepted. ``t_ns`` is the receiver's own clock (real time, also in
+        lock-step): it paces the requests. A message this node does not receive
+        (its own, echoed by the bus) is never authentic here."""
         rx = self.receivers.get(name)
         if rx is None:
             return Verdict.NOT_AUTHENTIC
         _, prefix, sec = self._auth[name]
         if rx.floor is None:
-            self._failed(rx, t_ns, True)
-            if rx.sync_failed:
+            self._ask_if_due(rx, t_ns, RESYNC_NS)
+            # Frames keep coming, and no answer to three requests: someone sends on the
+            # message's ID who cannot prove it (or with another key), not a slow start.
+            if rx.sync_failed or rx.unanswered >= UNANSWERED_REQUESTS:
                 rx.rejected += 1
                 return Verdict.NOT_AUTHENTIC
             rx.unsynced += 1
             return Verdict.NOT_SYNCED
+        data = bytes(data)
+        if data == rx.last_data:
+            return Verdict.REPEATED
         mask = (1 << sec.fv_bits) - 1
         fv = (rx.floor & ~mask) | (data[sec.fv_offset] & mask)
         if fv < rx.floor:
             fv += mask + 1
         if fv <= MAX_FRESHNESS:
             expected = self._mac(
-                name, prefix + bytes(data[: sec.authentic_length]) + fv.to_bytes(FRESHNESS_BYTES, "big"), sec.mac_bytes
+                name, prefix + data[: sec.authentic_length] + fv.to_bytes(FRESHNESS_BYTES, "big"), sec.mac_bytes
             )
-            if hmac.compare_digest(expected, bytes(data[sec.mac_offset : sec.mac_offset + sec.mac_bytes])):
+            if hmac.compare_digest(expected, data[sec.mac_offset : sec.mac_offset + sec.mac_bytes]):
                 rx.floor = fv + 1
                 rx.failures = 0
                 rx.last_ok_ns = t_ns
+                rx.last_data = data
+                rx.answer_due_ns = None
                 return Verdict.OK
-        stale = self._stale(rx, t_ns)
-        self._failed(rx, t_ns, stale)
-        if stale:  # after a silence longer than the window may hold: out of step, not forged
+        if self._out_of_step(rx, t_ns):
             rx.unsynced += 1
             return Verdict.NOT_SYNCED
         rx.rejected += 1
         return Verdict.NOT_AUTHENTIC
 
-    @staticmethod
-    def _stale(rx: _Receiver, t_ns: int | None) -> bool:
-        """Nothing verified and no answer taken for ``RESYNC_NS``: the sender
-        may have restarted, or more frames than the window were lost."""
-        known = [since for since in (rx.last_ok_ns, rx.synced_ns) if since is not None]
-        return t_ns is not None and bool(known) and all(t_ns - since >= RESYNC_NS for since in known)
-
-    def _failed(self, rx: _Receiver, t_ns: int | None, lost: bool) -> None:
-        """Ask for the freshness value when it may be ``lost`` (not synchronised,
-        or stale): every ``RESYNC_NS`` of the receiver's clock, so that forged
-        frames cannot make it ask faster (where the clock stands still, as in
-        lock-step while the plant waits for its controller, the first failing
-        frame asks, and comes from a sender that is up to answer); without a
-        clock, every ``RETRY_FRAMES`` failures."""
-        rx.failures += 1
+    def _out_of_step(self, rx: _Receiver, t_ns: int | None) -> bool:
+        """A failure of a synchronised receiver: out of step (True: ask, and
+        do not count it as forged until the answer is due) when nothing has
+        verified or been answered for ``stale_after_ns``; else a forgery."""
         if t_ns is None:
+            rx.failures += 1
             if not rx.nonces or rx.failures >= RETRY_FRAMES:
                 self.request(rx.name, t_ns)
-            return
-        if lost and (rx.requested_ns is None or not 0 <= t_ns - rx.requested_ns < RESYNC_NS):
+            return False
+        if rx.answer_due_ns is not None and 0 <= rx.answer_due_ns - t_ns:
+            return True  # asked: the answer may still come
+        known = [since for since in (rx.last_ok_ns, rx.synced_ns) if since is not None]
+        if (
+            known
+            and all(t_ns - since >= rx.stale_after_ns for since in known)
+            and self._ask_if_due(rx, t_ns, rx.stale_after_ns)
+        ):
+            rx.answer_due_ns = t_ns + ANSWER_WAIT_NS
+            return True
+        return False
+
+    def _ask_if_due(self, rx: _Receiver, t_ns: int | None, interval_ns: int) -> bool:
+        """Ask for the freshness value unless asked within ``interval_ns`` of
+        ``t_ns`` (without a clock: every ``RETRY_FRAMES`` failures)."""
+        rx.failures += 1
+        if t_ns is None:
+            due = not rx.nonces or rx.failures >= RETRY_FRAMES
+        else:
+            due = rx.requested_ns is None or not 0 <= t_ns - rx.requested_ns < interval_ns
+        if due:
             self.request(rx.name, t_ns)
+        return due
 
     def request(self, name: str, t_ns: int | None = None) -> None:
-        """Queue an FV_SYNC_REQ for ``name`` with a new nonce."""
+        """Queue an FV_SYNC_REQ for ``name`` with a new nonce, authenticated
+        with the message's key: nobody without it can spend the sender's answers."""
         rx = self.receivers[name]
         nonce = self._nonce(NONCE_BYTES)
         rx.nonces.append(nonce)
         rx.failures = 0
         rx.requested_ns = t_ns
+        rx.unanswered += 1
         _, _, sec = self._auth[name]
         data = bytearray(self.layout.request_length)
         data[0:2] = sec.secoc_data_id.to_bytes(2, "little")
         data[2:10] = nonce
+        data[10 : 10 + self.layout.mac_bytes] = self._request_mac(name, sec.secoc_data_id, nonce)
         self._outgoing.append((self.layout.request_id, bytes(data)))
 
     def start(self) -> None:
@@ -536,16 +573,25 @@ class SecOC:
         for name in self.receivers:
             self.request(name)
 
+    def request_unsynced(self, t_ns: int | None = None) -> None:
+        """Ask again for every message still without a freshness value (the plant
+        does so each time it repeats step 0 for a controller that may have just started)."""
+        for name, rx in self.receivers.items():
+            if rx.floor is None:
+                self.request(name, t_ns)
+
     def on_sync_frame(self, frame_id: int, data: bytes, t_ns: int | None = None) -> bool:
         """Take an FV_SYNC_REQ or FV_SYNC; False if ``frame_id`` is neither."""
         lay = self.layout
         if frame_id == lay.request_id:
             if len(data) == lay.request_length:
-                self._answer(int.from_bytes(data[0:2], "little"), bytes(data[2:10]))
+                self._answer(bytes(data))
+            else:
+                self.requests_refused += 1
             return True
         if frame_id == lay.sync_id:
             if len(data) == lay.sync_length:
-                self._take_sync(data, t_ns)
+                self._take_sync(bytes(data), t_ns)
             else:
                 self.sync_rejected += 1
             return True
@@ -555,23 +601,33 @@ class SecOC:
         msg = self._sync_prefix + data_id.to_bytes(2, "big") + fv.to_bytes(FRESHNESS_BYTES, "big") + nonce
         return self._mac(name, msg, self.layout.mac_bytes)
 
-    def _answer(self, data_id: int, nonce: bytes) -> None:
+    def _request_mac(self, name: str, data_id: int, nonce: bytes) -> bytes:
+        return self._mac(name, self._request_prefix + data_id.to_bytes(2, "big") + nonce, self.layout.mac_bytes)
+
+    def _answer(self, data: bytes) -> None:
+        data_id = int.from_bytes(data[0:2], "little")
         name = self._by_data_id.get(data_id)
         if name not in self._senders:
             return  # another sender's message, or none
+        nonce, mac = data[2:10], data[10 : 10 + self.layout.mac_bytes]
+        seen = self._seen[name]
+        if nonce in seen or not hmac.compare_digest(self._request_mac(name, data_id, nonce), mac):
+            self.requests_refused += 1  # forged, or a recorded one replayed
+            return
         fv = self._senders[name].peek
         if fv > MAX_FRESHNESS:
             return  # exhausted: nothing more will be sent under this key
         if name in self._answered:
-            self.sync_unanswered += 1  # the asker asks again (RESYNC_NS)
+            self.sync_unanswered += 1  # the asker asks again
             return
+        seen.append(nonce)
         self._answered.add(name)
-        data = bytearray(self.layout.sync_length)
-        data[0:2] = data_id.to_bytes(2, "little")
-        data[2:10] = fv.to_bytes(FRESHNESS_BYTES, "little")
-        data[10:18] = nonce
-        data[18 : 18 + self.layout.mac_bytes] = self._sync_mac(name, data_id, fv, nonce)
-        self._outgoing.append((self.layout.sync_id, bytes(data)))
+        out = bytearray(self.layout.sync_length)
+        out[0:2] = data_id.to_bytes(2, "little")
+        out[2:10] = fv.to_bytes(FRESHNESS_BYTES, "little")
+        out[10:18] = nonce
+        out[18 : 18 + self.layout.mac_bytes] = self._sync_mac(name, data_id, fv, nonce)
+        self._outgoing.append((self.layout.sync_id, bytes(out)))
         self.answers += 1
 
     def _take_sync(self, data: bytes, t_ns: int | None) -> None:
@@ -580,21 +636,21 @@ class SecOC:
         rx = self.receivers.get(name) if name is not None else None
         if rx is None:
             return  # an answer for another receiver's message
-        nonce = bytes(data[10:18])
+        nonce = data[10:18]
         if nonce not in rx.nonces:
             self.sync_rejected += 1  # not an answer to a request of ours: old, or someone else's
             return
         fv = int.from_bytes(data[2:10], "little")
-        if not hmac.compare_digest(
-            self._sync_mac(name, data_id, fv, nonce), bytes(data[18 : 18 + self.layout.mac_bytes])
-        ):
+        if not hmac.compare_digest(self._sync_mac(name, data_id, fv, nonce), data[18 : 18 + self.layout.mac_bytes]):
             self.sync_rejected += 1
             rx.sync_failed = True  # (the nonce stays: the sender's own answer may still come)
             return
         rx.nonces.clear()
         rx.sync_failed = False
+        rx.unanswered = 0
         rx.syncs += 1
         rx.synced_ns = t_ns
+        rx.answer_due_ns = None
         # Only forward: an answer never makes a value acceptable again.
         rx.floor = fv if rx.floor is None else max(rx.floor, fv)
 
