@@ -294,3 +294,16 @@ def test_lock_step_starts_in_either_order(tmp_path, plant_first):
     assert time.monotonic() - started < 30  # not the 60 s start-up timeout
     controller.secoc.close()
     em.secoc.close()
+
+
+def test_real_time_on_authenticated_frames_paces_itself_and_steers(tmp_path):
+    """The service and the plant in real time (the shells' clocks pace the
+    requests): generous bounds, as for the CRC-only run in tests/test_loop.py."""
+    sc = scenario(3.0)
+    config = secured(controller_config_for(sc), tmp_path)
+    summary, emulator, service = run_pair(sc, "rt-auth", lockstep=False, config=config)
+    assert summary["frames"]["lost_commands"] <= 75 and summary["frames"]["commands"] >= 225  # of 300 periods
+    assert summary["max_eyL_error_m"] < 0.05 and service.stats.send_errors == 0
+    assert summary["secoc"]["rejected_commands"] == 0 and summary["secoc"]["syncs"] >= 1
+    assert service.controller.secoc.rejected == 0
+    assert service.controller.state is S.ACTIVE
