@@ -180,7 +180,11 @@ def _on_cluster(todo: list[RunSpec], run, client, grace_s: float | None) -> Iter
             raise _lost(client, err) from None
         for future in [f for f in pending if f.done()]:
             spec, _ = pending.pop(future)
-            yield spec, _collect(future, spec, client)
+            try:  # a finished run's result is still fetched over the scheduler's connections
+                result = _collect(future, spec, client)
+            except (OSError, asyncio.CancelledError, concurrent.futures.CancelledError) as err:
+                raise _lost(client, err) from None
+            yield spec, result
         now = time.monotonic()
         for future in [f for f, (_, deadline) in pending.items() if now > deadline]:
             spec, _ = pending.pop(future)
