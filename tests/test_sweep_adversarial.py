@@ -171,6 +171,61 @@ def test_a_kill_inside_the_parquet_rebuild_loses_no_rows(tmp_path, monkeypatch):
     assert not (tmp_path / f".{PARQUET_NAME}.old").exists()
 
 
+# -- a lost scheduler ------------------------------------------------------------------------
+
+
+class _Finished:
+    """A Dask future whose run finished on the worker; fetching its result may
+    still need the scheduler's connections, which may be gone by then."""
+
+    status = "finished"
+
+    def __init__(self, result=None, error=None):
+        self.key, self._result, self._error = "k", result, error
+
+    def done(self):
+        return True
+
+    def result(self):
+        if self._error is not None:
+            raise self._error
+        return self._result
+
+
+class _Client:
+    """Just enough of ``distributed.Client`` for the engine: every submit has
+    finished at once; the result of the second is lost with the scheduler."""
+
+    scheduler = type("Scheduler", (), {"address": "tcp://127.0.0.1:1"})()
+
+    def __init__(self, error):
+        self.error, self.submitted = error, 0
+
+    def run(self, fn):
+        return {"w1": fn()}
+
+    def nthreads(self):
+        return {"w1": 1}
+
+    def submit(self, fn, run, spec, **_):
+        self.submitted += 1
+        return _Finished(error=self.error) if self.submitted == 2 else _Finished(result=fn(run, spec))
+
+
+def test_a_scheduler_lost_while_a_finished_result_is_fetched_is_the_campaigns_error(tmp_path, monkeypatch):
+    """Seen once under load: CommClosedError (an OSError) out of the finished
+    future's result() escaped as a traceback. It is the same lost scheduler as
+    one lost while waiting: a user error, and the row done before is kept."""
+    import distributed
+    from distributed.comm.core import CommClosedError
+
+    monkeypatch.setattr(distributed, "wait", lambda *a, **k: None)
+    client = _Client(CommClosedError("in <TCP>: Stream is closed"))
+    with pytest.raises(UserError, match="lost the Dask scheduler .*CommClosedError.*--resume"):
+        run_campaign(campaign_from_dict(empty()), tmp_path, client=client, run=fixed, progress=False)
+    assert read_results(tmp_path).column("axis.scenario.seed").to_pylist() == [1]
+
+
 # -- the report ------------------------------------------------------------------------------
 
 
