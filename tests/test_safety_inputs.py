@@ -360,7 +360,9 @@ def test_a_flood_in_real_time_starts_no_extra_cycle_and_breaks_no_limit():
     scenario = replace(load_scenario("lane_change"), duration_s=3.0, faults=(flood,))
     summary, emulator, service = run_pair(scenario, "rt-flood", lockstep=False)
     assert summary["frames"]["sent"] > 300 * 5 + 150 * 50  # the flood went out
-    assert service.stats.cycles <= 300 + 5  # one per camera frame (the old code: one per junk frame too)
+    # One cycle per camera frame (the old code: one per junk frame too, 5000 of them). A camera
+    # frame late on a loaded machine also lets the timer start one (seen: 126 of 322 cycles).
+    assert service.stats.cycles - service.stats.timer_ticks <= 300 + 5
     (report,) = summary["faults"]
     assert report["limit_violations"] == []
     assert summary["frames"]["commands"] >= 240
