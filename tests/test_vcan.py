@@ -186,7 +186,7 @@ def test_killed_controller_the_eps_times_out_and_a_restart_returns_through_ready
         controller.send_signal(signal.SIGKILL)  # no last frame
         controller.wait(timeout=60)
         killed_at = emulator.k
-        while emulator.k < killed_at + 20:
+        while emulator.k < killed_at + 20 and plant.is_alive():
             time.sleep(0.05)
         restarted_at = emulator.k
         controller = start_controller(vcan0)
@@ -256,7 +256,7 @@ def test_the_authenticated_loop_as_two_processes_resynchronises_after_a_controll
         controller.send_signal(signal.SIGKILL)
         controller.wait(timeout=60)
         killed_at = emulator.k
-        while emulator.k < killed_at + 20:
+        while emulator.k < killed_at + 20 and plant.is_alive():
             time.sleep(0.05)
         restarted_at = emulator.k
         controller = start_controller(vcan0, "--config", str(config))
