@@ -3,18 +3,64 @@
 
 from __future__ import annotations
 
+import contextlib
 import sys
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:  # imported where they are used: a Ctrl-C while they load is then caught too
     import argparse
-    from collections.abc import Callable, Sequence
+    from collections.abc import Callable, Iterator, Sequence
 
 INTERRUPTED = 130  #: exit status after Ctrl-C, as a shell reports a SIGINT (128 + 2)
 
 
 class UserError(Exception):
     """A mistake in what the user asked for: a bad option, file or value."""
+
+
+_interrupt_seen = False  # a Ctrl-C reached the handler of run_main
+
+
+def _on_sigint(signum, frame) -> None:
+    global _interrupt_seen
+    _interrupt_seen = True
+    raise KeyboardInterrupt
+
+
+def check_interrupted() -> None:
+    """Raise KeyboardInterrupt if a Ctrl-C came whose KeyboardInterrupt was lost.
+
+    CPython raises it wherever the main thread is when the handler runs, and
+    C code that clears the error there loses it: seen under load while
+    ``xml.etree`` imported ``_elementtree``, after which ``hil bench`` ran its
+    100 000 cycles to the end. Long loops call this now and then.
+    """
+    if _interrupt_seen:
+        raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def _remembering_sigint() -> Iterator[None]:
+    """Python's SIGINT handler, and a note that it ran, for :func:`check_interrupted`.
+
+    Only where Python's own handler is installed: an ignored SIGINT (a
+    background job of a shell without job control) stays ignored, and a
+    handler of the caller's stays too.
+    """
+    import signal  # here, not at the top: a Ctrl-C while they load is caught too
+    import threading
+
+    global _interrupt_seen
+    _interrupt_seen = False
+    ours = threading.current_thread() is threading.main_thread()
+    ours = ours and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    if ours:
+        signal.signal(signal.SIGINT, _on_sigint)
+    try:
+        yield
+    finally:
+        if ours:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def run_command(args: argparse.Namespace, program: str) -> int:
@@ -24,12 +70,20 @@ def run_command(args: argparse.Namespace, program: str) -> int:
 
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {program} %(levelname)s %(name)s: %(message)s")
     try:
-        return int(args.func(args) or 0)
-    except UserError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        status = int(args.func(args) or 0)
+        check_interrupted()  # the work ended, but a Ctrl-C asked it to stop and was lost on the way
+        return status
     except KeyboardInterrupt:
         return interrupted()
+    except Exception as err:
+        # After a Ctrl-C, what failed is the work it broke off (C code may turn the
+        # KeyboardInterrupt into an ImportError, say): the user asked for that.
+        if _interrupt_seen:
+            return interrupted()
+        if isinstance(err, UserError):
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        raise
 
 
 def run_main(build_parser: Callable[[], argparse.ArgumentParser], argv: Sequence[str] | None, program: str) -> int:
@@ -39,10 +93,17 @@ def run_main(build_parser: Callable[[], argparse.ArgumentParser], argv: Sequence
     a Ctrl-C there ends in ``error: interrupted`` too, not in a traceback.
     """
     try:
-        args = build_parser().parse_args(argv)
+        with _remembering_sigint():
+            try:
+                args = build_parser().parse_args(argv)
+                check_interrupted()
+            except Exception:
+                if _interrupt_seen:
+                    return interrupted()
+                raise
+            return run_command(args, program)
     except KeyboardInterrupt:
         return interrupted()
-    return run_command(args, program)
 
 
 def interrupted() -> int:

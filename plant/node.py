@@ -11,7 +11,7 @@ from collections.abc import Callable
 
 import can
 
-from hil.errors import UserError
+from hil.errors import UserError, check_interrupted
 from plant import canlog
 from plant.emulator import Emulator
 from plant.timing import LinkTiming
@@ -141,6 +141,7 @@ class PlantNode:
         try:
             while not self.emulator.done and not self._stop.is_set():
                 due = step(due)
+                check_interrupted()  # a demo or a campaign in this process, stopped by Ctrl-C
         except RunAborted as err:
             log.error("%s; stopping after %d steps", err, self.emulator.k)
             err.summary = self.summary()

@@ -1,3 +1,4 @@
+import importlib
 import json
 import logging
 import os
@@ -234,6 +235,94 @@ def test_ctrl_c_while_the_parser_is_built_is_an_interrupt_not_a_traceback(monkey
         pytest.fail("KeyboardInterrupt escaped hil's main()")
     assert status == 130
     assert capsys.readouterr().err == "error: interrupted\n"
+
+
+def _lose_a_ctrl_c() -> None:
+    """A Ctrl-C whose KeyboardInterrupt is lost, as C code that clears the
+    error where the handler ran loses it (``_elementtree``'s import under load)."""
+    try:
+        signal.raise_signal(signal.SIGINT)
+    except KeyboardInterrupt:
+        pass
+
+
+def _losing_on_call(monkeypatch, target: str, nth: int) -> list[int]:
+    """Wrap ``target`` ("module:attribute" or "module:Class.method"): its ``nth``
+    call loses a Ctrl-C first. Returns the list its calls are counted in."""
+    module_name, _, path = target.partition(":")
+    owner = importlib.import_module(module_name)
+    *parents, name = path.split(".")
+    for parent in parents:
+        owner = getattr(owner, parent)
+    original, calls = getattr(owner, name), []
+
+    def wrapped(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == nth:
+            _lose_a_ctrl_c()
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(owner, name, wrapped)
+    return calls
+
+
+def test_a_ctrl_c_lost_while_the_parser_is_built_still_stops_the_command(monkeypatch, capsys):
+    # This lost one let `hil bench -n 100000` run its cycles to the end with status 0 (CI, under load).
+    _losing_on_call(monkeypatch, "hil.cli.bench:add_subparser", 1)
+    monkeypatch.setattr("hil.cli.bench.run_bench", lambda *a, **k: pytest.fail("the bench ran after the Ctrl-C"))
+    assert main(["bench", "-n", "1000"]) == 130
+    assert capsys.readouterr().err == "error: interrupted\n"
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # Python's own again
+
+
+@pytest.mark.parametrize(
+    ("command", "target", "nth", "at_most"),
+    [
+        (["bench", "-n", "100000"], "hil.tools.bench:Controller.tick", 1500, 2000),  # stops at the next 1000
+        (["demo", "--in-process"], "plant.node:PlantNode._step_lockstep", 300, 301),
+        (["paper", "--case", "A"], "hil.tools.closed_loop:limit_steer", 100, 101),
+    ],
+)
+def test_a_ctrl_c_lost_in_a_long_loop_stops_it_soon(monkeypatch, tmp_path, capsys, command, target, nth, at_most):
+    monkeypatch.chdir(tmp_path)
+    calls = _losing_on_call(monkeypatch, target, nth)
+    assert main(command) == 130
+    assert "error: interrupted" in capsys.readouterr().err.splitlines()
+    assert nth <= len(calls) <= at_most
+
+
+def test_an_error_that_a_lost_ctrl_c_became_is_reported_as_the_interrupt(monkeypatch, capsys):
+    def broken(sub):
+        _lose_a_ctrl_c()
+        raise ImportError("cannot import name 'XMLParser'")  # what C code may leave instead
+
+    monkeypatch.setattr("hil.cli.bench.add_subparser", broken)
+    assert main(["bench"]) == 130
+    assert capsys.readouterr().err == "error: interrupted\n"
+
+
+def test_a_run_after_an_interrupted_one_is_not_taken_for_interrupted(monkeypatch, tmp_path, capsys):
+    test_a_ctrl_c_lost_while_the_parser_is_built_still_stops_the_command(monkeypatch, capsys)
+    monkeypatch.undo()
+    assert main(["paper", "--case", "A", "--json", str(tmp_path / "a.json")]) == 0
+
+
+def test_an_ignored_sigint_stays_ignored(monkeypatch, tmp_path):
+    # A background job of a shell without job control: Ctrl-C is not meant for it.
+    seen = []
+    original = importlib.import_module("hil.cli.bench").add_subparser
+
+    def recording(sub):
+        seen.append(signal.getsignal(signal.SIGINT))
+        original(sub)
+
+    monkeypatch.setattr("hil.cli.bench.add_subparser", recording)
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        assert main(["paper", "--case", "A", "--json", str(tmp_path / "a.json")]) == 0
+        assert seen == [signal.SIG_IGN] and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _wait_for_sigint_handler(pid: int, timeout_s: float = 60.0) -> None:

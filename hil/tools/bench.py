@@ -35,7 +35,7 @@ import numpy as np
 
 from hil.config.settings import ControllerConfig
 from hil.control.qp import QpSnapshot
-from hil.errors import UserError
+from hil.errors import UserError, check_interrupted
 from hil.runtime.guard import DeadlineGuard
 from hil.runtime.realtime import QuietCollector
 from hil.supervisor.controller import Controller, warm_up
@@ -394,6 +394,8 @@ def time_piqp_alone(recorded: list[QpSnapshot], clock_ns) -> tuple[np.ndarray, n
 
 
 def print_progress(done: int, total: int) -> None:
+    """The command line's progress bar (on a terminal), and its point to stop at a Ctrl-C."""
+    check_interrupted()
     if sys.stderr.isatty():
         width = 40
         filled = width * done // total

@@ -16,6 +16,7 @@ from hil.control.presets import PAPER_LOOKAHEAD_M, PAPER_TC_S, PAPER_VX_MPS
 from hil.control.qp import QpStatus
 from hil.control.reference import PAPER_DURATION_S, PAPER_LANE_CHANGE, LateralProfile
 from hil.control.vehicle import SEDAN, VehicleParams
+from hil.errors import check_interrupted
 
 
 @dataclass(frozen=True)
@@ -108,6 +109,7 @@ def simulate(
         iters[k], solve_s[k] = sol.iterations, sol.solve_time_s
         x = plant.step(x, u, psi_dot_d)
         u_prev = u
+        check_interrupted()  # hil paper, check and tune run thousands of these
     return Trajectory(
         t=t,
         x=xs,
