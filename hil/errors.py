@@ -59,6 +59,7 @@ def _remembering_sigint() -> Iterator[None]:
     try:
         yield
     finally:
+        _interrupt_seen = False  # no later call of a library function in this process stops for it
         if ours:
             signal.signal(signal.SIGINT, signal.default_int_handler)
 

@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from hil.cli.main import main
+from hil.errors import check_interrupted
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPECTED_CASE_KEYS = {
@@ -273,6 +274,10 @@ def test_a_ctrl_c_lost_while_the_parser_is_built_still_stops_the_command(monkeyp
     assert main(["bench", "-n", "1000"]) == 130
     assert capsys.readouterr().err == "error: interrupted\n"
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # Python's own again
+    try:
+        check_interrupted()
+    except KeyboardInterrupt:  # caught, or pytest would take it for the user's and stop the session
+        pytest.fail("the Ctrl-C is remembered after main() returned: later library calls would stop")
 
 
 @pytest.mark.parametrize(
