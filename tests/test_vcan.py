@@ -59,42 +59,6 @@ def stop(controller):
     return controller.returncode, out
 
 
-def test_two_processes_close_the_loop_over_vcan(vcan0, tmp_path):
-    controller = start_controller(vcan0)
-    try:
-        summary, log = run_plant(vcan0, tmp_path, "4")
-    finally:
-        rc, out = stop(controller)
-    assert rc == 0, out
-    assert summary["frames"]["commands"] >= 400 and summary["frames"]["lost_commands"] == 0
-    assert summary["controller"]["status_frames"] >= 399
-    assert summary["rms_eyL_error_m"] < 0.01  # lane keeping on a straight road, before the lane change
-    frames = list(can.LogReader(str(log)))
-    assert {0x100, 0x120, 0x200} <= {f.arbitration_id for f in frames}
-    assert "stopped after" in out  # SIGTERM: a clean shutdown, with its final inactive command
-
-
-def test_the_final_command_on_sigterm_is_inactive(vcan0):
-    with can.Bus(interface="socketcan", channel=vcan0, can_filters=[{"can_id": 0x100, "can_mask": 0x7FF}]) as bus:
-        controller = start_controller(vcan0)
-        time.sleep(1.0)
-        deadline = time.monotonic() + 300
-        # Wait until the controller is up (it answers nothing without frames, so look at its output).
-        while controller.poll() is None and time.monotonic() < deadline:
-            line = controller.stdout.readline()
-            if "controller running" in line:
-                break
-        rc, out = stop(controller)
-        assert rc == 0, out
-        msg = bus.recv(timeout=10)
-    assert msg is not None, "no EPS_CMD after SIGTERM"
-    from hil.wire.codec import Codec
-    from hil.wire.matrix import CanMatrix
-
-    record = Codec(CanMatrix()).decode(msg.arbitration_id, bytes(msg.data)).record
-    assert record.active is False
-
-
 def test_kernel_filters_deliver_only_what_was_asked(vcan0):
     with (
         can.Bus(interface="socketcan", channel=vcan0, can_filters=[{"can_id": 0x120, "can_mask": 0x7FF}]) as rx,
@@ -168,6 +132,7 @@ def test_killed_controller_the_eps_times_out_and_a_restart_returns_through_ready
 
     import numpy as np
 
+    from hil.wire.codec import Codec
     from hil.wire.frames import ControllerState
     from hil.wire.matrix import CanMatrix
     from plant.emulator import Emulator
@@ -191,8 +156,16 @@ def test_killed_controller_the_eps_times_out_and_a_restart_returns_through_ready
         restarted_at = emulator.k
         controller = start_controller(vcan0)
         plant.join(timeout=1500)
-        rc, out = stop(controller)
+        with can.Bus(interface="socketcan", channel=vcan0, can_filters=[{"can_id": 0x100, "can_mask": 0x7FF}]) as rx:
+            rc, out = stop(controller)
+            after_the_plant = []  # the answer to the last step may come first; the SIGTERM's frame is last
+            while (msg := rx.recv(timeout=2.0)) is not None:
+                after_the_plant.append(msg)
     assert not plant.is_alive()
+    assert rc == 0 and "stopped after" in out, out
+    assert after_the_plant, "no EPS_CMD after SIGTERM"
+    last = after_the_plant[-1]
+    assert Codec(CanMatrix()).decode(last.arbitration_id, bytes(last.data)).record.active is False
     rows = np.array(emulator.record.rows)
     assert np.all(rows[killed_at + 5 : restarted_at, 11] == 1)  # the EPS's watchdog: READY, not following
     assert np.all(rows[killed_at + 5 : restarted_at, 10] == 0.0)  # the wheel released, not frozen
@@ -216,8 +189,11 @@ def test_hil_demo_runs_two_processes_on_vcan0(vcan0, tmp_path):
     assert f"{vcan0} found: plant and controller run as two processes on SocketCAN" in proc.stdout
     summary = json.loads((tmp_path / "demo.json").read_text())
     assert summary["frames"]["commands"] == 400 and summary["frames"]["lost_commands"] == 0
+    assert summary["controller"]["status_frames"] >= 399
     assert summary["max_eyL_error_m"] < 0.01  # 0.5 mm in process, the same loop
     assert (out / "demo.log").is_file() and (out / "demo_series.csv").is_file()
+    assert {0x100, 0x120, 0x200} <= {f.arbitration_id for f in can.LogReader(str(out / "demo.log"))}
+    assert "stopped after" in proc.stderr  # the controller's SIGTERM: a clean shutdown
 
 
 def test_the_authenticated_loop_as_two_processes_resynchronises_after_a_controller_restart(vcan0, tmp_path):

@@ -176,7 +176,7 @@ def run_two_processes(
     finally:
         controller.terminate()
         try:
-            controller.wait(timeout=10)
+            controller.wait(timeout=30)  # its final inactive command and its log: milliseconds, more in a VM
         except subprocess.TimeoutExpired:
             controller.kill()
     if plant.returncode != 0:

@@ -11,7 +11,7 @@ cd "$(dirname "$0")/../.."
 root=$PWD
 venv=${VENV:-$root/.venv}
 py=$venv/bin/python
-pytest_args=(-m vcan -q -p no:cacheprovider)
+pytest_args=(-m vcan -q -p no:cacheprovider --durations=0)  # each test's time in the log: the VM is the slow half
 
 if [ -e /sys/class/net/vcan0 ]; then
     exec "$py" -m pytest "${pytest_args[@]}"
@@ -36,13 +36,15 @@ kernel=$(ls /boot/vmlinuz-*-amd64 | sort -V | tail -n 1)
 out=$(mktemp -d)
 trap 'rm -rf "$out"' EXIT
 # KVM does not work on these machines (no nested virtualisation): TCG emulation.
+# One vCPU: with the host's cores busy, two took twice as long (a vCPU that the
+# host deschedules while it holds a guest lock stalls the other).
 guest="modprobe vcan && ip link add dev vcan0 type vcan && ip link set up vcan0 \
  && cd '$root' && HIL_REQUIRE_VCAN=1 PYTHONDONTWRITEBYTECODE=1 MPLCONFIGDIR='$out/mpl' \
     '$py' -m pytest ${pytest_args[*]} --basetemp='$out/tmp' > '$out/log' 2>&1; \
  echo \$? > '$out/rc'"
 echo "booting $(basename "$kernel") under QEMU for the vcan tests (about 20 s, then the tests)"
 PATH=$venv/bin:$PATH timeout 3000 vng --disable-kvm --force-9p --run "$kernel" --user root \
-    --memory 2G --cpus 2 --rwdir "$out" --exec "$guest" > "$out/vm.log" 2>&1 || true
+    --memory 2G --cpus 1 --rwdir "$out" --exec "$guest" > "$out/vm.log" 2>&1 || true
 if [ ! -f "$out/rc" ]; then
     echo "error: the VM did not run the tests; its console:" >&2
     tail -n 40 "$out/vm.log" >&2
