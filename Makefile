@@ -42,7 +42,8 @@ test: setup
 	$(BIN)/python -m pytest -q -m "not vcan and not long"
 	@log=$$(mktemp); \
 	$(BIN)/python -m pytest -q -m long > $$log 2>&1 & long=$$!; \
-	trap 'kill $$long 2>/dev/null; rm -f $$log' INT TERM HUP; \
+	trap 'kill $$long 2>/dev/null; rm -f $$log; exit 130' INT; \
+	trap 'kill $$long 2>/dev/null; rm -f $$log; exit 143' TERM HUP; \
 	VENV=$(abspath $(VENV)) tests/vcan/run.sh; vcan=$$?; \
 	wait $$long; long_rc=$$?; \
 	echo "the hour of lock-step driving (pytest -m long):"; cat $$log; rm -f $$log; \

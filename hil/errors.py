@@ -28,40 +28,55 @@ def _on_sigint(signum, frame) -> None:
 
 
 def check_interrupted() -> None:
-    """Raise KeyboardInterrupt if a Ctrl-C came whose KeyboardInterrupt was lost.
+    """Raise KeyboardInterrupt, in the main thread, if a Ctrl-C came whose
+    KeyboardInterrupt was lost.
 
     CPython raises it wherever the main thread is when the handler runs, and
     C code that clears the error there loses it: seen under load while
     ``xml.etree`` imported ``_elementtree``, after which ``hil bench`` ran its
-    100 000 cycles to the end. Long loops call this now and then.
+    100 000 cycles to the end. Long loops call this now and then; a thread of
+    theirs (a plant run beside the test that drives it) goes on.
     """
     if _interrupt_seen:
-        raise KeyboardInterrupt
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            raise KeyboardInterrupt
+
+
+def _after_a_ctrl_c(err: Exception) -> bool:
+    """Whether ``err`` is what a Ctrl-C broke off: an ImportError that C code
+    left in place of the KeyboardInterrupt, or a user error of the half-done
+    work. Anything else, a bug in a clean-up say, keeps its traceback."""
+    return _interrupt_seen and isinstance(err, (ImportError, UserError))
 
 
 @contextlib.contextmanager
 def _remembering_sigint() -> Iterator[None]:
     """Python's SIGINT handler, and a note that it ran, for :func:`check_interrupted`.
 
-    Only where Python's own handler is installed: an ignored SIGINT (a
-    background job of a shell without job control) stays ignored, and a
-    handler of the caller's stays too.
+    Only where Python's own handler is installed, in the main thread: an
+    ignored SIGINT (a background job of a shell without job control) stays
+    ignored, and a handler of the caller's stays too.
     """
     import signal  # here, not at the top: a Ctrl-C while they load is caught too
     import threading
 
     global _interrupt_seen
-    _interrupt_seen = False
     ours = threading.current_thread() is threading.main_thread()
     ours = ours and signal.getsignal(signal.SIGINT) is signal.default_int_handler
-    if ours:
-        signal.signal(signal.SIGINT, _on_sigint)
+    if not ours:
+        yield
+        return
+    _interrupt_seen = False
+    signal.signal(signal.SIGINT, _on_sigint)
     try:
         yield
     finally:
-        _interrupt_seen = False  # no later call of a library function in this process stops for it
-        if ours:
+        try:
             signal.signal(signal.SIGINT, signal.default_int_handler)
+        finally:  # after: a Ctrl-C in between would leave the note set for later library calls
+            _interrupt_seen = False
 
 
 def run_command(args: argparse.Namespace, program: str) -> int:
@@ -77,9 +92,7 @@ def run_command(args: argparse.Namespace, program: str) -> int:
     except KeyboardInterrupt:
         return interrupted()
     except Exception as err:
-        # After a Ctrl-C, what failed is the work it broke off (C code may turn the
-        # KeyboardInterrupt into an ImportError, say): the user asked for that.
-        if _interrupt_seen:
+        if _after_a_ctrl_c(err):
             return interrupted()
         if isinstance(err, UserError):
             print(f"error: {err}", file=sys.stderr)
@@ -98,8 +111,8 @@ def run_main(build_parser: Callable[[], argparse.ArgumentParser], argv: Sequence
             try:
                 args = build_parser().parse_args(argv)
                 check_interrupted()
-            except Exception:
-                if _interrupt_seen:
+            except Exception as err:
+                if _after_a_ctrl_c(err):
                     return interrupted()
                 raise
             return run_command(args, program)

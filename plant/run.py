@@ -13,7 +13,7 @@ from pathlib import Path
 
 import can
 
-from hil.errors import UserError
+from hil.errors import UserError, check_interrupted
 from hil.paths import check_writable
 from hil.wire.bus import open_bus, with_fd
 from hil.wire.matrix import PROTECTED, CanMatrix
@@ -162,6 +162,7 @@ def _stop_on_signals() -> threading.Event:
     still writes its outputs. A second signal acts as it would by default (a
     Ctrl-C interrupts, a SIGTERM kills), should the shutdown itself hang."""
     stop = threading.Event()
+    check_interrupted()  # a Ctrl-C lost while it started: the handler below would not know of it
 
     def on_signal(signum, _frame) -> None:
         stop.set()

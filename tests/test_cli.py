@@ -6,6 +6,7 @@ import random
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -13,6 +14,7 @@ import pytest
 
 from hil.cli.main import main
 from hil.errors import check_interrupted
+from plant.cli import main as plant_main
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPECTED_CASE_KEYS = {
@@ -238,6 +240,16 @@ def test_ctrl_c_while_the_parser_is_built_is_an_interrupt_not_a_traceback(monkey
     assert capsys.readouterr().err == "error: interrupted\n"
 
 
+@pytest.fixture
+def pythons_sigint_handler():
+    """Python's own SIGINT handler for the test: pytest started as a background
+    job of a shell without job control (CI, `make test &`) has SIGINT ignored,
+    and then hil rightly leaves it ignored (test_an_ignored_sigint_stays_ignored)."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
 def _lose_a_ctrl_c() -> None:
     """A Ctrl-C whose KeyboardInterrupt is lost, as C code that clears the
     error where the handler ran loses it (``_elementtree``'s import under load)."""
@@ -267,7 +279,7 @@ def _losing_on_call(monkeypatch, target: str, nth: int) -> list[int]:
     return calls
 
 
-def test_a_ctrl_c_lost_while_the_parser_is_built_still_stops_the_command(monkeypatch, capsys):
+def test_a_ctrl_c_lost_while_the_parser_is_built_still_stops_the_command(pythons_sigint_handler, monkeypatch, capsys):
     # This lost one let `hil bench -n 100000` run its cycles to the end with status 0 (CI, under load).
     _losing_on_call(monkeypatch, "hil.cli.bench:add_subparser", 1)
     monkeypatch.setattr("hil.cli.bench.run_bench", lambda *a, **k: pytest.fail("the bench ran after the Ctrl-C"))
@@ -288,7 +300,9 @@ def test_a_ctrl_c_lost_while_the_parser_is_built_still_stops_the_command(monkeyp
         (["paper", "--case", "A"], "hil.tools.closed_loop:limit_steer", 100, 101),
     ],
 )
-def test_a_ctrl_c_lost_in_a_long_loop_stops_it_soon(monkeypatch, tmp_path, capsys, command, target, nth, at_most):
+def test_a_ctrl_c_lost_in_a_long_loop_stops_it_soon(
+    pythons_sigint_handler, monkeypatch, tmp_path, capsys, command, target, nth, at_most
+):
     monkeypatch.chdir(tmp_path)
     calls = _losing_on_call(monkeypatch, target, nth)
     assert main(command) == 130
@@ -296,7 +310,7 @@ def test_a_ctrl_c_lost_in_a_long_loop_stops_it_soon(monkeypatch, tmp_path, capsy
     assert nth <= len(calls) <= at_most
 
 
-def test_an_error_that_a_lost_ctrl_c_became_is_reported_as_the_interrupt(monkeypatch, capsys):
+def test_an_error_that_a_lost_ctrl_c_became_is_reported_as_the_interrupt(pythons_sigint_handler, monkeypatch, capsys):
     def broken(sub):
         _lose_a_ctrl_c()
         raise ImportError("cannot import name 'XMLParser'")  # what C code may leave instead
@@ -306,10 +320,59 @@ def test_an_error_that_a_lost_ctrl_c_became_is_reported_as_the_interrupt(monkeyp
     assert capsys.readouterr().err == "error: interrupted\n"
 
 
-def test_a_run_after_an_interrupted_one_is_not_taken_for_interrupted(monkeypatch, tmp_path, capsys):
-    test_a_ctrl_c_lost_while_the_parser_is_built_still_stops_the_command(monkeypatch, capsys)
+def test_a_run_after_an_interrupted_one_is_not_taken_for_interrupted(
+    pythons_sigint_handler, monkeypatch, tmp_path, capsys
+):
+    test_a_ctrl_c_lost_while_the_parser_is_built_still_stops_the_command(None, monkeypatch, capsys)
     monkeypatch.undo()
     assert main(["paper", "--case", "A", "--json", str(tmp_path / "a.json")]) == 0
+
+
+@pytest.mark.parametrize(
+    ("program", "argv", "target", "served"),
+    [
+        (main, ["run", "--interface", "virtual", "--channel", "lost-ctrl-c", "--lockstep"],
+         "hil.cli.run:warm_up", "hil.cli.run.Service"),
+        (plant_main, ["run", "--interface", "virtual", "--channel", "lost-ctrl-c", "--lockstep"],
+         "plant.run:open_bus", "plant.run.PlantNode"),
+    ],
+)  # fmt: skip
+def test_a_ctrl_c_lost_before_a_service_takes_its_signals_stops_it_before_it_serves(
+    pythons_sigint_handler, monkeypatch, capsys, program, argv, target, served
+):
+    # Their own handlers (stop at once, with a final command or the outputs) would never
+    # learn of it: hil run served on and exited 130 after a clean SIGTERM, plant run waited
+    # for its controller until the start-up timeout.
+    _losing_on_call(monkeypatch, target, 1)
+    monkeypatch.setattr(served, lambda *a, **k: pytest.fail("it served after the Ctrl-C"))
+    assert program(argv) == 130
+    assert "error: interrupted" in capsys.readouterr().err.splitlines()
+
+
+def test_a_bug_in_a_clean_up_after_a_ctrl_c_keeps_its_traceback(pythons_sigint_handler, monkeypatch):
+    def warm_up(controller):
+        try:
+            signal.raise_signal(signal.SIGINT)
+        finally:
+            None.close()  # AttributeError: what a broken clean-up raises
+
+    monkeypatch.setattr("hil.tools.bench.warm_up", warm_up)
+    with pytest.raises(AttributeError):
+        main(["bench", "-n", "1000"])
+
+
+def test_a_thread_of_a_long_loop_goes_on_after_a_lost_ctrl_c(pythons_sigint_handler, monkeypatch):
+    # Only the main thread stops: a plant run in a thread beside the code that drives it goes on.
+    from hil import errors
+
+    monkeypatch.setattr(errors, "_interrupt_seen", True)
+    outcome = []
+    thread = threading.Thread(target=lambda: outcome.append(errors.check_interrupted()))
+    thread.start()
+    thread.join()
+    assert outcome == [None]
+    with pytest.raises(KeyboardInterrupt):
+        errors.check_interrupted()
 
 
 def test_an_ignored_sigint_stays_ignored(monkeypatch, tmp_path):

@@ -10,7 +10,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from hil.config.settings import ControllerConfig, load_config
-from hil.errors import UserError
+from hil.errors import UserError, check_interrupted
 from hil.runtime import realtime
 from hil.runtime.service import Service
 from hil.supervisor.controller import Controller, warm_up
@@ -83,6 +83,7 @@ def run(args: argparse.Namespace) -> int:
     realtime.apply(config.realtime)
     bus = open_bus(with_fd(config.bus, controller.matrix.fd))
     stop = threading.Event()
+    check_interrupted()  # a Ctrl-C lost while it started: the handler below would not know of it
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     log.info("controller running on %s (%s)", bus.channel_info, "lock-step" if args.lockstep else "real time")
