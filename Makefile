@@ -34,20 +34,10 @@ paper: setup
 	$(BIN)/hil paper --out $(OUT) --json $(OUT)/paper.json
 
 # Host tests, then the tests on real SocketCAN: directly where the kernel has
-# vcan0, else in a small VM (tests/vcan/run.sh; ../shared/VCAN.md). The hour of
-# lock-step driving (marked long) runs beside the VM: both are lock-step, so
-# neither minds sharing the cores, and the tests that keep real time have them
-# to themselves before. Its output follows the VM's.
+# vcan0, else in a small VM (tests/vcan/run.sh; ../shared/VCAN.md).
 test: setup
-	$(BIN)/python -m pytest -q -m "not vcan and not long"
-	@log=$$(mktemp); \
-	$(BIN)/python -m pytest -q -m long > $$log 2>&1 & long=$$!; \
-	trap 'kill $$long 2>/dev/null; rm -f $$log; exit 130' INT; \
-	trap 'kill $$long 2>/dev/null; rm -f $$log; exit 143' TERM HUP; \
-	VENV=$(abspath $(VENV)) tests/vcan/run.sh; vcan=$$?; \
-	wait $$long; long_rc=$$?; \
-	echo "the hour of lock-step driving (pytest -m long):"; cat $$log; rm -f $$log; \
-	test $$vcan = 0 && test $$long_rc = 0
+	$(BIN)/python -m pytest -q -m "not vcan"
+	VENV=$(abspath $(VENV)) tests/vcan/run.sh
 
 test-host: setup
 	$(BIN)/python -m pytest -q -m "not vcan"

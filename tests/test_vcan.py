@@ -8,6 +8,7 @@ lock-step, so they do not depend on the speed of the machine (the VM is about
 
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -74,8 +75,17 @@ def test_kernel_filters_deliver_only_what_was_asked(vcan0):
 
 def test_garbage_on_the_bus_does_not_disturb_the_loop(vcan0, tmp_path):
     controller = start_controller(vcan0)
+    # At a low priority: in the VM's one vCPU a flooder on a par with the controller took the
+    # CPU that the controller needed to empty its receive queue (a garbage frame costs it
+    # ~20 times what it costs on the host), and the kernel dropped SIM_STEPs (4 lost commands,
+    # host loaded): a test of an overloaded CPU, not of the loop. Niced, it sends what the
+    # CPU leaves, hundreds of frames at least (asserted below).
     flood = subprocess.Popen(
-        [sys.executable, "-c", FLOOD, vcan0], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+        [sys.executable, "-c", FLOOD, vcan0],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: os.nice(10),
     )
     try:
         summary, _ = run_plant(vcan0, tmp_path, "3")
@@ -86,6 +96,8 @@ def test_garbage_on_the_bus_does_not_disturb_the_loop(vcan0, tmp_path):
     assert rc == 0, out
     assert summary["frames"]["lost_commands"] == 0
     assert summary["rms_eyL_error_m"] < 0.01
+    dropped = re.search(r"frames dropped for a wrong CRC or length: (\d+)", out)
+    assert dropped and int(dropped.group(1)) >= 100, out  # the flood reached the controller
 
 
 # Random IDs, lengths and payloads, and our own IDs with bad CRCs (made sure of:
