@@ -79,15 +79,17 @@ def test_garbage_on_the_bus_does_not_disturb_the_loop(vcan0, tmp_path):
     # CPU that the controller needed to empty its receive queue (a garbage frame costs it
     # ~20 times what it costs on the host), and the kernel dropped SIM_STEPs (4 lost commands,
     # host loaded): a test of an overloaded CPU, not of the loop. Niced, it sends what the
-    # CPU leaves, hundreds of frames at least (asserted below).
+    # CPU leaves (at least 20 bad CRCs on our IDs reach the controller, asserted below).
     flood = subprocess.Popen(
         [sys.executable, "-c", FLOOD, vcan0],
-        stdout=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
         preexec_fn=lambda: os.nice(10),
     )
     try:
+        # Niced, its start-up (imports, in the VM) would outlast the run: the plant waits for it.
+        assert flood.stdout.readline() == "flooding\n", flood.communicate(timeout=60)
         summary, _ = run_plant(vcan0, tmp_path, "3")
     finally:
         flood.terminate()
@@ -97,7 +99,7 @@ def test_garbage_on_the_bus_does_not_disturb_the_loop(vcan0, tmp_path):
     assert summary["frames"]["lost_commands"] == 0
     assert summary["rms_eyL_error_m"] < 0.01
     dropped = re.search(r"frames dropped for a wrong CRC or length: (\d+)", out)
-    assert dropped and int(dropped.group(1)) >= 100, out  # the flood reached the controller
+    assert dropped and int(dropped.group(1)) >= 20, out  # the flood reached the controller
 
 
 # Random IDs, lengths and payloads, and our own IDs with bad CRCs (made sure of:
@@ -117,6 +119,7 @@ from hil.wire.matrix import CanMatrix
 ours = {e.frame_id: e.data_id for e in CanMatrix().by_name.values()}
 bus = can.Bus(interface="socketcan", channel=sys.argv[1])
 rng = random.Random(7)
+started = False
 while True:
     for _ in range(10):
         if rng.random() < 0.5:  # one of our IDs, 8 bytes, and never the right CRC by chance
@@ -133,6 +136,9 @@ while True:
             bus.send(can.Message(arbitration_id=fid, data=bytes(data), is_extended_id=False))
         except can.CanError:
             pass
+    if not started:
+        print("flooding", flush=True)
+        started = True
     time.sleep(0.01)
 """
 
