@@ -1,0 +1,209 @@
+"""The robustness half of ``hil check``: the controller as configured, on every
+car of the uncertainty set (hil/control/envelope.py), at a speed of its schedule.
+
+For each car: the spectral radius of the loop (hil/control/robustness.py),
+and where the loop settles on a straight road with the IMU's yaw-rate bias
+and the wheel's angle offset at their worst, and in the tightest bend of
+the envelope at that speed. A speed passes when every car converges and
+settles within :data:`SETTLED_M` of the lane centre.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from hil.config.settings import ControllerConfig
+from hil.control.envelope import CarSample, tightest_curvature, uncertainty_corners, uncertainty_interior
+from hil.control.estimator import steady_state_gain
+from hil.control.model import DiscreteModel, discretise, lateral_error_model
+from hil.control.mpc import Mpc, condense
+from hil.control.prediction import lift
+from hil.control.robustness import Nominal, Truth, closed_loop
+from hil.control.stability import unconstrained_law
+from hil.control.vehicle import PRESETS
+from hil.errors import check_interrupted
+
+RHO_MAX = 1.0 - 1e-6  #: as the nominal check: at 1 the loop does not converge
+#: Where a car may settle, off the lane centre at the look-ahead: the issue's
+#: bound on an unflagged error, half a metre (a lane is 3.5 m, a car 1.8 m).
+SETTLED_M = 0.5
+#: Cars sampled inside the set, beside its corners.
+INTERIOR_SAMPLES = 64
+
+
+@dataclass(frozen=True)
+class CarResult:
+    car: CarSample
+    rho: float
+    bias_error_m: float  #: settled |e_yL| on a straight road, bias and offset at their worst
+    bend_error_m: float  #: settled |e_yL| in the tightest bend
+
+    @property
+    def ok(self) -> bool:
+        return self.rho <= RHO_MAX and self.bias_error_m <= SETTLED_M and self.bend_error_m <= SETTLED_M
+
+
+@dataclass(frozen=True)
+class RobustSpeed:
+    speed_mps: float
+    cars: int
+    worst_rho: CarResult
+    worst_bias: CarResult
+    worst_bend: CarResult
+    failed: int
+
+    @property
+    def ok(self) -> bool:
+        return self.failed == 0
+
+    def as_dict(self) -> dict:
+        def car(r: CarResult) -> dict:
+            return {
+                "car": r.car._asdict(),
+                "spectral_radius": r.rho,
+                "bias_error_m": r.bias_error_m,
+                "bend_error_m": r.bend_error_m,
+            }
+
+        return {
+            "speed_mps": self.speed_mps,
+            "pass": self.ok,
+            "cars": self.cars,
+            "failed": self.failed,
+            "worst_spectral_radius": car(self.worst_rho),
+            "worst_bias": car(self.worst_bias),
+            "worst_bend": car(self.worst_bend),
+            "failure": self.failure(),
+        }
+
+    def failure(self) -> str:
+        if self.ok:
+            return ""
+        why = []
+        if self.worst_rho.rho > RHO_MAX:
+            why.append(f"diverges on {describe(self.worst_rho.car)} (spectral radius {self.worst_rho.rho:.6f})")
+        if self.worst_bias.bias_error_m > SETTLED_M:
+            why.append(
+                f"settles {self.worst_bias.bias_error_m:.2f} m off with bias and offset on "
+                f"{describe(self.worst_bias.car)} (at most {SETTLED_M:g})"
+            )
+        if self.worst_bend.bend_error_m > SETTLED_M:
+            why.append(
+                f"settles {self.worst_bend.bend_error_m:.2f} m off in the tightest bend on "
+                f"{describe(self.worst_bend.car)} (at most {SETTLED_M:g})"
+            )
+        return f"{self.failed} of {self.cars} cars fail: " + "; ".join(why)
+
+
+def describe(car: CarSample) -> str:
+    """A car of the set in a few words, for a failure message."""
+    parts = [car.vehicle]
+    for name, value in (("cf", car.cf_scale), ("cr", car.cr_scale), ("m", car.mass_scale), ("Iz", car.inertia_scale)):
+        if value != 1.0:
+            parts.append(f"{name} x{value:.2f}")
+    parts.append(f"camera {1e3 * car.camera_latency_s:.0f} ms")
+    parts.append(f"EPS {1e3 * car.dead_time_s:.0f} ms dead + {1e3 * car.tau_s:.0f} ms lag")
+    return ", ".join(parts)
+
+
+def cars(interior: int = INTERIOR_SAMPLES) -> list[CarSample]:
+    """The corners of the uncertainty set and ``interior`` cars inside it."""
+    return uncertainty_corners() + uncertainty_interior(interior)
+
+
+def nominal_at(config: ControllerConfig, speed_mps: float) -> Nominal:
+    """The controller's linear loop at a speed of its schedule, as
+    hil/control/schedule.py builds it (the angle limit is irrelevant here:
+    the law is the MPC's without its limits)."""
+    model = _model(config.vehicle, float(speed_mps), config.lookahead_m, config.mpc.dt_s)
+    mpc = Mpc(condense(lift(model, config.mpc.horizon), config.mpc))
+    est = config.estimator
+    return Nominal(
+        model,
+        steady_state_gain(model, est),
+        est.camera_latency_steps,
+        est.actuator_latency_steps,
+        unconstrained_law(mpc.qp),
+    )
+
+
+@lru_cache(maxsize=4096)
+def _model(vehicle, speed_mps: float, lookahead_m: float, dt_s: float) -> DiscreteModel:
+    return discretise(lateral_error_model(vehicle, speed_mps, lookahead_m), dt_s)
+
+
+def truth_for(car: CarSample, speed_mps: float, lookahead_m: float, dt_s: float, **constant) -> Truth:
+    """The plant of ``car`` at a speed; latencies in whole periods (the camera
+    and the EPS work in periods), the lag as it is."""
+    model = _model(car.params(PRESETS), float(speed_mps), lookahead_m, dt_s)
+    return Truth(
+        model,
+        int(round(car.camera_latency_s / dt_s)),
+        int(round(car.dead_time_s / dt_s)),
+        car.tau_s,
+        **constant,
+    )
+
+
+def check_car(config: ControllerConfig, nominal: Nominal, car: CarSample, speed_mps: float) -> CarResult:
+    dt, L = config.mpc.dt_s, config.lookahead_m
+    loop = closed_loop(truth_for(car, speed_mps, L, dt), nominal)
+    rho = loop.spectral_radius
+    if rho > RHO_MAX:
+        return CarResult(car, rho, math.inf, math.inf)
+    # Bias and offset each at their worst sign (they turn the car the same way).
+    worst = max(
+        closed_loop(
+            truth_for(car, speed_mps, L, dt, yaw_bias_rps=sign * car.yaw_rate_bias_rps,
+                      steer_offset_rad=sign * car.steer_offset_rad),
+            nominal,
+        ).steady_lateral_error_m()
+        for sign in (1.0, -1.0)
+    )  # fmt: skip
+    bend = closed_loop(
+        truth_for(car, speed_mps, L, dt, psi_dot_d_rps=speed_mps * tightest_curvature(speed_mps)), nominal
+    ).steady_lateral_error_m()
+    return CarResult(car, rho, worst, bend)
+
+
+def check_speed(config: ControllerConfig, speed_mps: float, samples: list[CarSample]) -> RobustSpeed:
+    nominal = nominal_at(config, speed_mps)
+    results = []
+    for car in samples:
+        results.append(check_car(config, nominal, car, speed_mps))
+        check_interrupted()
+    return RobustSpeed(
+        float(speed_mps),
+        len(results),
+        max(results, key=lambda r: r.rho),
+        max(results, key=lambda r: r.bias_error_m),
+        max(results, key=lambda r: r.bend_error_m),
+        sum(not r.ok for r in results),
+    )
+
+
+def check(config: ControllerConfig, speeds, samples: list[CarSample] | None = None) -> list[RobustSpeed]:
+    samples = cars() if samples is None else samples
+    return [check_speed(config, v, samples) for v in np.asarray(speeds, dtype=float)]
+
+
+def format_table(results: list[RobustSpeed]) -> str:
+    head = f"{'speed':>6} {'cars':>5} {'worst rho':>10} {'bias+offset m':>14} {'bend m':>8}  verdict"
+    lines = [head]
+    for r in results:
+        lines.append(
+            f"{r.speed_mps:6.1f} {r.cars:5d} {r.worst_rho.rho:10.6f} {r.worst_bias.bias_error_m:14.3f} "
+            f"{r.worst_bend.bend_error_m:8.3f}  " + ("PASS" if r.ok else "FAIL: " + r.failure())
+        )
+    failed = [r for r in results if not r.ok]
+    margin = min((RHO_MAX - r.worst_rho.rho for r in results), default=math.nan)
+    lines.append(
+        f"{len(results) - len(failed)} of {len(results)} speeds pass on every car of the uncertainty set"
+        + (f"; fails at {', '.join(f'{r.speed_mps:g}' for r in failed)} m/s" if failed else "")
+        + f"  (margin to rho = 1: {margin:.2e}; settled errors at most {SETTLED_M:g} m)"
+    )
+    return "\n".join(lines)
