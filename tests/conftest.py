@@ -49,6 +49,11 @@ class Cycle(NamedTuple):
         return self.result.state
 
 
+#: The rigs' frames carry no latency (the camera sees the world of its own
+#: tick), so their controllers are told none.
+NO_LATENCY = EstimatorConfig(camera_latency_steps=0, actuator_latency_steps=0)
+
+
 class ControllerRig:
     """A :class:`Controller` fed only through ``on_frame``/``tick``/``status``,
     one cycle every 10 ms, with the senders' frames made by their own
@@ -65,7 +70,7 @@ class ControllerRig:
         config = replace(
             base,
             timing=replace(TimingConfig(), **{**grid, **(timing or {})}),
-            estimator=EstimatorConfig(innovation_gate=gate) if gate is not None else EstimatorConfig(),
+            estimator=replace(NO_LATENCY, innovation_gate=gate) if gate is not None else NO_LATENCY,
             validity=validity if validity is not None else base.validity,
             mpc=mpc,
         )

@@ -20,7 +20,9 @@ class Rig:
     def __init__(self, **timing):
         # The rig's camera does not answer the steering (the world is not simulated),
         # which the estimator's innovation gate would rightly call implausible.
-        no_gate = EstimatorConfig(innovation_gate=(100.0, 100.0, 100.0))
+        no_gate = EstimatorConfig(
+            camera_latency_steps=0, actuator_latency_steps=0, innovation_gate=(100.0, 100.0, 100.0)
+        )
         # Counted in the paper's limits (0.007 rad, 0.0007 rad a cycle) and its horizon.
         config = replace(
             ControllerConfig(), mpc=PAPER_CASES["A"], timing=replace(TimingConfig(), **timing), estimator=no_gate

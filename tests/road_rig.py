@@ -16,7 +16,9 @@ S = F.ControllerState
 
 class RoadRig:
     def __init__(self, config=None, **timing):
-        no_gate = EstimatorConfig(innovation_gate=(100.0, 100.0, 100.0))
+        no_gate = EstimatorConfig(
+            camera_latency_steps=0, actuator_latency_steps=0, innovation_gate=(100.0, 100.0, 100.0)
+        )
         base = config or ControllerConfig()
         self.config = replace(base, timing=replace(base.timing, **timing), estimator=no_gate)
         self.ctl = Controller(self.config)

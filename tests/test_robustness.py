@@ -148,3 +148,43 @@ def test_the_check_fails_a_speed_where_a_car_diverges_and_names_it():
 
 def test_the_default_vehicle_is_the_nominal_one():
     assert ControllerConfig().vehicle == SEDAN
+
+
+def hil(*args, timeout=300):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "hil", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def test_hil_check_robust_passes_slow_speeds_fails_fast_ones_and_writes_both_tables(tmp_path):
+    """The default at 5-7 m/s holds every corner; at 30-32 m/s it does not
+    (README, "Robustness": not met there), and the exit status says so."""
+    slow, fast = tmp_path / "slow.toml", tmp_path / "fast.toml"
+    slow.write_text("[timing]\nspeed_min_mps = 5.0\nspeed_max_mps = 7.0\n")
+    fast.write_text("[timing]\nspeed_min_mps = 30.0\nspeed_max_mps = 32.0\n")
+    out = tmp_path / "check.json"
+    ok = hil("check", "--config", str(slow), "--robust", "--samples", "4", "--json", str(out))
+    assert ok.returncode == 0, ok.stderr
+    assert "3 of 3 speeds pass on every car of the uncertainty set" in ok.stdout
+    import json
+
+    doc = json.loads(out.read_text())
+    assert [r["cars"] for r in doc["robust"]] == [196] * 3 and len(doc["nominal"]) == 3
+    bad = hil("check", "--config", str(fast), "--robust", "--samples", "0")
+    assert bad.returncode == 1, bad.stderr
+    assert "3 of 3 speeds pass  (rho" in bad.stdout  # the nominal check passes there
+    assert "0 of 3 speeds pass on every car" in bad.stdout and "diverges on" in bad.stdout
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--samples", "3"], "error: --samples needs --robust"),
+        (["--robust", "--samples", "-1"], "must be in 0..10000"),
+        (["--robust", "--samples", "x"], "must be a whole number"),
+    ],
+)
+def test_hil_check_robust_refuses_bad_options(args, message):
+    r = hil("check", *args)
+    assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr

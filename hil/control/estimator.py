@@ -27,9 +27,9 @@ class EstimatorConfig:
     """Kalman filter on the discrete lateral model, with latency compensation."""
 
     #: Age of a camera measurement when it arrives, in periods of Tc.
-    camera_latency_steps: int = 0
+    camera_latency_steps: int = 7
     #: Periods between sending a steer request and the EPS applying it.
-    actuator_latency_steps: int = 0
+    actuator_latency_steps: int = 7
     #: Process noise standard deviations per state and period
     #: (e_yL m, de_y/dt m/s, e_psi rad, psi_dot rad/s).
     process_std: tuple[float, float, float, float] = (1e-3, 2e-2, 2e-4, 2e-3)

@@ -52,7 +52,7 @@ class RobustSpeed:
     speed_mps: float
     cars: int
     worst_rho: CarResult
-    worst_bias: CarResult
+    worst_bias: CarResult  #: of the cars that converge (a diverging one settles nowhere)
     worst_bend: CarResult
     failed: int
 
@@ -86,12 +86,12 @@ class RobustSpeed:
         why = []
         if self.worst_rho.rho > RHO_MAX:
             why.append(f"diverges on {describe(self.worst_rho.car)} (spectral radius {self.worst_rho.rho:.6f})")
-        if self.worst_bias.bias_error_m > SETTLED_M:
+        if math.isfinite(self.worst_bias.bias_error_m) and self.worst_bias.bias_error_m > SETTLED_M:
             why.append(
                 f"settles {self.worst_bias.bias_error_m:.2f} m off with bias and offset on "
                 f"{describe(self.worst_bias.car)} (at most {SETTLED_M:g})"
             )
-        if self.worst_bend.bend_error_m > SETTLED_M:
+        if math.isfinite(self.worst_bend.bend_error_m) and self.worst_bend.bend_error_m > SETTLED_M:
             why.append(
                 f"settles {self.worst_bend.bend_error_m:.2f} m off in the tightest bend on "
                 f"{describe(self.worst_bend.car)} (at most {SETTLED_M:g})"
@@ -176,12 +176,13 @@ def check_speed(config: ControllerConfig, speed_mps: float, samples: list[CarSam
     for car in samples:
         results.append(check_car(config, nominal, car, speed_mps))
         check_interrupted()
+    converging = [r for r in results if r.rho <= RHO_MAX] or results
     return RobustSpeed(
         float(speed_mps),
         len(results),
         max(results, key=lambda r: r.rho),
-        max(results, key=lambda r: r.bias_error_m),
-        max(results, key=lambda r: r.bend_error_m),
+        max(converging, key=lambda r: r.bias_error_m),
+        max(converging, key=lambda r: r.bend_error_m),
         sum(not r.ok for r in results),
     )
 
