@@ -49,9 +49,10 @@ class Emulator:
         road = Road(scenario.road)
         v0 = scenario.speed_at(0.0)
         if scenario.model == "linear":
-            self.vehicle = LinearVehicle(PRESETS[scenario.vehicle], scenario.lookahead_m, self.dt, road, v0)
+            params = scenario.vehicle_scale.apply(PRESETS[scenario.vehicle])
+            self.vehicle = LinearVehicle(params, scenario.lookahead_m, self.dt, road, v0)
         else:
-            self.vehicle = NonlinearVehicle(self.dt, road, v0)
+            self.vehicle = NonlinearVehicle(self.dt, road, v0, scale=scenario.vehicle_scale)
         self.vehicle.place(scenario.initial_offset_m, scenario.initial_heading_rad)
         self.eps = Eps(scenario.eps, matrix["EPS_CMD"].cycle_ns, self.dt)
         rng = np.random.default_rng(scenario.seed)
@@ -175,7 +176,7 @@ class Emulator:
             ),
             self.follower.lateral_at(t_s),
         )  # fmt: skip
-        self.vehicle.step(self.eps.angle, self.scenario.speed_at(t_s + self.dt))
+        self.vehicle.step(self.eps.road_wheel_rad, self.scenario.speed_at(t_s + self.dt))
         self.k += 1
 
     def summary(self) -> dict:

@@ -21,6 +21,8 @@ MAX_TAU_S = 1.0
 MAX_DEAD_TIME_STEPS = 50
 MAX_STARTUP_STEPS = 1000
 MAX_TIMEOUT_CYCLES = 20.0
+#: A wheel misaligned by more than 3 degrees is a broken car, not an offset to learn.
+MAX_ANGLE_OFFSET_RAD = 0.05
 
 
 @dataclass(frozen=True)
@@ -31,6 +33,9 @@ class ActuatorParams:
     startup_steps: int = 10  #: NOT_READY for this long after power-up
     #: EPS_CMD timeout of the EPS's watchdog, in its cycle times.
     command_timeout_cycles: float = 3.0
+    #: The road wheels stand this far (left, positive) from the angle the EPS
+    #: reports and controls: a misaligned wheel or a biased angle sensor.
+    angle_offset_rad: float = 0.0
 
     def __post_init__(self) -> None:
         bounds.number("tau_s", self.tau_s, 0.0, MAX_TAU_S, "s")
@@ -39,6 +44,7 @@ class ActuatorParams:
         bounds.whole("dead_time_steps", self.dead_time_steps, 0, MAX_DEAD_TIME_STEPS)
         bounds.whole("startup_steps", self.startup_steps, 0, MAX_STARTUP_STEPS)
         bounds.number("command_timeout_cycles", self.command_timeout_cycles, 1.0, MAX_TIMEOUT_CYCLES, "cycles")
+        bounds.number("angle_offset_rad", self.angle_offset_rad, -MAX_ANGLE_OFFSET_RAD, MAX_ANGLE_OFFSET_RAD, "rad")
 
 
 class Eps:
@@ -91,6 +97,11 @@ class Eps:
         desired = target if p.tau_s == 0 else self.angle + (target - self.angle) * (1 - math.exp(-self.dt / p.tau_s))
         max_step = p.rate_limit_rps * self.dt
         self.angle += min(max(desired - self.angle, -max_step), max_step)
+
+    @property
+    def road_wheel_rad(self) -> float:
+        """The angle the wheels really stand at: what steers the car."""
+        return self.angle + self.params.angle_offset_rad
 
     def status(self) -> EpsStatus:
         return EpsStatus(self.state, self.angle, self.driver_torque_nm)

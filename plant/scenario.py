@@ -13,7 +13,8 @@ A scenario file (every key optional except where noted; unknown keys are errors)
     requests = [{t_s = 10, target_m = -3.5, duration_s = 5}]          # LAT_REQUEST changes
     [camera]   latency_steps, lat_offset_noise_m, heading_noise_rad
     [imu]      yaw_rate_noise_rps, yaw_rate_bias_rps, lat_accel_noise_mps2
-    [eps]      tau_s, rate_limit_rps, dead_time_steps, startup_steps, command_timeout_cycles
+    [eps]      tau_s, rate_limit_rps, dead_time_steps, startup_steps, command_timeout_cycles, angle_offset_rad
+    [vehicle_scale]  cf, cr, mass, inertia   # the car off its preset (0.5..2); nonlinear: cf = cr
     faults = [{kind = "loss", start_s = 12, duration_s = 0.5, message = "CAM_LANE", rate = 1.0}]
                                 # see plant/faults.py for the kinds and their options
 
@@ -39,6 +40,7 @@ from plant.eps import ActuatorParams
 from plant.faults import Fault
 from plant.road import STRAIGHT, Segment
 from plant.sensors import CameraParams, ImuParams
+from plant.vehicles import VehicleScale
 
 MAX_DURATION_S = 7200.0
 MIN_SPEED_MPS, MAX_SPEED_MPS = 1.0, 60.0
@@ -76,6 +78,7 @@ class Scenario:
     imu: ImuParams = ImuParams()
     eps: ActuatorParams = ActuatorParams()
     faults: tuple[Fault, ...] = ()
+    vehicle_scale: VehicleScale = VehicleScale()  #: the car off its preset; the controller is not told
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration_s) and 0 < self.duration_s <= MAX_DURATION_S):
@@ -84,6 +87,12 @@ class Scenario:
             raise ConfigError(f"model must be 'linear' or 'nonlinear', got {self.model!r}")
         if self.vehicle not in PRESETS:
             raise ConfigError(f"vehicle must be one of {', '.join(PRESETS)}, got {self.vehicle!r}")
+        if self.model == "nonlinear" and self.vehicle_scale.cf != self.vehicle_scale.cr:
+            raise ConfigError(
+                "vehicle_scale: the nonlinear plant scales both axles' tyres together (CommonRoad's Pacejka "
+                f"parameters are shared), so cf and cr must be equal, got {self.vehicle_scale.cf:g} and "
+                f"{self.vehicle_scale.cr:g}"
+            )
         try:
             bounds.number("lookahead_m", self.lookahead_m, 0.0, MAX_LOOKAHEAD_M, "m")
             self._check_seed()
@@ -197,7 +206,9 @@ _EPS = {
     "dead_time_steps": int,
     "startup_steps": int,
     "command_timeout_cycles": float,
+    "angle_offset_rad": float,
 }
+_SCALE = {"cf": float, "cr": float, "mass": float, "inertia": float}
 
 
 def _rows(value, keys: dict, where: str) -> list[dict]:
@@ -278,6 +289,8 @@ def scenario_from_dict(doc: dict, default_name: str) -> Scenario:
             values["eps"] = build(ActuatorParams, doc["eps"], "eps", _EPS)
         if "faults" in doc:
             values["faults"] = tuple(_fault_rows(doc["faults"]))
+        if "vehicle_scale" in doc:
+            values["vehicle_scale"] = build(VehicleScale, doc["vehicle_scale"], "vehicle_scale", _SCALE)
         return Scenario(**values)
     except ConfigError:
         raise
@@ -303,6 +316,7 @@ def scenario_to_dict(scenario: Scenario) -> dict:
         "camera": {k: getattr(scenario.camera, k) for k in _CAMERA},
         "imu": {k: getattr(scenario.imu, k) for k in _IMU},
         "eps": {k: getattr(scenario.eps, k) for k in _EPS},
+        "vehicle_scale": {k: getattr(scenario.vehicle_scale, k) for k in _SCALE},
         # TOML has no null: a fault without a value leaves the key out.
         "faults": [{k: v for k, v in dataclasses.asdict(f).items() if v is not None} for f in scenario.faults],
     }

@@ -13,13 +13,41 @@ actual, positive to the left.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from hil.control.model import discretise, lateral_error_model
 from hil.control.vehicle import VehicleParams
+from plant import bounds
 from plant.road import Road
+
+#: Half or twice a car's own: beyond that it is another car, not the same one loaded or worn.
+SCALE_RANGE = (0.5, 2.0)
+
+
+@dataclass(frozen=True)
+class VehicleScale:
+    """How far the car is from its preset: tyres, load, temperature. The
+    controller is not told (a campaign with the truth hidden varies these)."""
+
+    cf: float = 1.0  #: front cornering stiffness
+    cr: float = 1.0  #: rear cornering stiffness
+    mass: float = 1.0
+    inertia: float = 1.0  #: yaw inertia
+
+    def __post_init__(self) -> None:
+        for name in ("cf", "cr", "mass", "inertia"):
+            bounds.number(name, getattr(self, name), *SCALE_RANGE, "times the preset's")
+
+    def apply(self, params: VehicleParams) -> VehicleParams:
+        return replace(
+            params,
+            mass_kg=params.mass_kg * self.mass,
+            yaw_inertia_kgm2=params.yaw_inertia_kgm2 * self.inertia,
+            cf_n_per_rad=params.cf_n_per_rad * self.cf,
+            cr_n_per_rad=params.cr_n_per_rad * self.cr,
+        )
 
 
 @dataclass(frozen=True)
@@ -73,9 +101,16 @@ class LinearVehicle:
 
 
 class NonlinearVehicle:
-    """CommonRoad STD, integrated with RK4 on ``substeps`` per step."""
+    """CommonRoad STD, integrated with RK4 on ``substeps`` per step.
 
-    def __init__(self, dt_s: float, road: Road, speed_mps: float, substeps: int = 5) -> None:
+    ``scale``: mass and yaw inertia as they are; the tyres' cornering
+    stiffness through Pacejka's ``p_ky1``, which the library shares between
+    the axles, so front and rear scale together (each axle's stiffness also
+    follows its load, as a tyre's does)."""
+
+    def __init__(
+        self, dt_s: float, road: Road, speed_mps: float, substeps: int = 5, scale: VehicleScale | None = None
+    ) -> None:
         try:
             from vehiclemodels.init_std import init_std
             from vehiclemodels.parameters_vehicle2 import parameters_vehicle2
@@ -84,6 +119,15 @@ class NonlinearVehicle:
             raise RuntimeError("the nonlinear plant needs commonroad-vehicle-models: pip install 'hil[plant]'") from err
         self._f = vehicle_dynamics_std
         self.p = parameters_vehicle2()
+        if scale is not None:
+            if scale.cf != scale.cr:
+                raise ValueError(
+                    "the nonlinear plant scales both axles' tyres together (CommonRoad's Pacejka parameters "
+                    f"are shared): vehicle_scale.cf and cr must be equal, got {scale.cf:g} and {scale.cr:g}"
+                )
+            self.p.m *= scale.mass
+            self.p.I_z *= scale.inertia
+            self.p.tire.p_ky1 *= scale.cf
         self.x = list(init_std([0.0, 0.0, 0.0, speed_mps, 0.0, 0.0, 0.0], self.p))
         self.dt, self.road, self.substeps = dt_s, road, substeps
         self.s = 0.0
