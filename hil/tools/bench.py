@@ -95,30 +95,21 @@ class LogStream:
     clock, and the controller's answers go nowhere."""
 
     def __init__(self, path: Path, matrix: CanMatrix) -> None:
-        import can
+        from hil.tools.logfile import messages
 
         camera, sim_step = matrix["CAM_LANE"].frame_id, matrix["SIM_STEP"].frame_id
         ours = {e.frame_id for e in matrix.by_name.values() if e.spec.record not in (SteerCommand, ControllerStatus)}
         self.periods: list[tuple[int, list[tuple[int, bytes]]]] = []
         pending: list[tuple[int, bytes]] = []
         t0 = None
-        try:
-            reader = can.LogReader(str(path))
-            for msg in reader:
-                if msg.is_error_frame or msg.is_remote_frame or msg.arbitration_id == sim_step:
-                    continue
-                if msg.arbitration_id not in ours:  # the controller's own frames of the recorded run
-                    continue
-                t0 = msg.timestamp if t0 is None else t0
-                pending.append((msg.arbitration_id, bytes(msg.data)))
-                if msg.arbitration_id == camera:
-                    self.periods.append((int(round((msg.timestamp - t0) * 1e9)), pending))
-                    pending = []
-        except Exception as err:
-            # python-can's readers raise whatever their parser meets in a random, empty or
-            # truncated file (struct.error, zlib.error, EOFError, IndexError, BLFParseError,
-            # UnicodeDecodeError, ...): any of them means this file is not a log we can replay.
-            raise UserError(f"cannot read the CAN log {path} (--log): {type(err).__name__}: {err}") from err
+        for msg in messages(path, "--log"):
+            if msg.arbitration_id == sim_step or msg.arbitration_id not in ours:
+                continue  # the lock-step clock, and the controller's own frames of the recorded run
+            t0 = msg.timestamp if t0 is None else t0
+            pending.append((msg.arbitration_id, bytes(msg.data)))
+            if msg.arbitration_id == camera:
+                self.periods.append((int(round((msg.timestamp - t0) * 1e9)), pending))
+                pending = []
         if len(self.periods) <= WARM_UP_CYCLES + 100:
             raise UserError(f"{path}: {len(self.periods)} camera frames; at least {WARM_UP_CYCLES + 101} are needed")
         self._i = 0

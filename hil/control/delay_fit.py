@@ -1,0 +1,179 @@
+"""Latency and yaw gain from what the car does: the numerics shared by the
+offline identification (``hil identify``) and the controller's online
+estimate (hil/control/adaptation.py).
+
+A latency is found as the delay ``d`` (whole periods) at which a regressor
+``x`` best explains a response ``y``: ``y(k) = g x(k - d) + c``, fitted by
+least squares for every candidate ``d`` at once from running sums (weighted
+by a forgetting factor online, all samples alike offline). Two such fits:
+
+- **actuator** (command to car): ``y`` the IMU's yaw rate, ``x`` the yaw rate
+  the configured vehicle would have under the commands sent, undelayed
+  (:class:`YawModel`). ``d`` is the EPS's dead time plus lag, as the
+  controller's ``actuator_latency_steps`` counts it; ``g`` is the car's yaw
+  gain over the configured one's; ``c`` is the yaw rate that a steering-angle
+  offset (and the IMU's bias) adds.
+- **camera**: the camera's heading error is the integral of ``V kappa - r``
+  (the lateral model, PAPER.md eq. 1), so over a window of ``N`` periods the
+  change of ``integral(V kappa) - e_psi`` seen by the camera equals the
+  change of the IMU's integrated yaw rate ``d`` periods earlier (``g`` near 1).
+  Windows rather than single steps: the camera's heading noise, divided by
+  one period, would swamp the yaw rate.
+
+Pure numerics: samples in, estimates out, no clock.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from hil.control.vehicle import VehicleParams
+
+#: The likelihood ratio of a 95 % interval on one parameter (chi-squared, one degree of freedom).
+CHI2_95 = 3.84
+#: Neighbouring samples of a 10 ms loop are far from independent: the fit's
+#: effective sample count is taken as one per this many periods (a tenth of
+#: a second, about the yaw dynamics' time constant).
+SAMPLES_PER_INDEPENDENT = 10
+
+
+class DelayEstimate(NamedTuple):
+    delay_steps: int  #: the best delay
+    low_steps: int  #: 95 % interval on the delay (whole periods)
+    high_steps: int
+    gain: float  #: g at the best delay
+    intercept: float  #: c at the best delay
+    r2: float  #: share of the response's variance the fit explains at the best delay
+    regressor_std: float  #: how much the regressor moved: the excitation
+    samples: float  #: weight of the samples behind it
+
+    @property
+    def interval_width(self) -> int:
+        return self.high_steps - self.low_steps
+
+
+class DelayFit:
+    """``y(k) = g x(k - d) + c`` for every ``d`` in ``0..max_steps``, from running sums.
+
+    ``forgetting`` in (0, 1]: each period's samples weigh that much less than
+    the next one's (1: a batch fit)."""
+
+    def __init__(self, max_steps: int, forgetting: float = 1.0) -> None:
+        if not 0.0 < forgetting <= 1.0:
+            raise ValueError(f"forgetting must be in (0, 1], got {forgetting!r}")
+        self.max_steps = int(max_steps)
+        self.forgetting = float(forgetting)
+        n = self.max_steps + 1
+        self._x = np.zeros(n)  # _x[d] = x(k - d)
+        self._seen = 0  # samples of x so far (a delay is usable once x(k - d) exists)
+        self.w = np.zeros(n)
+        self.sx = np.zeros(n)
+        self.sxx = np.zeros(n)
+        self.sxy = np.zeros(n)
+        self.sy = np.zeros(n)
+        self.syy = np.zeros(n)
+
+    def push_regressor(self, x: float) -> None:
+        """The regressor of this period, before :meth:`add` of its response."""
+        self._x = np.roll(self._x, 1)
+        self._x[0] = x
+        self._seen += 1
+
+    def add(self, y: float) -> None:
+        """The response of this period, explained by the regressors pushed so far."""
+        lam = self.forgetting
+        valid = np.arange(self.max_steps + 1) < self._seen
+        x = self._x
+        for arr in (self.w, self.sx, self.sxx, self.sxy, self.sy, self.syy):
+            arr *= lam
+        self.w += valid
+        self.sx += valid * x
+        self.sxx += valid * x * x
+        self.sxy += valid * x * y
+        self.sy += valid * y
+        self.syy += valid * y * y
+
+    def skip(self) -> None:
+        """A period whose response is not to be used (invalid inputs, not steering):
+        the sums age as time passes, nothing is added."""
+        lam = self.forgetting
+        for arr in (self.w, self.sx, self.sxx, self.sxy, self.sy, self.syy):
+            arr *= lam
+
+    def estimate(self) -> DelayEstimate | None:
+        """The best delay and its interval; None before two samples at every delay."""
+        w = self.w
+        if not (w > 1.0).all():
+            return None
+        mx, my = self.sx / w, self.sy / w
+        var_x = np.maximum(self.sxx / w - mx * mx, 0.0)
+        var_y = max(float(self.syy[0] / w[0] - my[0] * my[0]), 0.0)
+        cov = self.sxy / w - mx * my
+        with np.errstate(divide="ignore", invalid="ignore"):
+            gain = np.where(var_x > 0, cov / var_x, 0.0)
+            mse = np.where(var_x > 0, np.maximum(self.syy / w - my * my - cov * gain, 0.0), np.inf)
+        best = int(np.argmin(mse))
+        floor = max(float(mse[best]), 1e-30)
+        n_eff = float(w[best]) / SAMPLES_PER_INDEPENDENT
+        with np.errstate(divide="ignore"):
+            inside = np.flatnonzero(n_eff * np.log(np.maximum(mse, floor) / floor) <= CHI2_95)
+        r2 = 1.0 - float(mse[best]) / var_y if var_y > 0 else 0.0
+        return DelayEstimate(
+            best,
+            int(inside.min()),
+            int(inside.max()),
+            float(gain[best]),
+            float(my[best] - gain[best] * mx[best]),
+            r2,
+            math.sqrt(float(var_x[best])),
+            float(w[best]),
+        )
+
+
+class YawModel:
+    """The yaw rate the configured vehicle would have under a road-wheel
+    angle: the single-track model's lateral velocity and yaw rate (Rajamani
+    2006, eq. 2.31), stepped exactly (zero-order hold) at the speed of each
+    period, cached per 0.5 m/s."""
+
+    def __init__(self, vehicle: VehicleParams, dt_s: float) -> None:
+        self.vehicle, self.dt = vehicle, float(dt_s)
+        self.state = np.zeros(2)  # [v_y, r]
+        self._cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+
+    def _matrices(self, speed_mps: float) -> tuple[np.ndarray, np.ndarray]:
+        key = round(max(speed_mps, 1.0) * 2.0) / 2.0
+        if key not in self._cache:
+            import scipy.linalg
+
+            p, v = self.vehicle, key
+            cf2, cr2 = 2 * p.cf_n_per_rad, 2 * p.cr_n_per_rad
+            m, iz, lf, lr = p.mass_kg, p.yaw_inertia_kgm2, p.lf_m, p.lr_m
+            a = np.array(
+                [
+                    [-(cf2 + cr2) / (m * v), -v - (cf2 * lf - cr2 * lr) / (m * v)],
+                    [-(cf2 * lf - cr2 * lr) / (iz * v), -(cf2 * lf**2 + cr2 * lr**2) / (iz * v)],
+                ]
+            )
+            b = np.array([cf2 / m, cf2 * lf / iz])
+            aug = np.zeros((3, 3))
+            aug[:2, :2], aug[:2, 2] = a, b
+            e = scipy.linalg.expm(aug * self.dt)
+            self._cache[key] = (e[:2, :2], e[:2, 2].copy())
+        return self._cache[key]
+
+    def step(self, angle_rad: float, speed_mps: float) -> float:
+        """Apply ``angle_rad`` over one period; the yaw rate before it (the one
+        this period's measurement sees)."""
+        r = float(self.state[1])
+        phi, gamma = self._matrices(speed_mps)
+        self.state = phi @ self.state + gamma * angle_rad
+        return r
+
+    def steady_gain(self, speed_mps: float) -> float:
+        """Steady-state yaw rate per radian of road-wheel angle: ``V / (l + K_us V^2)``."""
+        p, v = self.vehicle, max(speed_mps, 1.0)
+        return v / (p.wheelbase_m + p.understeer_gradient_rad_per_mps2 * v * v)

@@ -1,0 +1,402 @@
+"""``hil identify``: a car's latencies, yaw gain and steering offset from a
+recorded CAN log of a drive (hil/control/delay_fit.py has the method).
+
+The log is cut into the camera's periods: each CAM_LANE frame starts one, and
+the IMU, VEH_SPEED and EPS_STATUS frames last seen before it, and the EPS_CMD
+that answers it, belong to it. Frames that fail their CRC are left out, as
+the controller would; an authenticated matrix's MACs are not checked (a log
+is looked at, not acted on).
+
+Besides the two delay fits, the understeer gradient and the steering offset
+come from the car's quasi-steady moments (yaw rate and steer both steady for
+half a second): ``delta - l r / V = K_us a_y - offset`` with ``a_y = V r``
+(Rajamani 2006, eq. 3.15), a straight line with its 95 % intervals.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hil.control.delay_fit import DelayEstimate, DelayFit, YawModel
+from hil.control.estimator import ESTIMATOR_BOUNDS
+from hil.control.vehicle import VEHICLE_BOUNDS, VehicleParams
+from hil.errors import UserError, check_interrupted
+from hil.wire.codec import Codec
+from hil.wire.frames import EpsState
+from hil.wire.matrix import CanMatrix
+
+MAX_DELAY_STEPS = int(ESTIMATOR_BOUNDS["camera_latency_steps"].hi)  #: what the configuration can take
+CAMERA_WINDOW = 20  #: periods over which the camera's heading change is compared (0.2 s)
+#: Excitation a fit needs: the regressor's standard deviation (yaw rate of
+#: the model, rad/s; change of integrated yaw over the window, rad), and
+#: seconds of samples.
+MIN_YAW_STD_RPS = 0.01
+MIN_HEADING_STD_RAD = 0.002
+MIN_SECONDS = 10.0
+MIN_R2 = 0.5  #: a fit explaining less of its response is no fit
+STEADY_S = 0.5  #: a moment is quasi-steady when yaw rate and steer stay put this long
+STEADY_YAW_RPS = 0.004
+STEADY_STEER_RAD = 0.0005
+MIN_STEADY_SAMPLES = 200
+MIN_LAT_ACCEL_SPAN = 1.0  #: m/s^2 of lateral acceleration the steady moments must span
+
+
+@dataclass
+class Drive:
+    """One row per camera period."""
+
+    t_s: np.ndarray
+    command_rad: np.ndarray  #: EPS_CMD's angle answering the period (NaN: none)
+    active: np.ndarray  #: the command was active and the EPS followed
+    eps_angle_rad: np.ndarray  #: EPS_STATUS's angle
+    yaw_rps: np.ndarray
+    speed_mps: np.ndarray
+    heading_rad: np.ndarray  #: the camera's e_psi
+    curvature_1pm: np.ndarray  #: the camera's
+
+    def __len__(self) -> int:
+        return len(self.t_s)
+
+
+def read_drive(path: Path, matrix: CanMatrix) -> Drive:
+    from hil.tools.logfile import messages
+
+    if path.suffix.lower() not in (".log", ".asc", ".blf"):
+        raise UserError(f"{path}: a CAN log is .log, .asc or .blf (LOG)")
+    codec = Codec(matrix)
+    rows: list[list[float]] = []
+    latest: dict[str, object] = {}
+    pending: list[float] | None = None
+    for n, msg in enumerate(messages(path, "LOG")):
+        if n % 10000 == 0:
+            check_interrupted()
+        d = codec.decode(msg.arbitration_id, msg.data, is_extended=msg.is_extended_id, verify=False)
+        if not d.ok:
+            continue
+        if d.name == "EPS_CMD":
+            if pending is not None and math.isnan(pending[1]):
+                pending[1], pending[2] = d.record.angle_rad, float(d.record.active)
+            continue
+        if d.name != "CAM_LANE":
+            latest[d.name] = d.record
+            continue
+        imu, speed, eps = latest.get("IMU"), latest.get("VEH_SPEED"), latest.get("EPS_STATUS")
+        if imu is None or speed is None or eps is None:
+            continue
+        following = 1.0 if eps.state is EpsState.ACTIVE else 0.0
+        cam = d.record
+        pending = [msg.timestamp, math.nan, 0.0, following, eps.steer_angle_rad, imu.yaw_rate_rps,
+                   speed.speed_mps, cam.heading_err_rad, cam.curvature_1pm]  # fmt: skip
+        rows.append(pending)
+    if not rows:
+        raise UserError(
+            f"{path}: no CAM_LANE frame with IMU, VEH_SPEED and EPS_STATUS before it on the matrix {matrix.path}"
+        )
+    a = np.array(rows)
+    return Drive(
+        t_s=a[:, 0] - a[0, 0],
+        command_rad=a[:, 1],
+        active=(a[:, 2] > 0) & (a[:, 3] > 0) & np.isfinite(a[:, 1]),
+        eps_angle_rad=a[:, 4],
+        yaw_rps=a[:, 5],
+        speed_mps=a[:, 6],
+        heading_rad=a[:, 7],
+        curvature_1pm=a[:, 8],
+    )
+
+
+#: First-order lags tried beside the dead time: an EPS's lag is tens of ms,
+#: and a lag is not a delay (fitting it as one takes a 70 ms lag for 20-50 ms).
+LAG_GRID_S = (0.0, 0.02, 0.04, 0.06, 0.08, 0.10)
+
+
+def actuator_fit(
+    drive: Drive, vehicle: VehicleParams, dt_s: float, lag_s: float = 0.0, forgetting: float = 1.0
+) -> DelayFit:
+    """Command, through a first-order lag of ``lag_s``, to yaw rate: samples
+    only while the EPS follows an active command."""
+    model, fit = YawModel(vehicle, dt_s), DelayFit(MAX_DELAY_STEPS, forgetting)
+    alpha = 1.0 if lag_s == 0 else 1.0 - math.exp(-dt_s / lag_s)
+    lagged = 0.0
+    for k in range(len(drive)):
+        c = drive.command_rad[k] if drive.active[k] else drive.eps_angle_rad[k]
+        lagged += alpha * ((0.0 if math.isnan(c) else float(c)) - lagged)
+        fit.push_regressor(model.step(lagged, float(drive.speed_mps[k])))
+        # The response counts once the window of every candidate delay was steered.
+        lo = max(k - MAX_DELAY_STEPS, 0)
+        if drive.active[lo : k + 1].all():
+            fit.add(float(drive.yaw_rps[k]))
+        else:
+            fit.skip()
+    return fit
+
+
+def best_actuator_fit(
+    drive: Drive, vehicle: VehicleParams, dt_s: float
+) -> tuple[DelayFit, DelayEstimate | None, float]:
+    """The dead time and lag of :data:`LAG_GRID_S` that explain the yaw rate best."""
+    best: tuple[DelayFit, DelayEstimate | None, float] | None = None
+    for lag in LAG_GRID_S:
+        fit = actuator_fit(drive, vehicle, dt_s, lag)
+        est = fit.estimate()
+        if best is None or (est is not None and (best[1] is None or est.r2 > best[1].r2)):
+            best = (fit, est, lag)
+    return best
+
+
+def camera_fit(drive: Drive, dt_s: float, forgetting: float = 1.0) -> DelayFit:
+    """Integrated yaw rate against the camera's heading, over windows of :data:`CAMERA_WINDOW`."""
+    r, v, kappa = drive.yaw_rps, drive.speed_mps, drive.curvature_1pm
+    yaw_int = np.concatenate([[0.0], np.cumsum(0.5 * (r[1:] + r[:-1]) * dt_s)])
+    road = v * kappa
+    road_int = np.concatenate([[0.0], np.cumsum(0.5 * (road[1:] + road[:-1]) * dt_s)])
+    z = road_int - drive.heading_rad
+    fit = DelayFit(MAX_DELAY_STEPS, forgetting)
+    n = CAMERA_WINDOW
+    for k in range(n, len(drive)):
+        fit.push_regressor(float(yaw_int[k] - yaw_int[k - n]))
+        fit.add(float(z[k] - z[k - n]))
+    return fit
+
+
+@dataclass(frozen=True)
+class SteadyFit:
+    understeer: float  #: K_us, rad s^2/m
+    understeer_ci: float  #: half-width of its 95 % interval
+    offset_rad: float  #: the wheel stands this far left of the angle reported
+    offset_ci: float
+    samples: int
+    lat_accel_span: float
+
+
+def steady_fit(drive: Drive, vehicle: VehicleParams, dt_s: float) -> SteadyFit | None:
+    """``delta - l r / V = K_us V r - offset`` over the quasi-steady moments (None: too few)."""
+    n = max(int(round(STEADY_S / dt_s)), 2)
+    r, delta, v = drive.yaw_rps, drive.eps_angle_rad, drive.speed_mps
+    if len(drive) < n:
+        return None
+    windows = np.lib.stride_tricks.sliding_window_view
+    steady = (np.ptp(windows(r, n), axis=1) < STEADY_YAW_RPS) & (np.ptp(windows(delta, n), axis=1) < STEADY_STEER_RAD)
+    steady &= np.min(windows(v, n), axis=1) > 5.0
+    idx = np.flatnonzero(steady) + n - 1
+    if len(idx) < MIN_STEADY_SAMPLES:
+        return None
+    ay = v[idx] * r[idx]
+    y = delta[idx] - vehicle.wheelbase_m * r[idx] / v[idx]
+    span = float(np.ptp(ay))
+    if span < MIN_LAT_ACCEL_SPAN:
+        return None
+    x = np.column_stack([ay, -np.ones(len(idx))])
+    coef, *_ = np.linalg.lstsq(x, y, rcond=None)
+    resid = y - x @ coef
+    dof = max(len(idx) / SAMPLES_PER_STEADY - 2, 1.0)
+    sigma2 = float(resid @ resid) / max(len(idx) - 2, 1)
+    cov = sigma2 * np.linalg.inv(x.T @ x) * (len(idx) / (dof + 2))
+    half = 1.96 * np.sqrt(np.diag(cov))
+    return SteadyFit(float(coef[0]), float(half[0]), float(coef[1]), float(half[1]), len(idx), span)
+
+
+SAMPLES_PER_STEADY = 50  #: steady samples are one moment for half a second: counted as that many
+
+
+@dataclass(frozen=True)
+class Identified:
+    drive_s: float
+    steered_s: float
+    speed_mps: float  #: mean while steered
+    actuator: DelayEstimate | None  #: the dead time, beside the lag
+    actuator_lag_s: float
+    camera: DelayEstimate | None
+    yaw_gain: float | None  #: the car's yaw response over the configured vehicle's
+    yaw_gain_ci: float | None
+    offset_rad: float | None  #: from the actuator fit's intercept
+    steady: SteadyFit | None
+    problems: tuple[str, ...]  #: why a figure could not be had
+    dt_s: float = 0.01
+
+    @property
+    def actuator_latency_steps(self) -> int | None:
+        """Dead time plus lag in periods, as ``actuator_latency_steps`` counts them."""
+        if self.actuator is None:
+            return None
+        return self.actuator.delay_steps + int(round(self.actuator_lag_s / self.dt_s))
+
+    def as_dict(self) -> dict:
+        def delay(e: DelayEstimate | None, dt: float = 0.01) -> dict | None:
+            if e is None:
+                return None
+            return {
+                "steps": e.delay_steps,
+                "ms": round(e.delay_steps * dt * 1e3, 3),
+                "interval_steps": [e.low_steps, e.high_steps],
+                "r2": e.r2,
+                "excitation": e.regressor_std,
+                "gain": e.gain,
+            }
+
+        return {
+            "drive_s": self.drive_s,
+            "steered_s": self.steered_s,
+            "mean_speed_mps": self.speed_mps,
+            "actuator_latency": None
+            if self.actuator is None
+            else {
+                **delay(self.actuator, self.dt_s),
+                "interval_steps": None,
+                "dead_time_steps": self.actuator.delay_steps,
+                "dead_time_interval_steps": [self.actuator.low_steps, self.actuator.high_steps],
+                "lag_s": self.actuator_lag_s,
+                "steps": self.actuator_latency_steps,
+                "ms": round(self.actuator_latency_steps * self.dt_s * 1e3, 3),
+            },
+            "camera_latency": delay(self.camera, self.dt_s),
+            "yaw_gain": self.yaw_gain,
+            "yaw_gain_ci95": self.yaw_gain_ci,
+            "steer_offset_rad": self.offset_rad,
+            "steady_state": None
+            if self.steady is None
+            else {
+                "understeer_rad_s2_per_m": self.steady.understeer,
+                "understeer_ci95": self.steady.understeer_ci,
+                "steer_offset_rad": self.steady.offset_rad,
+                "steer_offset_ci95": self.steady.offset_ci,
+                "samples": self.steady.samples,
+                "lat_accel_span_mps2": self.steady.lat_accel_span,
+            },
+            "problems": list(self.problems),
+        }
+
+
+def identify(drive: Drive, vehicle: VehicleParams, dt_s: float) -> Identified:
+    problems = []
+    steered_s = float(drive.active.sum()) * dt_s
+    act_fit, act, lag_s = best_actuator_fit(drive, vehicle, dt_s)
+    if steered_s < MIN_SECONDS or act is None:
+        problems.append(
+            f"the controller steered for {steered_s:.1f} s: the actuator's latency needs at least {MIN_SECONDS:g} s "
+            "of active steering"
+        )
+        act = None
+    elif act.regressor_std < MIN_YAW_STD_RPS or act.r2 < MIN_R2:
+        problems.append(
+            f"the steering moved the yaw rate by {act.regressor_std:.4f} rad/s (std; at least {MIN_YAW_STD_RPS:g}) "
+            f"and explained {100 * max(act.r2, 0):.0f} % of it: the actuator's latency needs steering that turns "
+            "the car (lane changes, bends)"
+        )
+        act = None
+    cam = camera_fit(drive, dt_s).estimate() if len(drive) > CAMERA_WINDOW + MAX_DELAY_STEPS + 2 else None
+    if cam is None or len(drive) * dt_s < MIN_SECONDS:
+        problems.append(f"the drive is {len(drive) * dt_s:.1f} s long: the camera's latency needs {MIN_SECONDS:g} s")
+        cam = None
+    elif cam.regressor_std < MIN_HEADING_STD_RAD:
+        problems.append(
+            f"the car's heading changed by {cam.regressor_std:.4f} rad over {CAMERA_WINDOW * dt_s:g} s windows (std; "
+            f"at least {MIN_HEADING_STD_RAD:g}): the camera's latency needs the car to turn"
+        )
+        cam = None
+    elif cam.r2 < MIN_R2:
+        problems.append(
+            f"the camera's heading followed the yaw rate by {100 * max(cam.r2, 0):.0f} % (at least "
+            f"{100 * MIN_R2:.0f}): a lane lost, a camera that does not see the road, or a drive off the lane"
+        )
+        cam = None
+    speed = float(np.mean(drive.speed_mps[drive.active])) if drive.active.any() else float(np.mean(drive.speed_mps))
+    yaw_gain = yaw_ci = offset = None
+    if act is not None:
+        w = act_fit.w[act.delay_steps]
+        var_x = act.regressor_std**2
+        mse = (1.0 - act.r2) * float(act_fit.syy[0] / act_fit.w[0] - (act_fit.sy[0] / act_fit.w[0]) ** 2)
+        yaw_gain = act.gain
+        yaw_ci = 1.96 * math.sqrt(max(mse, 0.0) / (w * var_x) * 10)
+        offset = act.intercept / (act.gain * YawModel(vehicle, dt_s).steady_gain(speed)) if act.gain > 0 else None
+    steady = steady_fit(drive, vehicle, dt_s)
+    return Identified(float(len(drive) * dt_s), steered_s, speed, act, lag_s, cam, yaw_gain, yaw_ci, offset, steady,
+                      tuple(problems), dt_s)  # fmt: skip
+
+
+def toml_snippet(result: Identified, vehicle: VehicleParams) -> str:
+    """``[estimator]`` (and ``[vehicle]``, when the steady fit allows) for the configuration file."""
+    lines = ["# hil identify: the car's latencies and understeer, from a log (docs: README, Identification)"]
+    est = []
+    if result.camera is not None:
+        est.append(f"camera_latency_steps = {result.camera.delay_steps}")
+    if result.actuator is not None:
+        est.append(f"actuator_latency_steps = {result.actuator_latency_steps}")
+    if est:
+        lines += ["[estimator]", *est]
+    cr = _rear_stiffness_for(vehicle, result.steady.understeer) if result.steady is not None else None
+    if cr is not None:
+        lines += [
+            "",
+            "[vehicle]  # the configured car with the rear stiffness that gives the understeer measured",
+            f"mass_kg = {vehicle.mass_kg:g}",
+            f"yaw_inertia_kgm2 = {vehicle.yaw_inertia_kgm2:g}",
+            f"lf_m = {vehicle.lf_m:g}",
+            f"lr_m = {vehicle.lr_m:g}",
+            f"cf_n_per_rad = {vehicle.cf_n_per_rad:g}",
+            f"cr_n_per_rad = {cr:.0f}",
+        ]
+    return "\n".join(lines) + "\n"
+
+
+def _rear_stiffness_for(vehicle: VehicleParams, understeer: float) -> float | None:
+    """The rear cornering stiffness (per tyre) that, with the front one kept,
+    gives ``understeer`` (one equation, one unknown); None if no stiffness
+    within the configuration's bounds does."""
+    p = vehicle
+    denom = p.lr_m / (2 * p.cf_n_per_rad) - understeer * p.wheelbase_m / p.mass_kg
+    if denom <= 0:
+        return None
+    cr = p.lf_m / (2 * denom)
+    bound = VEHICLE_BOUNDS["cr_n_per_rad"]
+    return cr if bound.lo <= cr <= bound.hi else None
+
+
+def format_report(result: Identified, dt_s: float) -> str:
+    def delay(name: str, e: DelayEstimate | None) -> str:
+        if e is None:
+            return f"{name:<18} not identified"
+        ms = 1e3 * dt_s
+        return (
+            f"{name:<18} {e.delay_steps:3d} periods = {e.delay_steps * ms:5.0f} ms  (95 %: {e.low_steps * ms:.0f}-"
+            f"{e.high_steps * ms:.0f} ms; fit explains {100 * e.r2:.1f} %, excitation {e.regressor_std:.4f})"
+        )
+
+    lines = [
+        f"drive {result.drive_s:.1f} s, steered {result.steered_s:.1f} s, mean speed {result.speed_mps:.1f} m/s",
+        delay("camera latency", result.camera),
+    ]
+    if result.actuator is None:
+        lines.append(delay("actuator latency", None))
+    else:
+        a, ms = result.actuator, 1e3 * dt_s
+        lines.append(
+            f"{'actuator latency':<18} {result.actuator_latency_steps:3d} periods = "
+            f"{result.actuator_latency_steps * ms:5.0f} ms  (dead time {a.delay_steps * ms:.0f} ms, 95 %: "
+            f"{a.low_steps * ms:.0f}-{a.high_steps * ms:.0f}; lag {1e3 * result.actuator_lag_s:.0f} ms; fit "
+            f"explains {100 * a.r2:.1f} %, excitation {a.regressor_std:.4f})"
+        )
+    if result.yaw_gain is not None:
+        lines.append(
+            f"{'yaw gain':<18} {result.yaw_gain:.3f} x the configured car's  (95 %: +-{result.yaw_gain_ci:.3f})"
+        )
+    if result.offset_rad is not None:
+        lines.append(
+            f"{'steering offset':<18} {math.degrees(result.offset_rad):+.3f} deg (from the yaw rate's offset; "
+            "an IMU bias adds to it)"
+        )
+    if result.steady is not None:
+        s = result.steady
+        lines.append(
+            f"{'understeer':<18} {s.understeer:.5f} rad s^2/m (95 %: +-{s.understeer_ci:.5f}); offset "
+            f"{math.degrees(s.offset_rad):+.3f} deg (+-{math.degrees(s.offset_ci):.3f}), {s.samples} steady samples "
+            f"over {s.lat_accel_span:.1f} m/s^2"
+        )
+    else:
+        lines.append(f"{'understeer':<18} not identified (needs steady cornering over {MIN_LAT_ACCEL_SPAN:g} m/s^2)")
+    lines += [f"note: {p}" for p in result.problems]
+    return "\n".join(lines)
