@@ -181,6 +181,21 @@ BUILTIN: dict[str, Scenario] = {
         imu=ImuParams(yaw_rate_noise_rps=0.001, yaw_rate_bias_rps=0.0005, lat_accel_noise_mps2=0.05),
         eps=ActuatorParams(tau_s=0.05, rate_limit_rps=0.5, dead_time_steps=1),
     ),
+    # A drive to identify the car from (hil identify): a minute at 20 m/s with
+    # two lane changes each way and a left and a right bend of 1.6 m/s^2,
+    # realistic sensors, a camera 100 ms late and an EPS of 50 ms dead time
+    # and 30 ms lag that the controller is not told of.
+    "identification": Scenario(
+        "identification",
+        duration_s=60.0,
+        road=(Segment(300.0, 0.0), Segment(300.0, 0.004), Segment(200.0, 0.0), Segment(300.0, -0.004),
+              Segment(2000.0, 0.0)),  # fmt: skip
+        speed=((0.0, 20.0),),
+        requests=(Request(5.0, LANE, 4.0), Request(15.0, 0.0, 4.0), Request(40.0, -LANE, 5.0), Request(50.0, 0.0, 4.0)),
+        camera=CameraParams(latency_steps=10, lat_offset_noise_m=0.005, heading_noise_rad=0.0005),
+        imu=ImuParams(yaw_rate_noise_rps=0.001, yaw_rate_bias_rps=0.002, lat_accel_noise_mps2=0.05),
+        eps=ActuatorParams(tau_s=0.03, rate_limit_rps=0.5, dead_time_steps=5),
+    ),
     # Speed from 30 down to 15 and back to 25 m/s through a gentle bend, then a
     # lane change on the straight: exercises the speed schedule of the
     # controller. (A lane change inside the bend would need more than the

@@ -104,7 +104,8 @@ class DelayFit:
             arr *= lam
 
     def estimate(self) -> DelayEstimate | None:
-        """The best delay and its interval; None before two samples at every delay."""
+        """The best delay and its interval; None before two samples at every
+        delay, or while the regressor has not moved."""
         w = self.w
         if not (w > 1.0).all():
             return None
@@ -116,6 +117,8 @@ class DelayFit:
             gain = np.where(var_x > 0, cov / var_x, 0.0)
             mse = np.where(var_x > 0, np.maximum(self.syy / w - my * my - cov * gain, 0.0), np.inf)
         best = int(np.argmin(mse))
+        if not math.isfinite(float(mse[best])):
+            return None  # the regressor never moved: no delay explains anything
         floor = max(float(mse[best]), 1e-30)
         n_eff = float(w[best]) / SAMPLES_PER_INDEPENDENT
         with np.errstate(divide="ignore"):

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.control.delay_fit import DelayEstimate, DelayFit, YawModel
+from hil.control.delay_fit import SAMPLES_PER_INDEPENDENT, DelayEstimate, DelayFit, YawModel
 from hil.control.estimator import ESTIMATOR_BOUNDS
 from hil.control.vehicle import VEHICLE_BOUNDS, VehicleParams
 from hil.errors import UserError, check_interrupted
@@ -139,9 +139,38 @@ def best_actuator_fit(
     drive: Drive, vehicle: VehicleParams, dt_s: float
 ) -> tuple[DelayFit, DelayEstimate | None, float]:
     """The dead time and lag of :data:`LAG_GRID_S` that explain the yaw rate best."""
+    return _best(lambda lag: actuator_fit(drive, vehicle, dt_s, lag))
+
+
+def eps_fit(drive: Drive, dt_s: float, lag_s: float) -> DelayFit:
+    """Command, through a first-order lag, to the angle EPS_STATUS reports: the
+    actuator alone, whatever the car. The angle a period reports is the one
+    the EPS reached over the period before (the command's effect over
+    ``[k, k + 1)`` is seen at ``k + 1``), so the regressor of a period is
+    pushed after its response."""
+    fit = DelayFit(MAX_DELAY_STEPS)
+    alpha = 1.0 if lag_s == 0 else 1.0 - math.exp(-dt_s / lag_s)
+    lagged = 0.0
+    for k in range(len(drive)):
+        lo = max(k - MAX_DELAY_STEPS - 1, 0)
+        if drive.active[lo : k + 1].all():
+            fit.add(float(drive.eps_angle_rad[k]))
+        else:
+            fit.skip()
+        c = drive.command_rad[k] if drive.active[k] else drive.eps_angle_rad[k]
+        lagged += alpha * ((0.0 if math.isnan(c) else float(c)) - lagged)
+        fit.push_regressor(lagged)
+    return fit
+
+
+def best_eps_fit(drive: Drive, dt_s: float) -> tuple[DelayFit, DelayEstimate | None, float]:
+    return _best(lambda lag: eps_fit(drive, dt_s, lag))
+
+
+def _best(fit_for) -> tuple[DelayFit, DelayEstimate | None, float]:
     best: tuple[DelayFit, DelayEstimate | None, float] | None = None
     for lag in LAG_GRID_S:
-        fit = actuator_fit(drive, vehicle, dt_s, lag)
+        fit = fit_for(lag)
         est = fit.estimate()
         if best is None or (est is not None and (best[1] is None or est.r2 > best[1].r2)):
             best = (fit, est, lag)
@@ -208,52 +237,59 @@ class Identified:
     drive_s: float
     steered_s: float
     speed_mps: float  #: mean while steered
-    actuator: DelayEstimate | None  #: the dead time, beside the lag
+    actuator: DelayEstimate | None  #: command to the EPS's angle: the dead time, beside the lag
     actuator_lag_s: float
+    yaw: DelayEstimate | None  #: command to the yaw rate, through the configured vehicle
+    yaw_lag_s: float
     camera: DelayEstimate | None
     yaw_gain: float | None  #: the car's yaw response over the configured vehicle's
     yaw_gain_ci: float | None
-    offset_rad: float | None  #: from the actuator fit's intercept
+    offset_rad: float | None  #: from the yaw fit's intercept
     steady: SteadyFit | None
     problems: tuple[str, ...]  #: why a figure could not be had
+    notes: tuple[str, ...] = ()  #: what the user should know of a figure that was had
     dt_s: float = 0.01
+
+    def _steps(self, fit: DelayEstimate | None, lag_s: float) -> int | None:
+        return None if fit is None else fit.delay_steps + int(round(lag_s / self.dt_s))
 
     @property
     def actuator_latency_steps(self) -> int | None:
-        """Dead time plus lag in periods, as ``actuator_latency_steps`` counts them."""
-        if self.actuator is None:
-            return None
-        return self.actuator.delay_steps + int(round(self.actuator_lag_s / self.dt_s))
+        """Dead time plus lag in periods, as ``actuator_latency_steps`` counts them:
+        from the EPS's angle, or from the yaw rate where the angle does not tell."""
+        steps = self._steps(self.actuator, self.actuator_lag_s)
+        return steps if steps is not None else self._steps(self.yaw, self.yaw_lag_s)
+
+    @property
+    def yaw_latency_steps(self) -> int | None:
+        return self._steps(self.yaw, self.yaw_lag_s)
 
     def as_dict(self) -> dict:
-        def delay(e: DelayEstimate | None, dt: float = 0.01) -> dict | None:
+        def delay(e: DelayEstimate | None, lag_s: float | None = None) -> dict | None:
             if e is None:
                 return None
-            return {
+            out = {
                 "steps": e.delay_steps,
-                "ms": round(e.delay_steps * dt * 1e3, 3),
                 "interval_steps": [e.low_steps, e.high_steps],
                 "r2": e.r2,
                 "excitation": e.regressor_std,
                 "gain": e.gain,
             }
+            if lag_s is not None:
+                total = e.delay_steps + int(round(lag_s / self.dt_s))
+                out = {"dead_time_" + k if k in ("steps", "interval_steps") else k: v for k, v in out.items()}
+                out.update(lag_s=lag_s, steps=total)
+            out["ms"] = round(out["steps"] * self.dt_s * 1e3, 3)
+            return out
 
         return {
             "drive_s": self.drive_s,
             "steered_s": self.steered_s,
             "mean_speed_mps": self.speed_mps,
-            "actuator_latency": None
-            if self.actuator is None
-            else {
-                **delay(self.actuator, self.dt_s),
-                "interval_steps": None,
-                "dead_time_steps": self.actuator.delay_steps,
-                "dead_time_interval_steps": [self.actuator.low_steps, self.actuator.high_steps],
-                "lag_s": self.actuator_lag_s,
-                "steps": self.actuator_latency_steps,
-                "ms": round(self.actuator_latency_steps * self.dt_s * 1e3, 3),
-            },
-            "camera_latency": delay(self.camera, self.dt_s),
+            "camera_latency": delay(self.camera),
+            "actuator_latency": delay(self.actuator, self.actuator_lag_s),
+            "actuator_latency_steps": self.actuator_latency_steps,
+            "yaw_response_latency": delay(self.yaw, self.yaw_lag_s),
             "yaw_gain": self.yaw_gain,
             "yaw_gain_ci95": self.yaw_gain_ci,
             "steer_offset_rad": self.offset_rad,
@@ -268,24 +304,38 @@ class Identified:
                 "lat_accel_span_mps2": self.steady.lat_accel_span,
             },
             "problems": list(self.problems),
+            "notes": list(self.notes),
         }
 
 
+#: The EPS's angle explains its command this well, or it is not a measured angle.
+MIN_EPS_R2 = 0.95
+
+
 def identify(drive: Drive, vehicle: VehicleParams, dt_s: float) -> Identified:
-    problems = []
+    problems, notes = [], []
     steered_s = float(drive.active.sum()) * dt_s
-    act_fit, act, lag_s = best_actuator_fit(drive, vehicle, dt_s)
-    if steered_s < MIN_SECONDS or act is None:
+    act_fit, act, lag_s = best_eps_fit(drive, dt_s)
+    yaw_fit, yaw, yaw_lag_s = best_actuator_fit(drive, vehicle, dt_s)
+    if steered_s < MIN_SECONDS:
         problems.append(
             f"the controller steered for {steered_s:.1f} s: the actuator's latency needs at least {MIN_SECONDS:g} s "
             "of active steering"
         )
-        act = None
-    elif act.regressor_std < MIN_YAW_STD_RPS or act.r2 < MIN_R2:
+        act = yaw = None
+    elif yaw is None or yaw.regressor_std < MIN_YAW_STD_RPS or yaw.r2 < MIN_R2:
+        moved = 0.0 if yaw is None else yaw.regressor_std
+        explained = 0.0 if yaw is None else max(yaw.r2, 0.0)
         problems.append(
-            f"the steering moved the yaw rate by {act.regressor_std:.4f} rad/s (std; at least {MIN_YAW_STD_RPS:g}) "
-            f"and explained {100 * max(act.r2, 0):.0f} % of it: the actuator's latency needs steering that turns "
+            f"the steering moved the yaw rate by {moved:.4f} rad/s (std; at least {MIN_YAW_STD_RPS:g}) "
+            f"and explained {100 * explained:.0f} % of it: the actuator's latency needs steering that turns "
             "the car (lane changes, bends)"
+        )
+        act = yaw = None
+    elif act is None or act.r2 < MIN_EPS_R2:
+        notes.append(
+            "EPS_STATUS's angle does not follow the commands (a column angle, or none): the actuator's latency is "
+            "the yaw rate's, which counts the car's own dynamics against the configured vehicle's"
         )
         act = None
     cam = camera_fit(drive, dt_s).estimate() if len(drive) > CAMERA_WINDOW + MAX_DELAY_STEPS + 2 else None
@@ -306,16 +356,18 @@ def identify(drive: Drive, vehicle: VehicleParams, dt_s: float) -> Identified:
         cam = None
     speed = float(np.mean(drive.speed_mps[drive.active])) if drive.active.any() else float(np.mean(drive.speed_mps))
     yaw_gain = yaw_ci = offset = None
-    if act is not None:
-        w = act_fit.w[act.delay_steps]
-        var_x = act.regressor_std**2
-        mse = (1.0 - act.r2) * float(act_fit.syy[0] / act_fit.w[0] - (act_fit.sy[0] / act_fit.w[0]) ** 2)
-        yaw_gain = act.gain
-        yaw_ci = 1.96 * math.sqrt(max(mse, 0.0) / (w * var_x) * 10)
-        offset = act.intercept / (act.gain * YawModel(vehicle, dt_s).steady_gain(speed)) if act.gain > 0 else None
+    if yaw is not None:
+        w = yaw_fit.w[yaw.delay_steps]
+        var_y = float(yaw_fit.syy[0] / yaw_fit.w[0] - (yaw_fit.sy[0] / yaw_fit.w[0]) ** 2)
+        mse = (1.0 - yaw.r2) * var_y
+        yaw_gain = yaw.gain
+        yaw_ci = 1.96 * math.sqrt(max(mse, 0.0) / (w * yaw.regressor_std**2) * SAMPLES_PER_INDEPENDENT)
+        offset = yaw.intercept / (yaw.gain * YawModel(vehicle, dt_s).steady_gain(speed)) if yaw.gain > 0 else None
     steady = steady_fit(drive, vehicle, dt_s)
-    return Identified(float(len(drive) * dt_s), steered_s, speed, act, lag_s, cam, yaw_gain, yaw_ci, offset, steady,
-                      tuple(problems), dt_s)  # fmt: skip
+    return Identified(
+        float(len(drive) * dt_s), steered_s, speed, act, lag_s, yaw, yaw_lag_s, cam, yaw_gain, yaw_ci, offset,
+        steady, tuple(problems), tuple(notes), dt_s,
+    )  # fmt: skip
 
 
 def toml_snippet(result: Identified, vehicle: VehicleParams) -> str:
@@ -370,15 +422,23 @@ def format_report(result: Identified, dt_s: float) -> str:
         f"drive {result.drive_s:.1f} s, steered {result.steered_s:.1f} s, mean speed {result.speed_mps:.1f} m/s",
         delay("camera latency", result.camera),
     ]
-    if result.actuator is None:
+    ms = 1e3 * dt_s
+    if result.actuator_latency_steps is None:
         lines.append(delay("actuator latency", None))
     else:
-        a, ms = result.actuator, 1e3 * dt_s
+        a = result.actuator if result.actuator is not None else result.yaw
+        lag = result.actuator_lag_s if result.actuator is not None else result.yaw_lag_s
+        source = "EPS_STATUS's angle" if result.actuator is not None else "the yaw rate"
         lines.append(
             f"{'actuator latency':<18} {result.actuator_latency_steps:3d} periods = "
             f"{result.actuator_latency_steps * ms:5.0f} ms  (dead time {a.delay_steps * ms:.0f} ms, 95 %: "
-            f"{a.low_steps * ms:.0f}-{a.high_steps * ms:.0f}; lag {1e3 * result.actuator_lag_s:.0f} ms; fit "
-            f"explains {100 * a.r2:.1f} %, excitation {a.regressor_std:.4f})"
+            f"{a.low_steps * ms:.0f}-{a.high_steps * ms:.0f}, and lag {1e3 * lag:.0f} ms, from {source}; fit "
+            f"explains {100 * a.r2:.2f} %)"
+        )
+    if result.yaw is not None:
+        lines.append(
+            f"{'yaw response':<18} {result.yaw_latency_steps:3d} periods = {result.yaw_latency_steps * ms:5.0f} ms "
+            f"after the command, through the configured vehicle (fit explains {100 * result.yaw.r2:.2f} %)"
         )
     if result.yaw_gain is not None:
         lines.append(
@@ -398,5 +458,5 @@ def format_report(result: Identified, dt_s: float) -> str:
         )
     else:
         lines.append(f"{'understeer':<18} not identified (needs steady cornering over {MIN_LAT_ACCEL_SPAN:g} m/s^2)")
-    lines += [f"note: {p}" for p in result.problems]
+    lines += [f"note: {p}" for p in (*result.notes, *result.problems)]
     return "\n".join(lines)
