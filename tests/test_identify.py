@@ -136,7 +136,7 @@ def test_the_delay_fit_finds_a_delay_made_by_hand(delay, noise):
     assert est.gain == pytest.approx(1.7, rel=0.02) and est.intercept == pytest.approx(0.3, abs=0.02)
 
 
-def test_the_delay_fit_forgets_and_skips():
+def test_the_delay_fit_forgets_and_freezes():
     fit = DelayFit(5, forgetting=0.99)
     assert fit.estimate() is None  # nothing yet
     rng = np.random.default_rng(1)
@@ -147,8 +147,8 @@ def test_the_delay_fit_forgets_and_skips():
         fit.add(xs[k - d] if k >= d else 0.0)
     assert fit.estimate().delay_steps == 4
     w = fit.w.copy()
-    fit.skip()
-    assert np.allclose(fit.w, 0.99 * w)
+    fit.freeze()  # a period not used changes nothing: what was learnt stays
+    assert np.array_equal(fit.w, w)
     with pytest.raises(ValueError, match="forgetting"):
         DelayFit(5, forgetting=1.5)
 

@@ -45,6 +45,10 @@ FIGURES: dict[str, Figure] = {
     "max_safe_command_latency_s": Figure("float", "s", "slowest safe command after a fault (inf: none came)"),
     "max_recovery_s": Figure("float", "s", "slowest return to ACTIVE after a fault ended (inf: none)"),
     "steps": Figure("int", "", "plant steps simulated"),
+    # told = "identified": what hil identify found on the car's identification drive
+    "identified_camera_steps": Figure("float", "periods", "camera latency identified (told = identified)"),
+    "identified_actuator_steps": Figure("float", "periods", "actuator latency identified (told = identified)"),
+    "identified_yaw_gain": Figure("float", "", "yaw gain identified, over the configured car's (told = identified)"),
     "deadline_misses": Figure("int", "", "cycles over the deadline (lock-step: counted, not enforced)", False),
     "cycle_us_p50": Figure("float", "us", "median cycle time the controller reported", False),
     "cycle_us_p99": Figure("float", "us", "99th percentile cycle time", False),

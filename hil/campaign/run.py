@@ -36,6 +36,9 @@ def run_one(spec: RunSpec) -> dict:
 def _closed_loop(spec: RunSpec) -> tuple[str, str, dict]:
     scenario = scenario_from_dict(spec.scenario, spec.scenario["name"])
     config = config_from_dict(tomllib.loads(spec.controller))
+    identified = {}
+    if spec.told == "identified":
+        config, identified = identified_config(scenario, config, f"sweep-id-{spec.key}-{uuid.uuid4().hex[:8]}")
     stop = threading.Event()
     timer = threading.Timer(spec.time_limit_s, stop.set)
     timer.daemon = True
@@ -52,11 +55,57 @@ def _closed_loop(spec: RunSpec) -> tuple[str, str, dict]:
         )
     finally:
         timer.cancel()
-    figures = figures_of(summary, emulator.record, emulator.k)
+    figures = {**figures_of(summary, emulator.record, emulator.k), **identified}
     if stop.is_set() and not emulator.done:
         done = f"{emulator.k} of {emulator.n_steps} steps"
         return TIMEOUT, f"passed its time limit of {spec.time_limit_s:g} s after {done}", figures
     return OK, "", figures
+
+
+def identified_config(scenario, config, channel: str):
+    """``config`` with the latencies ``hil identify`` finds on a log of the
+    identification drive of ``scenario``'s car (its plant, vehicle, scale,
+    sensors and EPS), steered by ``config``; and the figures of that. Where
+    the drive cannot give a latency, ``config``'s stays."""
+    import tempfile
+    from dataclasses import replace
+    from pathlib import Path
+
+    from hil.tools.identify import identify, read_drive
+    from plant.scenario import BUILTIN
+
+    drive = replace(
+        BUILTIN["identification"],
+        name=f"{scenario.name}-identification",
+        model=scenario.model,
+        vehicle=scenario.vehicle,
+        vehicle_scale=scenario.vehicle_scale,
+        lookahead_m=scenario.lookahead_m,
+        camera=scenario.camera,
+        imu=scenario.imu,
+        eps=scenario.eps,
+        seed=scenario.seed + 1,
+    )
+    with tempfile.TemporaryDirectory(prefix="hil-identify-") as work:
+        log = Path(work) / "drive.log"
+        run_pair(drive, channel, keep_series=False, log_path=log, config=config)
+        result = identify(read_drive(log, config_matrix(config)), config.vehicle, config.timing.period_ms / 1e3)
+    est = config.estimator
+    camera = result.camera.delay_steps if result.camera is not None else est.camera_latency_steps
+    actuator = result.actuator_latency_steps
+    actuator = actuator if actuator is not None else est.actuator_latency_steps
+    config = replace(config, estimator=replace(est, camera_latency_steps=camera, actuator_latency_steps=actuator))
+    return config, {
+        "identified_camera_steps": float(camera),
+        "identified_actuator_steps": float(actuator),
+        "identified_yaw_gain": float("nan") if result.yaw_gain is None else result.yaw_gain,
+    }
+
+
+def config_matrix(config):
+    from hil.wire.matrix import CanMatrix
+
+    return CanMatrix(config.dbc)
 
 
 def _empty(spec: RunSpec) -> tuple[str, str, dict]:

@@ -8,6 +8,8 @@ an hour in.
     time_limit_s = 120          # per run; a run past it is a row with its error
     seed = 1                    # of the random axes
     run = "closed_loop"         # or "empty": no simulation, for the engine's own cost
+    told = "truth"              # what the controller is told of the plant: "truth", "nothing", "identified"
+                                # (also an axis: told = ["truth", "nothing"])
 
     [scenario]                  # `base` = a built-in name or a scenario file, then any scenario key
     base = "lane_change"
@@ -35,9 +37,14 @@ dotted, with ``[i]`` for an element of a list (``road``, ``speed``,
 ``requests``, ``faults``). An axis named without a dot is a variable: it sets
 no key itself, and the ``[derived]`` keys are computed from the variables, so
 that one key can follow another (a bend's curvature from the speed and the
-lateral acceleration it should ask for). The controller starts from what ``hil demo`` gives
-the scenario (its vehicle, look-ahead and latencies); the ``[controller]``
-table and the controller axes go on top of that.
+lateral acceleration it should ask for). What the controller starts from is
+``told``: ``"truth"`` (the default) what ``hil demo`` gives the scenario (its
+vehicle, look-ahead and latencies: the easy case, the reference); ``"nothing"``
+the default configuration, as a user who knows nothing of the car has it;
+``"identified"`` the default configuration with what ``hil identify`` finds
+on a log of the identification drive (plant scenario ``identification``)
+on the same car, driven first in the same run. The ``[controller]`` table and
+the controller axes go on top of that.
 """
 
 from __future__ import annotations
@@ -63,11 +70,15 @@ from plant.faults import parse_fault
 from plant.scenario import load_scenario, scenario_from_dict, scenario_to_dict
 
 RUN_KINDS = ("closed_loop", "empty")
+#: What the controller is told of the plant (see the module's docstring).
+TOLD = ("truth", "nothing", "identified")
 #: A product past this is a typo, not a campaign: each run resolved takes about
 #: 3.5 KB and 0.5 ms before the first starts (README, "Campaigns").
 MAX_RUNS = 1_000_000
 MAX_TIME_LIMIT_S = 86_400.0
-_TOP = {"name", "time_limit_s", "seed", "run", "scenario", "controller", "axes", "derived", "criteria"}
+#: Axes that are neither a key nor a variable: the faults of a run, what its controller is told.
+_SPECIAL_AXES = ("faults", "told")
+_TOP = {"name", "time_limit_s", "seed", "run", "told", "scenario", "controller", "axes", "derived", "criteria"}
 _FUNCTIONS = {"sqrt": math.sqrt, "min": min, "max": max, "abs": abs, "round": round}
 _RANGE = {"start", "stop", "step", "num"}
 _SAMPLES = {"low", "high", "samples"}
@@ -122,6 +133,7 @@ class RunSpec:
     controller: str  #: the configuration file's text (dump_config)
     kind: str
     time_limit_s: float
+    told: str = "truth"  #: "identified": the worker identifies the car first, on top of ``controller``
 
 
 @dataclass(frozen=True)
@@ -135,6 +147,7 @@ class Campaign:
     axes: tuple[Axis, ...]
     derived: dict  #: path -> expression of the variables
     criteria: tuple[Criterion, ...]
+    told: str = "truth"
     source: str = field(default="", compare=False)  #: the file's text, kept with the results
     base_dir: Path = field(default=Path("."), compare=False)  #: where its relative paths start
 
@@ -158,6 +171,7 @@ class Campaign:
         where = ", ".join(f"{p} = {_show(v)}" for p, v in values.items()) or "the base"
         variables = {p: v for p, v in values.items() if _is_variable(p)}
         settings = {p: v for p, v in values.items() if not _is_variable(p)}
+        told_here = settings.pop("told", self.told)
         for path, expression in self.derived.items():
             settings[path] = _evaluate(path, expression, variables, where)
         for path, value in settings.items():
@@ -171,19 +185,24 @@ class Campaign:
         except ConfigError as err:
             raise ConfigError(f"scenario at {where}: {err}") from None
         resolved = scenario_to_dict(scenario)
-        s_key = json.dumps(resolved, sort_keys=True)
-        if s_key not in derived:
-            derived[s_key] = tomllib.loads(dump_config(controller_config_for(scenario)))
-        doc = deep_merge(deep_merge(derived[s_key], self.controller), controller_doc)
+        if told_here == "truth":
+            s_key = json.dumps(resolved, sort_keys=True)
+            if s_key not in derived:
+                derived[s_key] = tomllib.loads(dump_config(controller_config_for(scenario)))
+            told = derived[s_key]
+        else:
+            told = {}  # the defaults: the plant's truth hidden
+        doc = deep_merge(deep_merge(told, self.controller), controller_doc)
         try:
             config = config_from_dict(doc)
         except ConfigError as err:
             raise ConfigError(f"controller at {where}: {err}") from None
         text = dump_config(config)
-        digest = hashlib.sha256(
-            json.dumps({"scenario": resolved, "controller": text, "version": version, "run": self.kind}).encode()
-        ).hexdigest()[:16]
-        return RunSpec(index, digest, values, resolved, text, self.kind, self.time_limit_s)
+        what = {"scenario": resolved, "controller": text, "version": version, "run": self.kind}
+        if told_here != "truth":  # the keys of earlier campaigns stay as they were
+            what["told"] = told_here
+        digest = hashlib.sha256(json.dumps(what).encode()).hexdigest()[:16]
+        return RunSpec(index, digest, values, resolved, text, self.kind, self.time_limit_s, told_here)
 
 
 def package_version() -> str:
@@ -217,13 +236,16 @@ def campaign_from_dict(doc: dict, base_dir: Path = Path("."), default_name: str 
     kind = doc.get("run", "closed_loop")
     if kind not in RUN_KINDS:
         raise ConfigError(f"run must be one of {', '.join(RUN_KINDS)}, got {kind!r}")
+    told = doc.get("told", "truth")
+    if told not in TOLD:
+        raise ConfigError(f"told must be one of {', '.join(TOLD)}, got {told!r}")
     scenario = _base_scenario(_table(doc.get("scenario", {}), "scenario"), base_dir)
     controller = _base_controller(_table(doc.get("controller", {}), "controller"), base_dir)
     rng = np.random.default_rng(seed)
     axes = tuple(_axis(p, v, rng) for p, v in _flatten(_table(doc.get("axes", {}), "axes"), "").items())
     derived = _derived(_table(doc.get("derived", {}), "derived"), axes)
     criteria = tuple(_criterion(n, v) for n, v in _table(doc.get("criteria", {}), "criteria").items())
-    campaign = Campaign(name, time_limit_s, seed, kind, scenario, controller, axes, derived, criteria)
+    campaign = Campaign(name, time_limit_s, seed, kind, scenario, controller, axes, derived, criteria, told)
     if campaign.n_runs > MAX_RUNS:
         raise ConfigError(f"the axes make {campaign.n_runs} runs, more than {MAX_RUNS}")
     # Each value of each axis, the other axes at their first: an error names the axis and the value.
@@ -307,7 +329,7 @@ def _flatten(table: dict, prefix: str) -> dict:
 
 def _axis(path: str, spec, rng: np.random.Generator) -> Axis:
     where = f"axes.{path}"
-    if path != "faults" and not _is_variable(path):
+    if path not in _SPECIAL_AXES and not _is_variable(path):
         _split(path)  # names a scenario or controller key, well formed
     elif _is_variable(path) and not path.isidentifier():
         raise ConfigError(f"{where}: a variable's name is a plain identifier")
@@ -328,11 +350,15 @@ def _axis(path: str, spec, rng: np.random.Generator) -> Axis:
         )
     if not values:
         raise ConfigError(f"{where} has no values")
+    if path == "told":
+        for value in values:
+            if value not in TOLD:
+                raise ConfigError(f"{where}: each value must be one of {', '.join(TOLD)}, got {value!r}")
     return Axis(path, tuple(values))
 
 
 def _is_variable(path: str) -> bool:
-    return "." not in path and path != "faults"
+    return "." not in path and path not in _SPECIAL_AXES
 
 
 def _derived(table: dict, axes: tuple[Axis, ...]) -> dict:
@@ -341,7 +367,7 @@ def _derived(table: dict, axes: tuple[Axis, ...]) -> dict:
     for path, expression in table.items():
         if not isinstance(expression, str):
             raise ConfigError(f"derived.{path} must be an expression in a string, got {expression!r}")
-        if path == "faults" or _is_variable(path):
+        if path in _SPECIAL_AXES or _is_variable(path):
             raise ConfigError(f"derived.{path}: a derived key is a scenario. or controller. path")
         _split(path)
         if path in paths:

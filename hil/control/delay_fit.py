@@ -49,6 +49,7 @@ class DelayEstimate(NamedTuple):
     r2: float  #: share of the response's variance the fit explains at the best delay
     regressor_std: float  #: how much the regressor moved: the excitation
     samples: float  #: weight of the samples behind it
+    row: int = 0  #: which of the regressors fitted best
 
     @property
     def interval_width(self) -> int:
@@ -56,52 +57,55 @@ class DelayEstimate(NamedTuple):
 
 
 class DelayFit:
-    """``y(k) = g x(k - d) + c`` for every ``d`` in ``0..max_steps``, from running sums.
+    """``y(k) = g x_i(k - d) + c`` for every ``d`` in ``0..max_steps`` and every
+    regressor ``x_i`` (``rows`` of them: the same signal through different
+    filters, say), from running sums.
 
     ``forgetting`` in (0, 1]: each period's samples weigh that much less than
-    the next one's (1: a batch fit)."""
+    the next one's (1: a batch fit). A period that is not to be used
+    (:meth:`freeze`) changes nothing: while the car is not steered, what was
+    learnt stays."""
 
-    def __init__(self, max_steps: int, forgetting: float = 1.0) -> None:
+    def __init__(self, max_steps: int, forgetting: float = 1.0, rows: int = 1) -> None:
         if not 0.0 < forgetting <= 1.0:
             raise ValueError(f"forgetting must be in (0, 1], got {forgetting!r}")
         self.max_steps = int(max_steps)
         self.forgetting = float(forgetting)
-        n = self.max_steps + 1
-        self._x = np.zeros(n)  # _x[d] = x(k - d)
+        shape = (int(rows), self.max_steps + 1)
+        self._x = np.zeros(shape)  # _x[i, d] = x_i(k - d)
         self._seen = 0  # samples of x so far (a delay is usable once x(k - d) exists)
-        self.w = np.zeros(n)
-        self.sx = np.zeros(n)
-        self.sxx = np.zeros(n)
-        self.sxy = np.zeros(n)
-        self.sy = np.zeros(n)
-        self.syy = np.zeros(n)
+        self._valid = np.zeros(shape)
+        self.w = np.zeros(shape)
+        self.sx = np.zeros(shape)
+        self.sxx = np.zeros(shape)
+        self.sxy = np.zeros(shape)
+        self.sy = np.zeros(shape)
+        self.syy = np.zeros(shape)
 
-    def push_regressor(self, x: float) -> None:
-        """The regressor of this period, before :meth:`add` of its response."""
-        self._x = np.roll(self._x, 1)
-        self._x[0] = x
+    def push_regressor(self, x) -> None:
+        """The regressor(s) of this period, before :meth:`add` of its response."""
+        self._x[:, 1:] = self._x[:, :-1]
+        self._x[:, 0] = x
+        if self._seen <= self.max_steps:
+            self._valid[:, self._seen] = 1.0
         self._seen += 1
 
     def add(self, y: float) -> None:
         """The response of this period, explained by the regressors pushed so far."""
-        lam = self.forgetting
-        valid = np.arange(self.max_steps + 1) < self._seen
-        x = self._x
-        for arr in (self.w, self.sx, self.sxx, self.sxy, self.sy, self.syy):
-            arr *= lam
+        lam, valid, x = self.forgetting, self._valid, self._x
+        if lam != 1.0:
+            for arr in (self.w, self.sx, self.sxx, self.sxy, self.sy, self.syy):
+                arr *= lam
+        vx = valid * x
         self.w += valid
-        self.sx += valid * x
-        self.sxx += valid * x * x
-        self.sxy += valid * x * y
+        self.sx += vx
+        self.sxx += vx * x
+        self.sxy += vx * y
         self.sy += valid * y
-        self.syy += valid * y * y
+        self.syy += valid * (y * y)
 
-    def skip(self) -> None:
-        """A period whose response is not to be used (invalid inputs, not steering):
-        the sums age as time passes, nothing is added."""
-        lam = self.forgetting
-        for arr in (self.w, self.sx, self.sxx, self.sxy, self.sy, self.syy):
-            arr *= lam
+    def freeze(self) -> None:
+        """A period not to be used (invalid inputs, not steering): nothing changes."""
 
     def estimate(self) -> DelayEstimate | None:
         """The best delay and its interval; None before two samples at every
@@ -111,28 +115,31 @@ class DelayFit:
             return None
         mx, my = self.sx / w, self.sy / w
         var_x = np.maximum(self.sxx / w - mx * mx, 0.0)
-        var_y = max(float(self.syy[0] / w[0] - my[0] * my[0]), 0.0)
+        var_y = np.maximum(self.syy / w - my * my, 0.0)
         cov = self.sxy / w - mx * my
         with np.errstate(divide="ignore", invalid="ignore"):
             gain = np.where(var_x > 0, cov / var_x, 0.0)
-            mse = np.where(var_x > 0, np.maximum(self.syy / w - my * my - cov * gain, 0.0), np.inf)
-        best = int(np.argmin(mse))
-        if not math.isfinite(float(mse[best])):
+            mse = np.where(var_x > 0, np.maximum(var_y - cov * gain, 0.0), np.inf)
+        row, best = np.unravel_index(int(np.argmin(mse)), mse.shape)
+        row, best = int(row), int(best)
+        if not math.isfinite(float(mse[row, best])):
             return None  # the regressor never moved: no delay explains anything
-        floor = max(float(mse[best]), 1e-30)
-        n_eff = float(w[best]) / SAMPLES_PER_INDEPENDENT
+        floor = max(float(mse[row, best]), 1e-30)
+        n_eff = float(w[row, best]) / SAMPLES_PER_INDEPENDENT
         with np.errstate(divide="ignore"):
-            inside = np.flatnonzero(n_eff * np.log(np.maximum(mse, floor) / floor) <= CHI2_95)
-        r2 = 1.0 - float(mse[best]) / var_y if var_y > 0 else 0.0
+            inside = np.flatnonzero(n_eff * np.log(np.maximum(mse[row], floor) / floor) <= CHI2_95)
+        vy = float(var_y[row, best])
+        r2 = 1.0 - float(mse[row, best]) / vy if vy > 0 else 0.0
         return DelayEstimate(
             best,
             int(inside.min()),
             int(inside.max()),
-            float(gain[best]),
-            float(my[best] - gain[best] * mx[best]),
+            float(gain[row, best]),
+            float(my[row, best] - gain[row, best] * mx[row, best]),
             r2,
-            math.sqrt(float(var_x[best])),
-            float(w[best]),
+            math.sqrt(float(var_x[row, best])),
+            float(w[row, best]),
+            row,
         )
 
 

@@ -114,67 +114,69 @@ def read_drive(path: Path, matrix: CanMatrix) -> Drive:
 LAG_GRID_S = (0.0, 0.02, 0.04, 0.06, 0.08, 0.10)
 
 
-def actuator_fit(
-    drive: Drive, vehicle: VehicleParams, dt_s: float, lag_s: float = 0.0, forgetting: float = 1.0
-) -> DelayFit:
-    """Command, through a first-order lag of ``lag_s``, to yaw rate: samples
-    only while the EPS follows an active command."""
-    model, fit = YawModel(vehicle, dt_s), DelayFit(MAX_DELAY_STEPS, forgetting)
-    alpha = 1.0 if lag_s == 0 else 1.0 - math.exp(-dt_s / lag_s)
-    lagged = 0.0
+def _lagged_commands(drive: Drive, dt_s: float) -> np.ndarray:
+    """(periods, lags): each period's command (the EPS's angle while not
+    steering) through a first-order lag of each of :data:`LAG_GRID_S`."""
+    import scipy.signal
+
+    c = np.where(drive.active, drive.command_rad, drive.eps_angle_rad)
+    c = np.nan_to_num(c)
+    out = np.empty((len(c), len(LAG_GRID_S)))
+    for i, lag in enumerate(LAG_GRID_S):
+        alpha = 1.0 if lag == 0 else 1.0 - math.exp(-dt_s / lag)
+        out[:, i] = scipy.signal.lfilter([alpha], [1.0, alpha - 1.0], c)
+    return out
+
+
+def _steered_for(drive: Drive, k: int, steps: int) -> bool:
+    return bool(drive.active[max(k - steps, 0) : k + 1].all())
+
+
+def actuator_fit(drive: Drive, vehicle: VehicleParams, dt_s: float) -> DelayFit:
+    """Command, through each lag of :data:`LAG_GRID_S`, to the yaw rate of the
+    configured vehicle, against the yaw rate measured: samples only while the
+    EPS follows an active command."""
+    lagged = _lagged_commands(drive, dt_s)
+    models = [YawModel(vehicle, dt_s) for _ in LAG_GRID_S]
+    fit = DelayFit(MAX_DELAY_STEPS, rows=len(LAG_GRID_S))
     for k in range(len(drive)):
-        c = drive.command_rad[k] if drive.active[k] else drive.eps_angle_rad[k]
-        lagged += alpha * ((0.0 if math.isnan(c) else float(c)) - lagged)
-        fit.push_regressor(model.step(lagged, float(drive.speed_mps[k])))
-        # The response counts once the window of every candidate delay was steered.
-        lo = max(k - MAX_DELAY_STEPS, 0)
-        if drive.active[lo : k + 1].all():
+        v = float(drive.speed_mps[k])
+        fit.push_regressor([m.step(float(a), v) for m, a in zip(models, lagged[k])])
+        if _steered_for(drive, k, MAX_DELAY_STEPS):  # every candidate delay's window was steered
             fit.add(float(drive.yaw_rps[k]))
-        else:
-            fit.skip()
     return fit
+
+
+def eps_fit(drive: Drive, dt_s: float) -> DelayFit:
+    """Command, through each lag of :data:`LAG_GRID_S`, against the angle
+    EPS_STATUS reports: the actuator alone, whatever the car. The angle a
+    period reports is the one the EPS reached over the period before (the
+    command's effect over ``[k, k + 1)`` is seen at ``k + 1``), so the
+    regressor of a period is pushed after its response."""
+    lagged = _lagged_commands(drive, dt_s)
+    fit = DelayFit(MAX_DELAY_STEPS, rows=len(LAG_GRID_S))
+    for k in range(len(drive)):
+        if _steered_for(drive, k, MAX_DELAY_STEPS + 1):
+            fit.add(float(drive.eps_angle_rad[k]))
+        fit.push_regressor(lagged[k])
+    return fit
+
+
+def _with_lag(fit: DelayFit) -> tuple[DelayFit, DelayEstimate | None, float]:
+    est = fit.estimate()
+    return fit, est, (LAG_GRID_S[est.row] if est is not None else 0.0)
 
 
 def best_actuator_fit(
     drive: Drive, vehicle: VehicleParams, dt_s: float
 ) -> tuple[DelayFit, DelayEstimate | None, float]:
     """The dead time and lag of :data:`LAG_GRID_S` that explain the yaw rate best."""
-    return _best(lambda lag: actuator_fit(drive, vehicle, dt_s, lag))
-
-
-def eps_fit(drive: Drive, dt_s: float, lag_s: float) -> DelayFit:
-    """Command, through a first-order lag, to the angle EPS_STATUS reports: the
-    actuator alone, whatever the car. The angle a period reports is the one
-    the EPS reached over the period before (the command's effect over
-    ``[k, k + 1)`` is seen at ``k + 1``), so the regressor of a period is
-    pushed after its response."""
-    fit = DelayFit(MAX_DELAY_STEPS)
-    alpha = 1.0 if lag_s == 0 else 1.0 - math.exp(-dt_s / lag_s)
-    lagged = 0.0
-    for k in range(len(drive)):
-        lo = max(k - MAX_DELAY_STEPS - 1, 0)
-        if drive.active[lo : k + 1].all():
-            fit.add(float(drive.eps_angle_rad[k]))
-        else:
-            fit.skip()
-        c = drive.command_rad[k] if drive.active[k] else drive.eps_angle_rad[k]
-        lagged += alpha * ((0.0 if math.isnan(c) else float(c)) - lagged)
-        fit.push_regressor(lagged)
-    return fit
+    return _with_lag(actuator_fit(drive, vehicle, dt_s))
 
 
 def best_eps_fit(drive: Drive, dt_s: float) -> tuple[DelayFit, DelayEstimate | None, float]:
-    return _best(lambda lag: eps_fit(drive, dt_s, lag))
-
-
-def _best(fit_for) -> tuple[DelayFit, DelayEstimate | None, float]:
-    best: tuple[DelayFit, DelayEstimate | None, float] | None = None
-    for lag in LAG_GRID_S:
-        fit = fit_for(lag)
-        est = fit.estimate()
-        if best is None or (est is not None and (best[1] is None or est.r2 > best[1].r2)):
-            best = (fit, est, lag)
-    return best
+    """The dead time and lag that explain EPS_STATUS's angle best."""
+    return _with_lag(eps_fit(drive, dt_s))
 
 
 def camera_fit(drive: Drive, dt_s: float, forgetting: float = 1.0) -> DelayFit:
@@ -357,8 +359,10 @@ def identify(drive: Drive, vehicle: VehicleParams, dt_s: float) -> Identified:
     speed = float(np.mean(drive.speed_mps[drive.active])) if drive.active.any() else float(np.mean(drive.speed_mps))
     yaw_gain = yaw_ci = offset = None
     if yaw is not None:
-        w = yaw_fit.w[yaw.delay_steps]
-        var_y = float(yaw_fit.syy[0] / yaw_fit.w[0] - (yaw_fit.sy[0] / yaw_fit.w[0]) ** 2)
+        w = yaw_fit.w[yaw.row, yaw.delay_steps]
+        var_y = float(
+            yaw_fit.syy[yaw.row, 0] / yaw_fit.w[yaw.row, 0] - (yaw_fit.sy[yaw.row, 0] / yaw_fit.w[yaw.row, 0]) ** 2
+        )
         mse = (1.0 - yaw.r2) * var_y
         yaw_gain = yaw.gain
         yaw_ci = 1.96 * math.sqrt(max(mse, 0.0) / (w * yaw.regressor_std**2) * SAMPLES_PER_INDEPENDENT)

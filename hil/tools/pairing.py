@@ -32,16 +32,20 @@ from plant.report import TOLERANCE_RAD as LIMIT_TOLERANCE_RAD
 
 
 def controller_config_for(scenario) -> ControllerConfig:
-    """The controller's configuration for a scenario: its vehicle, look-ahead,
-    and the latencies it knows of (camera delay; EPS dead time plus its lag,
-    rounded to periods)."""
+    """The controller's configuration for a scenario, told the plant's truth:
+    its vehicle (scaled as the scenario scales it), look-ahead, and latencies
+    (camera delay; EPS dead time plus its lag, rounded to periods). The easy
+    case: no deployment knows these (``told = "nothing"`` in a campaign)."""
     dt_s = ControllerConfig().timing.period_ms / 1e3
     estimator = EstimatorConfig(
         camera_latency_steps=scenario.camera.latency_steps,
         actuator_latency_steps=scenario.eps.dead_time_steps + int(round(scenario.eps.tau_s / dt_s)),
     )
     return replace(
-        ControllerConfig(), vehicle=PRESETS[scenario.vehicle], lookahead_m=scenario.lookahead_m, estimator=estimator
+        ControllerConfig(),
+        vehicle=scenario.vehicle_scale.apply(PRESETS[scenario.vehicle]),
+        lookahead_m=scenario.lookahead_m,
+        estimator=estimator,
     )
 
 
