@@ -3,6 +3,9 @@ import pytest
 
 from hil.control.estimator import EstimatorConfig, LateralEstimator, steady_state_gain
 
+#: These runs' plant has exactly the latencies each test names (none unless it says).
+NONE = EstimatorConfig(camera_latency_steps=0, actuator_latency_steps=0)
+
 
 def run(fine_model, config, steps=400, camera_latency=0, actuator_latency=0, seed=0):
     """Simulate the linear plant with latencies; return (true states, estimates)."""
@@ -28,7 +31,7 @@ def run(fine_model, config, steps=400, camera_latency=0, actuator_latency=0, see
 
 
 def test_the_unmeasured_lateral_speed_is_reconstructed(fine_model):
-    truth, est = run(fine_model, EstimatorConfig())
+    truth, est = run(fine_model, NONE)
     # After the transient the estimate of de_y/dt (not measured) tracks the truth.
     np.testing.assert_allclose(est[100:, 1], truth[100:, 1], atol=2e-3)
     np.testing.assert_allclose(est[100:, [0, 2, 3]], truth[100:, [0, 2, 3]], atol=1e-4)
@@ -36,7 +39,7 @@ def test_the_unmeasured_lateral_speed_is_reconstructed(fine_model):
 
 def test_camera_latency_is_compensated(fine_model):
     # The camera reports what was 3 periods ago; the estimate is still of now.
-    truth, est = run(fine_model, EstimatorConfig(camera_latency_steps=3), camera_latency=3)
+    truth, est = run(fine_model, EstimatorConfig(camera_latency_steps=3, actuator_latency_steps=0), camera_latency=3)
     np.testing.assert_allclose(est[100:], truth[100:], atol=2e-3)
 
 
@@ -44,13 +47,13 @@ def test_actuator_latency_is_compensated(fine_model):
     # With commands taking 2 periods to act, the MPC must start from the state
     # 2 periods ahead: the estimate then equals the truth 2 steps later.
     d = 2
-    truth, est = run(fine_model, EstimatorConfig(actuator_latency_steps=d), actuator_latency=d)
+    truth, est = run(fine_model, EstimatorConfig(camera_latency_steps=0, actuator_latency_steps=d), actuator_latency=d)
     np.testing.assert_allclose(est[100:-d], truth[100 + d :], atol=2e-3)
 
 
 def test_uncompensated_latency_is_visibly_worse(fine_model):
-    truth, good = run(fine_model, EstimatorConfig(camera_latency_steps=3), camera_latency=3)
-    _, bad = run(fine_model, EstimatorConfig(camera_latency_steps=0), camera_latency=3)
+    truth, good = run(fine_model, EstimatorConfig(camera_latency_steps=3, actuator_latency_steps=0), camera_latency=3)
+    _, bad = run(fine_model, NONE, camera_latency=3)
     err_good = np.abs(good[100:, 0] - truth[100:, 0]).max()
     err_bad = np.abs(bad[100:, 0] - truth[100:, 0]).max()
     assert err_bad > 5 * err_good
@@ -64,7 +67,36 @@ def test_gain_is_stabilising(fine_model):
 
 
 def test_first_measurement_initialises_the_state(fine_model):
-    est = LateralEstimator(EstimatorConfig())
-    K = steady_state_gain(fine_model, EstimatorConfig())
+    est = LateralEstimator(NONE)
+    K = steady_state_gain(fine_model, NONE)
     x = est.update(fine_model, K, (0.5, 0.02), 0.01, 0.0)
     assert x[0] == pytest.approx(0.5) and x[2] == pytest.approx(0.02) and x[3] == pytest.approx(0.01)
+
+
+def test_latencies_changed_on_the_way_are_compensated_from_then_on(fine_model):
+    """An online estimate's new latencies: after the change the estimate of
+    now is as good as a filter configured with them from the start."""
+    est = LateralEstimator(NONE)
+    K = steady_state_gain(fine_model, NONE)
+    rng = np.random.default_rng(5)
+    x = np.array([0.3, 0.1, 0.01, 0.0])
+    ys, sent, truth, estimates = [], [0.0] * 4, [], []
+    for k in range(600):
+        if k == 200:
+            est.set_latencies(3, 2)
+            assert est.latencies == (3, 2)
+        ys.append(fine_model.C @ x)
+        cam = ys[-1 - 3] if k >= 3 else None  # the camera is 3 periods late, the EPS 2, all along
+        x_hat = est.update(fine_model, K, None if cam is None else (cam[0], cam[1]), ys[-1][2], 0.0)
+        u = 0.002 * np.sin(0.02 * k) + 0.001 * rng.standard_normal()
+        est.commanded(u)
+        sent.append(u)
+        truth.append(x.copy())
+        estimates.append(x_hat)
+        x = fine_model.step(x, sent[-1 - 2])
+    truth, estimates = np.array(truth), np.array(estimates)
+    np.testing.assert_allclose(estimates[300:-2], truth[302:], atol=2e-3)
+    with pytest.raises(ValueError, match="latencies must be in 0..20"):
+        est.set_latencies(21, 0)
+    with pytest.raises(ValueError):
+        est.set_latencies(0, -1)

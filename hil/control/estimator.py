@@ -52,9 +52,12 @@ class EstimatorConfig:
                 raise ConfigError(f"estimator.{name} must have {n} entries, got {getattr(self, name)!r}")
 
 
+#: The most periods of latency the filter compensates (the configuration's bound).
+MAX_LATENCY_STEPS = 20
+
 ESTIMATOR_BOUNDS = {
-    "camera_latency_steps": Bound(0, 20, "a camera 200 ms late cannot steer a car", integer=True),
-    "actuator_latency_steps": Bound(0, 20, "an EPS 200 ms late cannot be steered through", integer=True),
+    "camera_latency_steps": Bound(0, MAX_LATENCY_STEPS, "a camera 200 ms late cannot steer a car", integer=True),
+    "actuator_latency_steps": Bound(0, MAX_LATENCY_STEPS, "an EPS 200 ms late cannot be steered through", integer=True),
     "process_std": Bound(1e-9, 10.0, "per period, in the states' units; beyond is no model at all"),
     "measurement_std": Bound(1e-9, 10.0, "in the outputs' units; beyond is no sensor at all"),
     "innovation_gate": Bound(1e-6, 100.0, "in the outputs' units"),
@@ -83,9 +86,11 @@ class LateralEstimator:
     def __init__(self, config: EstimatorConfig) -> None:
         self._dc = config.camera_latency_steps
         self._da = config.actuator_latency_steps
-        depth = self._dc + self._da + 2
+        # Room for any latency the configuration allows, so that an online
+        # estimate can change them (:meth:`set_latencies`) without losing history.
+        depth = MAX_LATENCY_STEPS * 2 + 2
         self._commands: deque[float] = deque([0.0] * depth, maxlen=depth)  # [-1] is c_(k-1)
-        self._yaw: deque[float] = deque([0.0] * (self._dc + 1), maxlen=self._dc + 1)  # [0] is d_c ticks old
+        self._yaw: deque[float] = deque([0.0] * (MAX_LATENCY_STEPS + 1), maxlen=MAX_LATENCY_STEPS + 1)  # [-1] now
         self.x = np.zeros(N_STATES)  #: estimate at the camera's time, k - d_c
         self.initialised = False
         self._gate = tuple(config.innovation_gate)
@@ -94,6 +99,20 @@ class LateralEstimator:
         self.rejected_in_a_row = 0
         #: Which measurement left the gate last: 0 camera (e_yL, e_psi), 1 IMU (psi_dot), or None.
         self.suspect: int | None = None
+
+    @property
+    def latencies(self) -> tuple[int, int]:
+        """``(d_c, d_a)`` compensated now."""
+        return self._dc, self._da
+
+    def set_latencies(self, camera_steps: int, actuator_steps: int) -> None:
+        """Compensate other latencies from the next period on (an online
+        estimate's). The estimate is at the camera's time, so a new camera
+        latency moves it: it is predicted forward (or held) over the change."""
+        dc, da = int(camera_steps), int(actuator_steps)
+        if not (0 <= dc <= MAX_LATENCY_STEPS and 0 <= da <= MAX_LATENCY_STEPS):
+            raise ValueError(f"latencies must be in 0..{MAX_LATENCY_STEPS} periods, got {dc} and {da}")
+        self._dc, self._da = dc, da
 
     @property
     def implausible(self) -> bool:
@@ -124,7 +143,7 @@ class LateralEstimator:
         self._yaw.append(yaw_rate)
         x = model.step(self.x, self._applied(-1 - self._dc), psi_dot_d)
         if camera is not None:
-            y = np.array([camera[0], camera[1], self._yaw[0]])
+            y = np.array([camera[0], camera[1], self._yaw[-1 - self._dc]])
             if self.initialised:
                 innovation = y - model.C @ x
                 i_yl, i_psi, i_yaw = innovation.tolist()  # three floats: cheaper than numpy here
