@@ -32,7 +32,7 @@ def test_every_message_has_a_cycle_time_a_data_id_and_e2e_header():
     cycles = {name: entry.cycle_ns // 1_000_000 for name, entry in matrix.by_name.items()}
     assert cycles == {
         "EPS_CMD": 10, "CAM_LANE": 10, "IMU": 10, "VEH_SPEED": 20,
-        "EPS_STATUS": 10, "LAT_REQUEST": 100, "CTRL_STATUS": 10, "SIM_STEP": 10,
+        "EPS_STATUS": 10, "LAT_REQUEST": 100, "CTRL_STATUS": 10, "CTRL_ADAPT": 100, "SIM_STEP": 10,
     }  # fmt: skip
     assert len({e.data_id for e in matrix.by_name.values()}) == len(SPECS)
 

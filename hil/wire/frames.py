@@ -75,10 +75,25 @@ class ControllerStatus(NamedTuple):
     limited: bool = False
 
 
+class Adaptation(NamedTuple):
+    """What the controller has learnt of the car online (hil/control/adaptation.py)."""
+
+    camera_latency_steps: int  #: compensated now
+    actuator_latency_steps: int  #: compensated now (dead time plus lag)
+    camera_confident: bool  #: the online estimate backs the camera latency in use
+    actuator_confident: bool
+    yaw_gain: float  #: the car's yaw response over the configured vehicle's (1 until known)
+    steer_offset_rad: float  #: the wheel stands this far left of the angle reported (0 until known)
+    yaw_confident: bool
+    enabled: bool  #: [adaptation] enabled: false sends the configured latencies, never confident
+
+
 class SimStep(NamedTuple):
     """Lock-step marker of the plant emulator (simulation only)."""
 
     step: int
 
 
-Record = CameraLane | Imu | VehicleSpeed | EpsStatus | SteerCommand | LatRequest | ControllerStatus | SimStep
+Record = (
+    CameraLane | Imu | VehicleSpeed | EpsStatus | SteerCommand | LatRequest | ControllerStatus | Adaptation | SimStep
+)

@@ -103,6 +103,20 @@ SPECS: tuple[MessageSpec, ...] = (
             Field("limited", "Limited", kind=bool),
         ),
     ),
+    MessageSpec(
+        "CTRL_ADAPT",
+        frames.Adaptation,
+        (
+            Field("camera_latency_steps", "CameraLatency", 1, int),
+            Field("actuator_latency_steps", "ActuatorLatency", 1, int),
+            Field("camera_confident", "CameraConfident", kind=bool),
+            Field("actuator_confident", "ActuatorConfident", kind=bool),
+            Field("yaw_gain", "YawGain", 1e-3, overflow=Overflow.SATURATE),
+            Field("steer_offset_rad", "SteerOffset", 1e-5, overflow=Overflow.SATURATE),
+            Field("yaw_confident", "YawConfident", kind=bool),
+            Field("enabled", "Enabled", kind=bool),
+        ),
+    ),
     MessageSpec("SIM_STEP", frames.SimStep, (Field("step", "Step", 1, int, Overflow.WRAP),)),
 )
 
