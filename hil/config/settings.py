@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from hil.control.adaptation import AdaptationConfig
 from hil.control.estimator import EstimatorConfig
 from hil.control.mpc import MpcConfig
 from hil.control.prediction import Horizon
@@ -133,6 +134,7 @@ class ControllerConfig:
     mpc: MpcConfig = PRESETS[DEFAULT_PRESET]
     validity: ValidityConfig = ValidityConfig()
     estimator: EstimatorConfig = EstimatorConfig()
+    adaptation: AdaptationConfig = AdaptationConfig()
     timing: TimingConfig = TimingConfig()
     realtime: RealtimeConfig = RealtimeConfig()
     check: CheckConfig = CheckConfig()
@@ -152,6 +154,7 @@ class ControllerConfig:
 _VEHICLE_KINDS = kinds_of(VehicleParams)
 _VALIDITY_KINDS = kinds_of(ValidityConfig)
 _ESTIMATOR_KINDS = kinds_of(EstimatorConfig)
+_ADAPTATION_KINDS = {**kinds_of(AdaptationConfig, skip=("state_file",)), "state_file": str}
 _TIMING_KINDS = kinds_of(TimingConfig)
 _SOLVER_KINDS = kinds_of(SolverSettings, skip=("compute_timings",))  # CTRL_STATUS needs the timings
 _HORIZON_KINDS = kinds_of(Horizon)
@@ -169,6 +172,7 @@ _TABLES = {
     "mpc.solver": _SOLVER_KINDS,
     "validity": _VALIDITY_KINDS,
     "estimator": _ESTIMATOR_KINDS,
+    "adaptation": _ADAPTATION_KINDS,
     "timing": _TIMING_KINDS,
     "realtime": _REALTIME_KINDS,
     "check": _CHECK_KINDS,
@@ -229,6 +233,17 @@ def _secoc(table, base_dir: Path) -> SecocConfig:
     return SecocConfig(**{k: _path(v, f"secoc.{k}", base_dir) for k, v in table.items()})
 
 
+def _adaptation(table, base_dir: Path) -> AdaptationConfig:
+    if not isinstance(table, dict):
+        raise ConfigError("adaptation must be a table")
+    table = dict(table)
+    state_file = table.pop("state_file", None)
+    config = _build(AdaptationConfig, table, "adaptation", _ADAPTATION_KINDS)
+    if state_file is None:
+        return config
+    return dataclasses.replace(config, state_file=_path(state_file, "adaptation.state_file", base_dir))
+
+
 def config_from_dict(doc: dict, base_dir: Path = Path(".")) -> ControllerConfig:
     _check_keys(doc, _TOP_KEYS, "")
     timing = _build(TimingConfig, doc.get("timing", {}), "timing", _TIMING_KINDS)
@@ -250,6 +265,7 @@ def config_from_dict(doc: dict, base_dir: Path = Path(".")) -> ControllerConfig:
             mpc=_mpc(doc.get("mpc", {}), timing.period_ms),
             validity=_build(ValidityConfig, doc.get("validity", {}), "validity", _VALIDITY_KINDS),
             estimator=_build(EstimatorConfig, doc.get("estimator", {}), "estimator", _ESTIMATOR_KINDS),
+            adaptation=_adaptation(doc.get("adaptation", {}), base_dir),
             timing=timing,
             realtime=_build(RealtimeConfig, doc.get("realtime", {}), "realtime", _REALTIME_KINDS),
             check=_build(CheckConfig, doc.get("check", {}), "check", _CHECK_KINDS),
@@ -314,6 +330,10 @@ def dump_config(config: ControllerConfig) -> str:
         "mpc.solver": changed_keys(config.mpc.solver, default.mpc.solver, _SOLVER_KINDS),
         "validity": changed_keys(config.validity, default.validity, _VALIDITY_KINDS),
         "estimator": changed_keys(config.estimator, default.estimator, _ESTIMATOR_KINDS),
+        "adaptation": {
+            **changed_keys(config.adaptation, default.adaptation, set(_ADAPTATION_KINDS) - {"state_file"}),
+            **({"state_file": str(config.adaptation.state_file)} if config.adaptation.state_file is not None else {}),
+        },
         "timing": changed_keys(config.timing, default.timing, _TIMING_KINDS),
         "realtime": changed_keys(config.realtime, default.realtime, _REALTIME_KINDS),
         "check": changed_keys(config.check, default.check, _CHECK_KINDS),

@@ -175,12 +175,20 @@ class YawModel:
             self._cache[key] = (e[:2, :2], e[:2, 2].copy())
         return self._cache[key]
 
-    def step(self, angle_rad: float, speed_mps: float) -> float:
-        """Apply ``angle_rad`` over one period; the yaw rate before it (the one
-        this period's measurement sees)."""
-        r = float(self.state[1])
+    @property
+    def yaw_rate(self) -> float:
+        """The yaw rate now: what this period's measurement sees."""
+        return float(self.state[1])
+
+    def advance(self, angle_rad: float, speed_mps: float) -> None:
+        """Apply ``angle_rad`` over one period."""
         phi, gamma = self._matrices(speed_mps)
         self.state = phi @ self.state + gamma * angle_rad
+
+    def step(self, angle_rad: float, speed_mps: float) -> float:
+        """:attr:`yaw_rate` now, then :meth:`advance`."""
+        r = self.yaw_rate
+        self.advance(angle_rad, speed_mps)
         return r
 
     def steady_gain(self, speed_mps: float) -> float:

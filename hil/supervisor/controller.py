@@ -21,6 +21,7 @@ from typing import NamedTuple
 import numpy as np
 
 from hil.config.settings import ControllerConfig
+from hil.control.adaptation import Adaptation, Sample
 from hil.control.estimator import LateralEstimator
 from hil.control.limits import limit_steer
 from hil.control.model import MIN_SPEED_MPS
@@ -36,11 +37,15 @@ from hil.supervisor.states import Mode, Supervisor, Tick
 from hil.tables import ConfigError
 from hil.wire import e2e
 from hil.wire.codec import Codec
+from hil.wire.frames import Adaptation as AdaptationFrame
 from hil.wire.frames import ControllerState, ControllerStatus, EpsState, SteerCommand
 from hil.wire.matrix import CanMatrix
 from hil.wire.secoc import for_node
 
 log = logging.getLogger(__name__)
+
+#: CTRL_ADAPT goes out every this many cycles (its DBC cycle time, 100 ms).
+ADAPT_PERIODS = 10
 
 #: Driver torque above which the driver has taken over, Nm.
 DRIVER_OVERRIDE_NM = 3.0
@@ -124,6 +129,13 @@ class Controller:
         )
         self.estimator = LateralEstimator(config.estimator)
         period_s = timing.period_ms / 1e3
+        est = config.estimator
+        #: Online estimates of the latencies (used once confident), yaw gain and offset.
+        self.adaptation = Adaptation(
+            config.adaptation, config.vehicle, period_s, est.camera_latency_steps, est.actuator_latency_steps
+        )
+        self.estimator.set_latencies(*self.adaptation.latencies)
+        self._extra: list[tuple[int, bytes]] = []  #: CTRL_ADAPT, sent with the cycle's status
         self._period_ns = int(round(timing.period_ms * 1e6))
         self._offsets_s = config.mpc.horizon.output_offsets * period_s
         # Each grid point serves half a step either side: a car held at the
@@ -204,8 +216,10 @@ class Controller:
 
     def outgoing(self) -> list[tuple[int, bytes]]:
         """Frames to send besides the cycle's own: freshness synchronisation
-        (requests for our inputs, answers for EPS_CMD). Empty without SecOC."""
-        return self.secoc.take_outgoing() if self.secoc is not None else []
+        (requests for our inputs, answers for EPS_CMD; none without SecOC),
+        and CTRL_ADAPT every 100 ms."""
+        extra, self._extra = self._extra, []
+        return (self.secoc.take_outgoing() if self.secoc is not None else []) + extra
 
     def on_sim_step(self, data: bytes) -> int | None:
         """Lock-step: the step of a SIM_STEP frame to tick at, or None
@@ -263,6 +277,7 @@ class Controller:
         cannot_follow = ""
         u_req = self.output.last.angle_rad
         if cam is not None and imu is not None and speed is not None:
+            self._adapt(reason, eps, cam, imu, speed)
             op = self.schedule.at(speed.speed_mps)
             self._angle_limit(op.u_max_rad)
             psi_dot_d = op.speed_mps * cam.curvature_1pm
@@ -299,6 +314,30 @@ class Controller:
             Tick(reason, qp_failed, self._no_plan(qp_failed), REASON_QP_FALLBACK, self.output.last.angle_rad)
         )
         return self._send(self._command_for(mode, u_req, eps), solved, t_ns)
+
+    def _adapt(self, reason: int, eps, cam, imu, speed) -> None:
+        """This period for the online estimates; the latencies they back, from now on."""
+        steering = (
+            reason == 0
+            and self.supervisor.state is ControllerState.ACTIVE
+            and self.output.last.active
+            and eps is not None
+            and eps.state is EpsState.ACTIVE
+        )
+        self.adaptation.observe(
+            Sample(
+                steering,
+                self._camera_new,
+                cam.heading_err_rad,
+                cam.curvature_1pm,
+                imu.yaw_rate_rps,
+                speed.speed_mps,
+                eps.steer_angle_rad if eps is not None else 0.0,
+            )
+        )
+        if self.adaptation.latencies != self.estimator.latencies:
+            log.info("compensating camera %d and actuator %d periods (online estimate)", *self.adaptation.latencies)
+            self.estimator.set_latencies(*self.adaptation.latencies)
 
     def _angle_limit(self, u_max_rad: float) -> None:
         """The angle limit of the speed in use, for the output and the request
@@ -352,6 +391,18 @@ class Controller:
     def _send(self, command: SteerCommand, solved: bool, t_ns: int) -> TickResult:
         command = self.output.limit(command, t_ns)
         self.estimator.commanded(command.angle_rad)
+        speed = self.inputs.latest("VEH_SPEED")
+        self.adaptation.commanded(command.angle_rad, speed.speed_mps if speed is not None else 0.0)
+        if self.stats.ticks % ADAPT_PERIODS == 0:
+            e, enabled = self.adaptation.estimates, self.config.adaptation.enabled
+            self._extra.append(
+                self.codec.encode(
+                    AdaptationFrame(
+                        e.camera_steps, e.actuator_steps, e.camera_confident, e.actuator_confident,
+                        e.yaw_gain, e.steer_offset_rad, e.yaw_confident, enabled,
+                    )
+                )
+            )  # fmt: skip
         return TickResult(self.codec.encode(command), command, self.state, self.reason, solved)
 
     def fallback(self, t_ns: int) -> Callable[[], tuple[SteerCommand, tuple[int, bytes]]]:

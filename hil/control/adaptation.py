@@ -1,0 +1,313 @@
+"""Online estimation of what the configuration could not know: the camera's
+latency, the actuator's (EPS dead time plus lag), the car's yaw gain and its
+steering offset. The method is ``hil identify``'s (hil/control/delay_fit.py),
+recursive, with a forgetting factor, one period at a time:
+
+- the camera: the change of the integrated IMU yaw rate against the change of
+  ``integral(V kappa) - e_psi`` the camera sees, over 0.2 s windows;
+- the actuator: the commands sent, through a few first-order lags, against
+  the angle EPS_STATUS reports;
+- the yaw gain and offset: the yaw rate of the configured vehicle under the
+  commands against the yaw rate measured.
+
+Bounded and gated:
+
+- every estimate is clamped to the uncertainty set's range
+  (hil/control/envelope.py), which ``hil check --robust`` checks the loop over;
+- a period is used only while the inputs are valid and the controller steers
+  (and the EPS follows); otherwise nothing changes (frozen);
+- an estimate is *confident* only with enough samples, enough excitation, a
+  fit that explains the response and a narrow interval;
+- the latencies compensated move one period at a time toward a confident
+  estimate, and only after it has held for :data:`AGREE_JUDGEMENTS`.
+
+Pure: samples in, latencies out; the shell persists :meth:`Adaptation.state`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from hil.control.delay_fit import DelayEstimate, DelayFit, YawModel
+from hil.control.envelope import UNCERTAINTY
+from hil.control.vehicle import VehicleParams
+from hil.tables import Bound, check_bounds
+
+#: Lags tried with the actuator's dead time (the identification's grid, coarser: each row costs every period).
+LAG_GRID_S = (0.0, 0.04, 0.08)
+CAMERA_WINDOW = 20  #: periods, as hil identify
+#: A fit is confident with this much behind it: weight of samples (periods),
+#: regressor standard deviation, share of the response explained, interval.
+MIN_WEIGHT = 500.0
+MIN_YAW_STD_RPS = 0.01
+MIN_HEADING_STD_RAD = 0.002
+MIN_EPS_STD_RAD = 0.002
+MIN_R2 = 0.9
+MAX_INTERVAL_STEPS = 2
+#: Each estimate is judged once every this many periods (one of them a period: it costs 30-50 us).
+JUDGE_PERIODS = 10
+#: A confident estimate holds for this many judgements (half a second) before the latency in use moves a period.
+AGREE_JUDGEMENTS = 5
+YAW_GAIN_BOUNDS = (0.5, 2.0)  #: beyond them it is another car, or a broken sensor
+OFFSET_BOUND_RAD = math.radians(1.0)  #: twice the set's largest offset
+MIN_SPEED_MPS = 5.0
+
+
+@dataclass(frozen=True)
+class AdaptationConfig:
+    """``[adaptation]``: online estimation of the latencies, yaw gain and offset."""
+
+    #: Off: the configured latencies are compensated all along, nothing is learnt.
+    enabled: bool = True
+    #: The estimates, kept across restarts (written atomically by ``hil run``); none: not kept.
+    state_file: Path | None = None
+    #: Time constant of the forgetting: samples this old weigh 1/e.
+    memory_s: float = 20.0
+
+    def __post_init__(self) -> None:
+        check_bounds(self, ADAPTATION_BOUNDS, "adaptation")
+
+
+ADAPTATION_BOUNDS = {
+    "memory_s": Bound(5.0, 600.0, "s: shorter forgets a lane change before it is understood, longer a new load"),
+}
+
+
+def steps_bounds(range_s: tuple[float, float], dt_s: float) -> tuple[int, int]:
+    return int(math.ceil(range_s[0] / dt_s - 1e-9)), int(math.floor(range_s[1] / dt_s + 1e-9))
+
+
+class Sample(NamedTuple):
+    """What one period gives the estimates."""
+
+    steering: bool  #: the controller steers, the EPS follows, the inputs are valid
+    camera_new: bool
+    heading_rad: float  #: CAM_LANE's
+    curvature_1pm: float
+    yaw_rps: float  #: IMU's
+    speed_mps: float
+    eps_angle_rad: float  #: EPS_STATUS's
+
+
+class Estimates(NamedTuple):
+    camera_steps: int  #: compensated now
+    actuator_steps: int
+    camera_confident: bool
+    actuator_confident: bool
+    yaw_gain: float
+    steer_offset_rad: float
+    yaw_confident: bool
+
+
+class Adaptation:
+    def __init__(
+        self,
+        config: AdaptationConfig,
+        vehicle: VehicleParams,
+        dt_s: float,
+        camera_steps: int,
+        actuator_steps: int,
+    ) -> None:
+        self.config, self.dt = config, float(dt_s)
+        # The set's range, and the configured value if that lies beyond it.
+        self.camera_range = _widened(steps_bounds(UNCERTAINTY.camera_latency_s, dt_s), camera_steps)
+        self.actuator_range = _widened(steps_bounds(UNCERTAINTY.actuator_latency_s, dt_s), actuator_steps)
+        #: Where the configuration started (a state file of another start is not used).
+        self.nominal = (int(camera_steps), int(actuator_steps))
+        self.camera_steps = _clamp(camera_steps, self.camera_range)
+        self.actuator_steps = _clamp(actuator_steps, self.actuator_range)
+        lam = math.exp(-dt_s / config.memory_s)
+        self._camera = DelayFit(self.camera_range[1], lam)
+        self._eps = DelayFit(self.actuator_range[1], lam, rows=len(LAG_GRID_S))
+        self._yaw = DelayFit(self.actuator_range[1], lam)
+        self._alpha = np.array([1.0 if t == 0 else 1.0 - math.exp(-dt_s / t) for t in LAG_GRID_S])
+        self._lagged = np.zeros(len(LAG_GRID_S))
+        self._model = YawModel(vehicle, dt_s)
+        # The camera's windows: integrals of the yaw rate and of V kappa - e_psi, the last N+1 of each.
+        self._yaw_int = self._road_int = 0.0
+        self._last: Sample | None = None
+        self._windows = np.zeros((2, CAMERA_WINDOW + 1))
+        self._filled = 0  #: periods of unbroken camera and IMU in the windows
+        self._steered = 0  #: periods in a row steered: a response counts once every candidate delay was
+        self._agree = {"camera": 0, "actuator": 0}
+        self._period = 0
+        self.yaw_gain, self.steer_offset_rad, self.yaw_confident = 1.0, 0.0, False
+        self.camera_confident = self.actuator_confident = False
+        self.rejected = 0  #: estimates that fell outside their bounds (clamped, counted)
+
+    # -- per period ---------------------------------------------------------
+
+    def observe(self, s: Sample) -> None:
+        """This period's measurements, before the command is chosen."""
+        if not self.config.enabled:
+            return
+        finite = all(math.isfinite(v) for v in (s.heading_rad, s.curvature_1pm, s.yaw_rps, s.speed_mps,
+                                                 s.eps_angle_rad))  # fmt: skip
+        usable = s.steering and finite and s.speed_mps >= MIN_SPEED_MPS
+        self._steered = self._steered + 1 if usable else 0
+        ready = self._steered > self.actuator_range[1] + 1
+        # Actuator: the angle the EPS reports now answers the commands pushed so far.
+        if ready:
+            self._eps.add(s.eps_angle_rad)
+        # Yaw: the configured car's yaw rate under the commands so far, against the measured one.
+        self._yaw.push_regressor(self._model.yaw_rate)
+        if ready:
+            self._yaw.add(s.yaw_rps)
+        self._observe_camera(s, usable and s.camera_new)
+
+    def _observe_camera(self, s: Sample, usable: bool) -> None:
+        last, dt = self._last, self.dt
+        if usable and last is not None:
+            self._yaw_int += 0.5 * (last.yaw_rps + s.yaw_rps) * dt
+            self._road_int += 0.5 * (last.speed_mps * last.curvature_1pm + s.speed_mps * s.curvature_1pm) * dt
+            self._windows[:, 1:] = self._windows[:, :-1]
+            self._windows[:, 0] = (self._yaw_int, self._road_int - s.heading_rad)
+            self._filled += 1
+        else:
+            self._filled = 0  # a gap: the integrals no longer match the camera's heading
+        self._last = s if usable else None
+        if self._filled > CAMERA_WINDOW:
+            w = self._windows
+            self._camera.push_regressor(w[0, 0] - w[0, -1])
+            if self._filled > CAMERA_WINDOW + self.camera_range[1]:
+                self._camera.add(w[1, 0] - w[1, -1])
+
+    def commanded(self, angle_rad: float, speed_mps: float) -> None:
+        """The command sent this period (after the limits): the period ends.
+        One of the three estimates is judged now and then, in turn."""
+        if not self.config.enabled:
+            return
+        a = angle_rad if math.isfinite(angle_rad) else 0.0
+        self._lagged += self._alpha * (a - self._lagged)
+        self._eps.push_regressor(self._lagged)
+        self._model.advance(a, speed_mps if math.isfinite(speed_mps) and speed_mps >= 1.0 else MIN_SPEED_MPS)
+        self._period += 1
+        phase = self._period % JUDGE_PERIODS
+        if phase == 0:
+            self._judge_camera()
+        elif phase == JUDGE_PERIODS // 3:
+            self._judge_actuator()
+        elif phase == 2 * JUDGE_PERIODS // 3:
+            self._judge_yaw()
+
+    @property
+    def latencies(self) -> tuple[int, int]:
+        """``(camera, actuator)`` periods to compensate now."""
+        return self.camera_steps, self.actuator_steps
+
+    def _judge_camera(self) -> None:
+        cam = self._camera.estimate()
+        self.camera_confident = _confident(cam, MIN_HEADING_STD_RAD)
+        if self.camera_confident:
+            self.camera_steps = self._move("camera", self.camera_steps, cam.delay_steps, self.camera_range)
+
+    def _judge_actuator(self) -> None:
+        eps = self._eps.estimate()
+        self.actuator_confident = _confident(eps, MIN_EPS_STD_RAD)
+        if self.actuator_confident:
+            target = eps.delay_steps + int(round(LAG_GRID_S[eps.row] / self.dt))
+            self.actuator_steps = self._move("actuator", self.actuator_steps, target, self.actuator_range)
+
+    def _judge_yaw(self) -> None:
+        yaw = self._yaw.estimate()
+        self.yaw_confident = _confident(yaw, MIN_YAW_STD_RPS) and yaw.gain > 0
+        if self.yaw_confident:
+            self.yaw_gain = _clamp_float(yaw.gain, YAW_GAIN_BOUNDS)
+            speed = self._last.speed_mps if self._last is not None else MIN_SPEED_MPS
+            offset = yaw.intercept / (yaw.gain * self._model.steady_gain(speed))
+            self.steer_offset_rad = _clamp_float(offset, (-OFFSET_BOUND_RAD, OFFSET_BOUND_RAD))
+            self.rejected += (self.yaw_gain != yaw.gain) + (self.steer_offset_rad != offset)
+
+    def _move(self, name: str, current: int, target: int, bounds: tuple[int, int]) -> int:
+        clamped = _clamp(target, bounds)
+        self.rejected += clamped != target
+        if clamped == current:
+            self._agree[name] = 0
+            return current
+        self._agree[name] += 1
+        if self._agree[name] < AGREE_JUDGEMENTS:
+            return current
+        self._agree[name] = 0
+        return current + (1 if clamped > current else -1)
+
+    @property
+    def estimates(self) -> Estimates:
+        return Estimates(
+            self.camera_steps,
+            self.actuator_steps,
+            self.camera_confident,
+            self.actuator_confident,
+            self.yaw_gain,
+            self.steer_offset_rad,
+            self.yaw_confident,
+        )
+
+    # -- across restarts ------------------------------------------------------
+
+    def state(self) -> dict:
+        """What to keep across a restart (the shell writes it)."""
+        return {
+            "version": STATE_VERSION,
+            "nominal": {"camera_latency_steps": self.nominal[0], "actuator_latency_steps": self.nominal[1]},
+            "camera_latency_steps": self.camera_steps,
+            "actuator_latency_steps": self.actuator_steps,
+            "camera_confident": self.camera_confident,
+            "actuator_confident": self.actuator_confident,
+            "yaw_gain": self.yaw_gain,
+            "steer_offset_rad": self.steer_offset_rad,
+            "yaw_confident": self.yaw_confident,
+        }
+
+    def restore(self, state: dict) -> str:
+        """Start from a kept state; returns why it was not used ("" when it was).
+        Only a state of the same nominal latencies is used (a changed
+        configuration starts over), and only within the bounds."""
+        try:
+            if state.get("version") != STATE_VERSION:
+                return f"version {state.get('version')!r}, not {STATE_VERSION}"
+            nominal = state["nominal"]
+            if (nominal["camera_latency_steps"], nominal["actuator_latency_steps"]) != self.nominal:
+                return "made with other configured latencies"
+            cam, act = state["camera_latency_steps"], state["actuator_latency_steps"]
+            gain, offset = float(state["yaw_gain"]), float(state["steer_offset_rad"])
+            if not all(isinstance(v, int) and not isinstance(v, bool) for v in (cam, act)):
+                return "latencies are not whole periods"
+            if not (math.isfinite(gain) and math.isfinite(offset)):
+                return "a figure is not finite"
+        except (KeyError, TypeError, ValueError, AttributeError) as err:
+            return f"malformed ({type(err).__name__}: {err})"
+        self.camera_steps = _clamp(cam, self.camera_range)
+        self.actuator_steps = _clamp(act, self.actuator_range)
+        self.yaw_gain = _clamp_float(gain, YAW_GAIN_BOUNDS)
+        self.steer_offset_rad = _clamp_float(offset, (-OFFSET_BOUND_RAD, OFFSET_BOUND_RAD))
+        return ""
+
+
+STATE_VERSION = 1
+
+
+def _confident(est: DelayEstimate | None, min_std: float) -> bool:
+    return (
+        est is not None
+        and est.samples >= MIN_WEIGHT
+        and est.regressor_std >= min_std
+        and est.r2 >= MIN_R2
+        and est.interval_width <= MAX_INTERVAL_STEPS
+    )
+
+
+def _widened(bounds: tuple[int, int], value: int) -> tuple[int, int]:
+    return min(bounds[0], int(value)), max(bounds[1], int(value))
+
+
+def _clamp(value: int, bounds: tuple[int, int]) -> int:
+    return min(max(int(value), bounds[0]), bounds[1])
+
+
+def _clamp_float(value: float, bounds: tuple[float, float]) -> float:
+    return min(max(float(value), bounds[0]), bounds[1])
