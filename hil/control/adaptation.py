@@ -49,10 +49,12 @@ MIN_HEADING_STD_RAD = 0.002
 MIN_EPS_STD_RAD = 0.002
 MIN_R2 = 0.9
 MAX_INTERVAL_STEPS = 2
-#: Each estimate is judged once every this many periods (one of them a period: it costs 30-50 us).
-JUDGE_PERIODS = 10
-#: A confident estimate holds for this many judgements (half a second) before the latency in use moves a period.
-AGREE_JUDGEMENTS = 5
+#: Each fit takes its samples, and each estimate is judged, once every this
+#: many periods, each in a period of its own (either costs 40-70 us: a
+#: period bears at most one of the six).
+JUDGE_PERIODS = 30
+#: A confident estimate holds for this many judgements (0.6 s) before the latency in use moves a period.
+AGREE_JUDGEMENTS = 2
 YAW_GAIN_BOUNDS = (0.5, 2.0)  #: beyond them it is another car, or a broken sensor
 OFFSET_BOUND_RAD = math.radians(1.0)  #: twice the set's largest offset
 MIN_SPEED_MPS = 5.0
@@ -125,17 +127,30 @@ class Adaptation:
         self._camera = DelayFit(self.camera_range[1], lam)
         self._eps = DelayFit(self.actuator_range[1], lam, rows=len(LAG_GRID_S))
         self._yaw = DelayFit(self.actuator_range[1], lam)
-        self._alpha = np.array([1.0 if t == 0 else 1.0 - math.exp(-dt_s / t) for t in LAG_GRID_S])
-        self._lagged = np.zeros(len(LAG_GRID_S))
+        self._alpha = [1.0 if t == 0 else 1.0 - math.exp(-dt_s / t) for t in LAG_GRID_S]
+        self._lagged = [0.0] * len(LAG_GRID_S)
         self._model = YawModel(vehicle, dt_s)
-        # The camera's windows: integrals of the yaw rate and of V kappa - e_psi, the last N+1 of each.
+        # The camera's windows: integrals of the yaw rate and of V kappa - e_psi.
         self._yaw_int = self._road_int = 0.0
         self._last: Sample | None = None
-        self._windows = np.zeros((2, CAMERA_WINDOW + 1))
-        self._filled = 0  #: periods of unbroken camera and IMU in the windows
+        self._filled = 0  #: periods of unbroken camera and IMU behind the windows
         self._steered = 0  #: periods in a row steered: a response counts once every candidate delay was
+        # Per fit: its regressors, oldest first, and the responses since the last batch
+        # as (regressors pushed before it, response, use). Plain lists: a period costs a few appends.
+        self._hist: dict[str, list] = {"camera": [], "eps": [], "yaw": []}
+        self._pending: dict[str, list] = {"camera": [], "eps": [], "yaw": []}
+        self._cam_window: list[tuple[float, float]] = []  #: (yaw integral, road integral - e_psi), last N + 1
         self._agree = {"camera": 0, "actuator": 0}
         self._period = 0
+        step = JUDGE_PERIODS // 6
+        self._work = {
+            0: lambda: self._take("camera"),
+            step: self._judge_camera,
+            2 * step: lambda: self._take("eps"),
+            3 * step: self._judge_actuator,
+            4 * step: lambda: self._take("yaw"),
+            5 * step: self._judge_yaw,
+        }
         self.yaw_gain, self.steer_offset_rad, self.yaw_confident = 1.0, 0.0, False
         self.camera_confident = self.actuator_confident = False
         self.rejected = 0  #: estimates that fell outside their bounds (clamped, counted)
@@ -151,49 +166,63 @@ class Adaptation:
         usable = s.steering and finite and s.speed_mps >= MIN_SPEED_MPS
         self._steered = self._steered + 1 if usable else 0
         ready = self._steered > self.actuator_range[1] + 1
+        hist, pending = self._hist, self._pending
         # Actuator: the angle the EPS reports now answers the commands pushed so far.
-        if ready:
-            self._eps.add(s.eps_angle_rad)
+        pending["eps"].append((len(hist["eps"]), s.eps_angle_rad if finite else 0.0, ready))
         # Yaw: the configured car's yaw rate under the commands so far, against the measured one.
-        self._yaw.push_regressor(self._model.yaw_rate)
-        if ready:
-            self._yaw.add(s.yaw_rps)
+        hist["yaw"].append((self._model.yaw_rate,))
+        pending["yaw"].append((len(hist["yaw"]), s.yaw_rps if finite else 0.0, ready))
         self._observe_camera(s, usable and s.camera_new)
 
     def _observe_camera(self, s: Sample, usable: bool) -> None:
-        last, dt = self._last, self.dt
+        last, dt, window = self._last, self.dt, self._cam_window
         if usable and last is not None:
             self._yaw_int += 0.5 * (last.yaw_rps + s.yaw_rps) * dt
             self._road_int += 0.5 * (last.speed_mps * last.curvature_1pm + s.speed_mps * s.curvature_1pm) * dt
-            self._windows[:, 1:] = self._windows[:, :-1]
-            self._windows[:, 0] = (self._yaw_int, self._road_int - s.heading_rad)
+            window.append((self._yaw_int, self._road_int - s.heading_rad))
+            if len(window) > CAMERA_WINDOW + 1:
+                del window[0]
             self._filled += 1
         else:
             self._filled = 0  # a gap: the integrals no longer match the camera's heading
+            window.clear()
         self._last = s if usable else None
-        if self._filled > CAMERA_WINDOW:
-            w = self._windows
-            self._camera.push_regressor(w[0, 0] - w[0, -1])
-            if self._filled > CAMERA_WINDOW + self.camera_range[1]:
-                self._camera.add(w[1, 0] - w[1, -1])
+        hist = self._hist["camera"]
+        # Every period pushes a regressor (the delays count periods); a broken window's is 0 and unused.
+        full = self._filled > CAMERA_WINDOW
+        hist.append((window[-1][0] - window[0][0] if full else 0.0,))
+        use = self._filled > CAMERA_WINDOW + self.camera_range[1]
+        self._pending["camera"].append((len(hist), window[-1][1] - window[0][1] if full else 0.0, use))
 
     def commanded(self, angle_rad: float, speed_mps: float) -> None:
         """The command sent this period (after the limits): the period ends.
-        One of the three estimates is judged now and then, in turn."""
+        Now and then a fit takes the periods since, or an estimate is judged
+        (:data:`JUDGE_PERIODS`)."""
         if not self.config.enabled:
             return
         a = angle_rad if math.isfinite(angle_rad) else 0.0
-        self._lagged += self._alpha * (a - self._lagged)
-        self._eps.push_regressor(self._lagged)
+        lagged = self._lagged
+        for i, alpha in enumerate(self._alpha):
+            lagged[i] += alpha * (a - lagged[i])
+        self._hist["eps"].append(tuple(lagged))
         self._model.advance(a, speed_mps if math.isfinite(speed_mps) and speed_mps >= 1.0 else MIN_SPEED_MPS)
         self._period += 1
-        phase = self._period % JUDGE_PERIODS
-        if phase == 0:
-            self._judge_camera()
-        elif phase == JUDGE_PERIODS // 3:
-            self._judge_actuator()
-        elif phase == 2 * JUDGE_PERIODS // 3:
-            self._judge_yaw()
+        work = self._work.get(self._period % JUDGE_PERIODS)
+        if work is not None:
+            work()
+
+    def _take(self, name: str) -> None:
+        """The periods since the last time into the sums of fit ``name``."""
+        fit = {"camera": self._camera, "eps": self._eps, "yaw": self._yaw}[name]
+        hist, pending = self._hist[name], self._pending[name]
+        if not pending:
+            return
+        keep = fit.max_steps + 1 + len(pending)  # what the oldest pending response can reach back to
+        drop = max(len(hist) - keep, 0)
+        ends, ys, use = zip(*pending)
+        fit.add_batch(np.asarray(hist[drop:]), np.asarray(ends) - drop, np.asarray(ys), np.asarray(use))
+        del hist[:drop]
+        pending.clear()
 
     @property
     def latencies(self) -> tuple[int, int]:

@@ -104,6 +104,36 @@ class DelayFit:
         self.sy += valid * y
         self.syy += valid * (y * y)
 
+    def add_batch(self, history: np.ndarray, ends: np.ndarray, ys: np.ndarray, use: np.ndarray) -> None:
+        """Several periods at once, as :meth:`add` would take them one by one:
+        response ``ys[j]`` (used where ``use[j]``) explained by the regressors
+        ``history[: ends[j]]`` (rows of ``(rows,)``, oldest first; the last is
+        ``x(k)``). For a loop that cannot spend the sums' cost every period.
+        A response without ``max_steps + 1`` regressors before it is not used.
+        The regressors need not be pushed (:meth:`push_regressor` keeps its own)."""
+        n = self.max_steps + 1
+        ends = np.asarray(ends, dtype=int)
+        use = np.asarray(use, dtype=bool) & (ends >= n)
+        if not use.any():
+            return
+        ys, ends = np.asarray(ys, dtype=float)[use], ends[use]
+        lam = self.forgetting
+        # Each response's weight: lam to the number of responses after it; the old sums age by all of them.
+        m = len(ys)
+        weight = lam ** np.arange(m - 1, -1, -1, dtype=float) if lam != 1.0 else np.ones(m)
+        if lam != 1.0:
+            decay = lam**m
+            for arr in (self.w, self.sx, self.sxx, self.sxy, self.sy, self.syy):
+                arr *= decay
+        x = history[ends[:, None] - 1 - np.arange(n)[None, :]].T  # (rows, delays, m)
+        wy = weight * ys
+        self.w += weight.sum()
+        self.sx += x @ weight
+        self.sxx += (x * x) @ weight
+        self.sxy += x @ wy
+        self.sy += wy.sum()
+        self.syy += wy @ ys
+
     def freeze(self) -> None:
         """A period not to be used (invalid inputs, not steering): nothing changes."""
 
