@@ -57,6 +57,9 @@ CMD ["worker", "tcp://scheduler:8786", "--nthreads", "1"]
 FROM base AS controller
 RUN --mount=type=bind,from=build,source=/wheels,target=/wheels \
     pip install --no-index --find-links=/wheels hil
+# Where the online estimates are kept (docker/hil.toml, [adaptation] state_file);
+# compose mounts the host's /var/lib/hil there so that they survive the container.
+RUN mkdir -p /var/lib/hil
 # Root inside the container, with only the capabilities compose grants: SCHED_FIFO
 # and memory locking need CAP_SYS_NICE and CAP_IPC_LOCK in the effective set.
 ENTRYPOINT ["hil", "run"]

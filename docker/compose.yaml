@@ -18,6 +18,8 @@ services:
       - NET_RAW                 # raw CAN sockets
       - SYS_NICE                # optional SCHED_FIFO priority of the control loop
       - IPC_LOCK                # optional memory locking
+    volumes:
+      - /var/lib/hil:/var/lib/hil   # adaptation.json: the online estimates survive the container
     stop_signal: SIGTERM        # the controller sends a final inactive command, then exits
     stop_grace_period: 5s
     restart: on-failure

@@ -8,6 +8,8 @@ permission bits (which root ignores and which say nothing about ``EROFS``).
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
 import tempfile
 from pathlib import Path
@@ -56,3 +58,26 @@ def make_output_dir(path: Path, what: str) -> None:
             pass
     except OSError as err:
         raise UserError(f"cannot write into output directory {path} ({what}): {err.strerror}") from err
+
+
+def write_json_atomically(path: Path, doc: dict) -> None:
+    """Write ``doc`` as JSON through a new private file in the same directory,
+    fsync it, rename it over ``path`` and fsync the directory: after a crash
+    the file is the old one or the new one, never a mix, and the rename holds.
+    Raises OSError."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            json.dump(doc, fh, sort_keys=True)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    dirfd = os.open(path.parent, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(dirfd)
+    finally:
+        os.close(dirfd)

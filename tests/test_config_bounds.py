@@ -7,6 +7,7 @@ import math
 import pytest
 
 from hil.config.settings import REALTIME_BOUNDS, TIMING_BOUNDS, ConfigError, TimingConfig, config_from_dict
+from hil.control.adaptation import ADAPTATION_BOUNDS
 from hil.control.estimator import ESTIMATOR_BOUNDS, EstimatorConfig
 from hil.control.mpc import MPC_BOUNDS
 from hil.control.presets import PAPER_CASES
@@ -23,6 +24,7 @@ TABLES = [
     ("mpc.solver", SOLVER_BOUNDS, SolverSettings()),
     ("vehicle", VEHICLE_BOUNDS, SEDAN),
     ("realtime", REALTIME_BOUNDS, None),
+    ("adaptation", ADAPTATION_BOUNDS, None),
 ]
 
 

@@ -13,7 +13,7 @@ if TYPE_CHECKING:
 # Imported when the parser is built, inside run_main (argparse too): with them
 # numpy, scipy, PIQP and cantools take a second to import, and a Ctrl-C then
 # must end in ``error: interrupted`` like one at any later point.
-SUBCOMMANDS = ("run", "check", "identify", "demo", "paper", "bench", "tune", "sweep", "keys")
+SUBCOMMANDS = ("run", "check", "identify", "adaptation", "demo", "paper", "bench", "tune", "sweep", "keys")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -70,6 +70,27 @@ def _check_stability(config: ControllerConfig, allow: bool) -> None:
     log.info("stability check passed at %s m/s in %.1f s", speeds, time.perf_counter() - t0)
 
 
+def _restore_adaptation(controller: Controller):
+    """The estimates kept by the last run, and the thread that keeps this run's (None: not kept)."""
+    from hil.runtime.adaptation_store import Saver, check_writable, load
+
+    adaptation = controller.config.adaptation
+    path = adaptation.state_file
+    if path is None or not adaptation.enabled:
+        return None
+    check_writable(path)
+    state, why = load(path)
+    if state is not None:
+        why = controller.restore_adaptation(state)
+    if why:
+        level = logging.INFO if state is None and not path.exists() else logging.WARNING
+        log.log(level, "adaptation: starting from the configured latencies, not %s: %s", path, why)
+    else:
+        log.info("adaptation: starting from the latencies kept in %s: camera %d, actuator %d periods",
+                 path, *controller.adaptation.latencies)  # fmt: skip
+    return Saver(path, controller.adaptation.state)
+
+
 def run(args: argparse.Namespace) -> int:
     config = load_config(args.config) if args.config is not None else ControllerConfig()
     config = with_bus(config, args.interface, args.channel)
@@ -79,6 +100,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         _check_stability(config, allow=args.allow_failing_check or config.check.allow_failing)
     controller = Controller(config)
+    saver = _restore_adaptation(controller)
     warm_up(controller)
     realtime.apply(config.realtime)
     bus = open_bus(with_fd(config.bus, controller.matrix.fd))
@@ -91,6 +113,8 @@ def run(args: argparse.Namespace) -> int:
         stats = Service(controller, bus, lockstep=args.lockstep).run(stop, max_cycles=args.max_cycles)
     finally:
         bus.shutdown()
+        if saver is not None:
+            saver.stop()
     cycles = controller.stats
     log.info(
         "stopped after %d cycles (%d timer ticks, %d deadline misses, %d send errors, %d QP fallbacks); "

@@ -339,6 +339,12 @@ class Controller:
             log.info("compensating camera %d and actuator %d periods (online estimate)", *self.adaptation.latencies)
             self.estimator.set_latencies(*self.adaptation.latencies)
 
+    def restore_adaptation(self, state: dict) -> str:
+        """Start from estimates kept across a restart; returns why they were not used ("" if they were)."""
+        why = self.adaptation.restore(state)
+        self.estimator.set_latencies(*self.adaptation.latencies)
+        return why
+
     def _angle_limit(self, u_max_rad: float) -> None:
         """The angle limit of the speed in use, for the output and the request
         shaping alike (the MPC of that speed was built with it)."""

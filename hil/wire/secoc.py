@@ -24,7 +24,6 @@ writing the latter when a reservation runs out); no clock.
 
 from __future__ import annotations
 
-import contextlib
 import enum
 import errno
 import fcntl
@@ -34,7 +33,6 @@ import json
 import os
 import secrets
 import stat
-import tempfile
 import threading
 import tomllib
 from collections import deque
@@ -46,6 +44,7 @@ from cryptography.hazmat.primitives import cmac
 from cryptography.hazmat.primitives.ciphers import algorithms
 
 from hil.errors import UserError
+from hil.paths import write_json_atomically
 
 KEY_BYTES = 16
 FRESHNESS_BYTES = 8
@@ -288,26 +287,8 @@ def _parse_freshness(path: Path, raw: bytes) -> dict:
 
 
 def _write_private(path: Path, doc: dict, error: type[UserError]) -> None:
-    """Write ``doc`` as JSON through a new private file in the same directory,
-    fsync it, rename it over ``path`` and fsync the directory: after a crash
-    the file is the old one or the new one, never a mix, and the rename holds."""
     try:
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as fh:
-                json.dump(doc, fh, sort_keys=True)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
-            raise
-        dirfd = os.open(path.parent, os.O_RDONLY | os.O_DIRECTORY)
-        try:
-            os.fsync(dirfd)
-        finally:
-            os.close(dirfd)
+        write_json_atomically(path, doc)
     except OSError as err:
         raise error(f"{path}: cannot write the freshness file: {err.strerror or err}") from None
 
