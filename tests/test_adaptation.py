@@ -1,0 +1,294 @@
+"""Online estimation (hil/control/adaptation.py): with the truth hidden it
+finds the plant's latencies and the controller compensates them; fed biased,
+forged, wild or still inputs no estimate leaves its bounds and nothing moves
+without excitation; it can be switched off; what it learnt is on the bus
+(CTRL_ADAPT), in the log and kept across restarts."""
+
+import json
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hil.cli.main import main
+from hil.config.settings import ControllerConfig
+from hil.control.adaptation import (
+    JUDGE_PERIODS,
+    Adaptation,
+    AdaptationConfig,
+    Sample,
+)
+from hil.control.delay_fit import DelayFit
+from hil.control.vehicle import SEDAN
+from hil.runtime.adaptation_store import Saver, load
+from hil.tools.logfile import messages
+from hil.tools.pairing import run_pair
+from hil.wire.codec import Codec
+from hil.wire.matrix import CanMatrix
+from plant.scenario import BUILTIN
+
+DT = 0.01
+
+
+def fresh(enabled=True, camera=7, actuator=7) -> Adaptation:
+    return Adaptation(AdaptationConfig(enabled=enabled), SEDAN, DT, camera, actuator)
+
+
+def feed(a: Adaptation, periods: int, make) -> None:
+    """``make(k) -> (Sample, command)`` for each period."""
+    for k in range(periods):
+        sample, command = make(k)
+        a.observe(sample)
+        a.commanded(command, sample.speed_mps)
+
+
+def test_the_sums_in_batches_equal_the_sums_one_by_one():
+    rng = np.random.default_rng(2)
+    xs, ys, use = rng.standard_normal((500, 3)), rng.standard_normal(500), rng.random(500) > 0.2
+    one, batch = DelayFit(10, 0.99, 3), DelayFit(10, 0.99, 3)
+    for k in range(500):
+        one.push_regressor(xs[k])
+        if k >= 10 and use[k]:
+            one.add(ys[k])
+    ends = np.arange(1, 501)
+    for start in range(0, 500, 37):
+        sl = slice(start, start + 37)
+        batch.add_batch(xs, ends[sl], ys[sl], use[sl] & (np.arange(500)[sl] >= 10))
+    for name in ("w", "sx", "sxx", "sxy", "sy", "syy"):
+        np.testing.assert_allclose(getattr(batch, name), getattr(one, name), rtol=1e-12, atol=1e-12)
+    assert batch.estimate() == pytest.approx(one.estimate())
+
+
+@pytest.fixture(scope="module")
+def hidden_run(tmp_path_factory):
+    """The identification drive (camera 100 ms, EPS 50 ms dead time and 30 ms
+    lag, a loaded car with stiffer tyres) steered by the defaults, which are
+    told none of it (they compensate 70 and 70 ms)."""
+    from plant.vehicles import VehicleScale
+
+    scenario = replace(BUILTIN["identification"], vehicle_scale=VehicleScale(1.2, 1.2, 1.1, 0.9))
+    log = tmp_path_factory.mktemp("adapt") / "drive.log"
+    summary, emulator, service = run_pair(scenario, "adapt-hidden", log_path=log, config=ControllerConfig())
+    return scenario, summary, service.controller, log
+
+
+def adapt_frames(log):
+    codec = Codec(CanMatrix())
+    frame_id = CanMatrix()["CTRL_ADAPT"].frame_id
+    t0, out = None, []
+    for msg in messages(log, "log"):
+        t0 = msg.timestamp if t0 is None else t0
+        if msg.arbitration_id == frame_id:
+            d = codec.decode(msg.arbitration_id, msg.data)
+            assert d.ok, d
+            out.append((msg.timestamp - t0, d.record))
+    return out
+
+
+def test_with_the_truth_hidden_the_latencies_are_found_within_30_s_and_compensated(hidden_run):
+    scenario, summary, controller, log = hidden_run
+    truth = (scenario.camera.latency_steps, scenario.eps.dead_time_steps + round(scenario.eps.tau_s / DT))
+    est = controller.adaptation.estimates
+    assert est.camera_confident and est.actuator_confident and est.yaw_confident
+    assert controller.estimator.latencies == (est.camera_steps, est.actuator_steps)
+    assert abs(est.camera_steps - truth[0]) <= 2 and abs(est.actuator_steps - truth[1]) <= 2  # within 20 ms
+    frames = adapt_frames(log)
+    assert len(frames) >= 590  # every 100 ms of the minute, in the log as on the bus
+    within = [t for t, r in frames if abs(r.camera_latency_steps - truth[0]) <= 2
+              and abs(r.actuator_latency_steps - truth[1]) <= 2]  # fmt: skip
+    assert within and within[0] <= 30.0
+    # Once within 20 ms, it stays there.
+    first = next(i for i, (t, _) in enumerate(frames) if t == within[0])
+    assert all(abs(r.camera_latency_steps - truth[0]) <= 2 for _, r in frames[first:])
+    assert frames[-1][1].enabled and frames[0][1].camera_latency_steps == 7  # it starts from the configuration
+
+
+def test_with_the_truth_hidden_the_yaw_gain_is_found_within_10_percent(hidden_run):
+    from hil.control.delay_fit import YawModel
+
+    scenario, _, controller, _ = hidden_run
+    v = scenario.speed[0][1]
+    truth = YawModel(scenario.vehicle_scale.apply(SEDAN), DT).steady_gain(v) / YawModel(SEDAN, DT).steady_gain(v)
+    assert controller.adaptation.yaw_gain == pytest.approx(truth, rel=0.10)
+
+
+def test_compensating_what_it_found_brings_the_error_near_the_told_the_truth_run(hidden_run):
+    """The reference runs told the truth: the online run's error within 20 %
+    of it, and well below the run that compensates the defaults all along."""
+    from hil.tools.pairing import controller_config_for
+
+    scenario, online, _, _ = hidden_run
+    told, _, _ = run_pair(scenario, "adapt-told", keep_series=False, config=controller_config_for(scenario))
+    off = replace(ControllerConfig(), adaptation=AdaptationConfig(enabled=False))
+    fixed, _, _ = run_pair(scenario, "adapt-off", keep_series=False, config=off)
+    assert online["rms_eyL_error_m"] <= 1.2 * told["rms_eyL_error_m"] + 0.01
+    assert online["max_eyL_error_m"] < fixed["max_eyL_error_m"]
+
+
+def steady_drive(k, *, command=None, eps=None, yaw=None, heading=None, steering=True, speed=20.0):
+    c = 0.01 * math.sin(0.02 * k) if command is None else command(k)
+    return (
+        Sample(
+            steering,
+            True,
+            0.01 * math.sin(0.02 * k) if heading is None else heading(k),
+            0.0,
+            0.05 * math.sin(0.02 * k) if yaw is None else yaw(k),
+            speed,
+            c if eps is None else eps(k),
+        ),
+        c,
+    )
+
+
+def test_nothing_moves_while_not_steering_or_without_excitation():
+    for make in (
+        lambda k: steady_drive(k, steering=False),  # the driver steers: frozen
+        lambda k: steady_drive(k, command=lambda k: 0.002, eps=lambda k: 0.002, yaw=lambda k: 0.01,
+                               heading=lambda k: 0.0),  # a straight road held: nothing to learn from
+        lambda k: steady_drive(k, speed=3.0),  # below the speeds it steers at
+    ):  # fmt: skip
+        a = fresh()
+        feed(a, 6000, make)
+        assert a.latencies == (7, 7) and not (a.camera_confident or a.actuator_confident or a.yaw_confident)
+        assert a.yaw_gain == 1.0 and a.steer_offset_rad == 0.0
+
+
+def forged_eps(delay_steps: int):
+    history = {}
+
+    def make(k):
+        c = 0.01 * math.sin(0.05 * k) + 0.003 * math.sin(0.31 * k)
+        history[k] = c
+        return steady_drive(k, command=lambda _: c, eps=lambda _: history.get(k - delay_steps, 0.0))
+
+    return make
+
+
+def test_an_eps_angle_that_no_latency_in_the_bounds_explains_is_not_believed():
+    """An EPS that 'reports' its angle 310 ms late: no fit within the set's
+    100 ms explains it, so nothing is confident and nothing moves."""
+    a = fresh()
+    feed(a, 8000, forged_eps(31))
+    assert a.latencies == (7, 7) and not a.actuator_confident
+
+
+def test_an_eps_angle_just_beyond_the_bounds_stops_at_them_and_says_it_clamped():
+    a = fresh()
+    feed(a, 8000, forged_eps(14))  # 130 ms as the fit counts it (the angle reports the period before)
+    assert a.actuator_steps == a.actuator_range[1] == 10 and a.rejected > 0
+
+
+def test_a_disabled_adaptation_learns_nothing_and_says_so():
+    a = fresh(enabled=False)
+    feed(a, 3000, steady_drive)
+    assert a.latencies == (7, 7) and not a.camera_confident
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    st.lists(
+        st.tuples(
+            st.booleans(),
+            st.booleans(),
+            st.floats(-1.0, 1.0),
+            st.floats(-0.06, 0.06),
+            st.floats(-2.0, 2.0) | st.sampled_from([math.nan, math.inf, -math.inf]),
+            st.floats(0.0, 70.0),
+            st.floats(-0.6, 0.6) | st.sampled_from([math.nan, math.inf]),
+            st.floats(-0.6, 0.6) | st.sampled_from([math.nan, -math.inf]),
+        ),
+        min_size=1,
+        max_size=60,
+    ),
+    st.integers(20, 200),
+)
+def test_whatever_the_inputs_no_estimate_leaves_its_bounds(chunks, repeat):
+    """Wild, biased and non-finite inputs, repeated to give the fits weight."""
+    a = fresh()
+    for k in range(len(chunks) * repeat):
+        steering, new, heading, kappa, yaw, speed, eps, command = chunks[(k // repeat) % len(chunks)]
+        jitter = 1e-3 * math.sin(0.7 * k)
+        a.observe(Sample(steering, new, heading + jitter, kappa, yaw + jitter, speed, eps - jitter))
+        a.commanded(command + jitter, speed)
+        if k % JUDGE_PERIODS == 0:
+            lo_c, hi_c = a.camera_range
+            lo_a, hi_a = a.actuator_range
+            assert lo_c <= a.camera_steps <= hi_c and lo_a <= a.actuator_steps <= hi_a
+            assert 0.5 <= a.yaw_gain <= 2.0 and abs(a.steer_offset_rad) <= math.radians(1.0) + 1e-12
+            assert math.isfinite(a.yaw_gain) and math.isfinite(a.steer_offset_rad)
+    json.dumps(a.state(), allow_nan=False)  # a state that can always be kept
+
+
+def test_a_configured_latency_beyond_the_set_is_kept_not_clamped():
+    a = Adaptation(AdaptationConfig(), SEDAN, DT, 18, 12)
+    assert a.latencies == (18, 12)
+    assert a.camera_range == (0, 18) and a.actuator_range == (0, 12)
+
+
+def test_the_state_is_kept_and_used_only_for_the_same_configured_latencies(tmp_path):
+    a = fresh()
+    a.camera_steps, a.actuator_steps, a.yaw_gain = 10, 8, 1.1
+    path = tmp_path / "adaptation.json"
+    saver = Saver(path, a.state, interval_s=0.05)
+    saver.stop()
+    state, why = load(path)
+    assert why == "" and state["camera_latency_steps"] == 10
+    b = fresh()
+    assert b.restore(state) == "" and b.latencies == (10, 8) and b.yaw_gain == 1.1
+    other = fresh(camera=5)
+    assert "other configured latencies" in other.restore(state) and other.latencies == (5, 7)
+    for bad, why in (
+        ({**state, "version": 99}, "version"),
+        ({**state, "camera_latency_steps": 1.5}, "whole periods"),
+        ({**state, "yaw_gain": "x"}, "malformed"),
+        ({k: v for k, v in state.items() if k != "nominal"}, "malformed"),
+    ):
+        c = fresh()
+        assert why in c.restore(bad) and c.latencies == (7, 7)
+    wild = fresh()
+    assert wild.restore({**state, "camera_latency_steps": 99, "yaw_gain": 50.0}) == ""
+    assert wild.camera_steps == 15 and wild.yaw_gain == 2.0  # within the bounds, whatever the file says
+
+
+@pytest.mark.parametrize(
+    ("content", "why"),
+    [(b"{not json", "unreadable"), (b"[1, 2]", "not a JSON object"), (b"\xff\xfe", "unreadable")],
+)
+def test_a_kept_state_that_cannot_be_read_is_a_reason_not_a_crash(tmp_path, content, why):
+    path = tmp_path / "adaptation.json"
+    path.write_bytes(content)
+    state, reason = load(path)
+    assert state is None and why in reason
+
+
+def test_hil_adaptation_show_and_reset(tmp_path, capsys):
+    path = tmp_path / "adaptation.json"
+    assert main(["adaptation", "show", str(path)]) == 2
+    assert "no estimates to show (none kept yet)" in capsys.readouterr().err
+    a = fresh()
+    a.camera_steps, a.camera_confident = 10, True
+    Saver(path, a.state, interval_s=60).stop()
+    assert main(["adaptation", "show", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "camera latency     10 periods = 100 ms  (confident)" in out and "begins from these" in out
+    other = tmp_path / "other.toml"
+    other.write_text("[estimator]\ncamera_latency_steps = 3\n")
+    assert main(["adaptation", "show", str(path), "--config", str(other)]) == 0
+    assert "will not use them: made with other configured latencies" in capsys.readouterr().out
+    assert main(["adaptation", "reset", str(path)]) == 0 and not path.exists()
+    assert main(["adaptation", "reset", str(path)]) == 0
+    assert "nothing kept" in capsys.readouterr().out
+
+
+def test_the_controller_restores_and_compensates_what_was_kept():
+    from hil.supervisor.controller import Controller
+
+    controller = Controller(ControllerConfig())
+    a = fresh()
+    a.camera_steps, a.actuator_steps = 12, 4
+    assert controller.restore_adaptation(a.state()) == ""
+    assert controller.estimator.latencies == (12, 4)
