@@ -8,7 +8,7 @@ an hour in.
     time_limit_s = 120          # per run; a run past it is a row with its error
     seed = 1                    # of the random axes
     run = "closed_loop"         # or "empty": no simulation, for the engine's own cost
-    told = "truth"              # what the controller is told of the plant: "truth", "nothing", "identified"
+    told = "truth"              # what the controller knows of the plant: "truth", "nothing", "online", "identified"
                                 # (also an axis: told = ["truth", "nothing"])
 
     [scenario]                  # `base` = a built-in name or a scenario file, then any scenario key
@@ -40,11 +40,13 @@ that one key can follow another (a bend's curvature from the speed and the
 lateral acceleration it should ask for). What the controller starts from is
 ``told``: ``"truth"`` (the default) what ``hil demo`` gives the scenario (its
 vehicle, look-ahead and latencies: the easy case, the reference); ``"nothing"``
-the default configuration, as a user who knows nothing of the car has it;
-``"identified"`` the default configuration with what ``hil identify`` finds
-on a log of the identification drive (plant scenario ``identification``)
-on the same car, driven first in the same run. The ``[controller]`` table and
-the controller axes go on top of that.
+the default configuration, as a user who knows nothing of the car has it,
+with its online estimation off; ``"online"`` the same with it on (the
+default configuration as it is); ``"identified"`` the default configuration
+with what ``hil identify`` finds on a log of the identification drive (plant
+scenario ``identification``) on the same car, driven first in the same run,
+online estimation off. The ``[controller]`` table and the controller axes go
+on top of that.
 """
 
 from __future__ import annotations
@@ -71,7 +73,7 @@ from plant.scenario import load_scenario, scenario_from_dict, scenario_to_dict
 
 RUN_KINDS = ("closed_loop", "empty")
 #: What the controller is told of the plant (see the module's docstring).
-TOLD = ("truth", "nothing", "identified")
+TOLD = ("truth", "nothing", "online", "identified")
 #: A product past this is a typo, not a campaign: each run resolved takes about
 #: 3.5 KB and 0.5 ms before the first starts (README, "Campaigns").
 MAX_RUNS = 1_000_000
@@ -190,8 +192,10 @@ class Campaign:
             if s_key not in derived:
                 derived[s_key] = tomllib.loads(dump_config(controller_config_for(scenario)))
             told = derived[s_key]
+        elif told_here == "online":
+            told = {}  # the defaults, which learn the latencies on the way
         else:
-            told = {}  # the defaults: the plant's truth hidden
+            told = {"adaptation": {"enabled": False}}  # the defaults (and what is identified), learning nothing
         doc = deep_merge(deep_merge(told, self.controller), controller_doc)
         try:
             config = config_from_dict(doc)

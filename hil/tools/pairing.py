@@ -17,6 +17,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from hil.config.settings import ControllerConfig, SecocConfig, dump_config
+from hil.control.adaptation import AdaptationConfig
 from hil.control.estimator import EstimatorConfig
 from hil.control.vehicle import PRESETS
 from hil.errors import UserError
@@ -34,8 +35,10 @@ from plant.report import TOLERANCE_RAD as LIMIT_TOLERANCE_RAD
 def controller_config_for(scenario) -> ControllerConfig:
     """The controller's configuration for a scenario, told the plant's truth:
     its vehicle (scaled as the scenario scales it), look-ahead, and latencies
-    (camera delay; EPS dead time plus its lag, rounded to periods). The easy
-    case: no deployment knows these (``told = "nothing"`` in a campaign)."""
+    (camera delay; EPS dead time plus its lag, rounded to periods), and so no
+    online estimation (nothing to learn: the reference stays what it was).
+    The easy case: no deployment knows these (``told = "nothing"`` in a
+    campaign)."""
     dt_s = ControllerConfig().timing.period_ms / 1e3
     estimator = EstimatorConfig(
         camera_latency_steps=scenario.camera.latency_steps,
@@ -46,6 +49,7 @@ def controller_config_for(scenario) -> ControllerConfig:
         vehicle=scenario.vehicle_scale.apply(PRESETS[scenario.vehicle]),
         lookahead_m=scenario.lookahead_m,
         estimator=estimator,
+        adaptation=AdaptationConfig(enabled=False),
     )
 
 

@@ -41,10 +41,15 @@ class CarResult:
     rho: float
     bias_error_m: float  #: settled |e_yL| on a straight road, bias and offset at their worst
     bend_error_m: float  #: settled |e_yL| in the tightest bend
+    #: With online estimation: the largest spectral radius with the controller
+    #: compensating the car's own latencies, give or take a period (what its
+    #: estimates converge to); None without it.
+    adapted_rho: float | None = None
 
     @property
     def ok(self) -> bool:
-        return self.rho <= RHO_MAX and self.bias_error_m <= SETTLED_M and self.bend_error_m <= SETTLED_M
+        adapted = self.adapted_rho is None or self.adapted_rho <= RHO_MAX
+        return self.rho <= RHO_MAX and adapted and self.bias_error_m <= SETTLED_M and self.bend_error_m <= SETTLED_M
 
 
 @dataclass(frozen=True)
@@ -55,6 +60,7 @@ class RobustSpeed:
     worst_bias: CarResult  #: of the cars that converge (a diverging one settles nowhere)
     worst_bend: CarResult
     failed: int
+    worst_adapted: CarResult | None = None  #: the largest adapted_rho (online estimation on)
 
     @property
     def ok(self) -> bool:
@@ -77,6 +83,9 @@ class RobustSpeed:
             "worst_spectral_radius": car(self.worst_rho),
             "worst_bias": car(self.worst_bias),
             "worst_bend": car(self.worst_bend),
+            "worst_adapted": None
+            if self.worst_adapted is None
+            else {**car(self.worst_adapted), "adapted_spectral_radius": self.worst_adapted.adapted_rho},
             "failure": self.failure(),
         }
 
@@ -86,6 +95,11 @@ class RobustSpeed:
         why = []
         if self.worst_rho.rho > RHO_MAX:
             why.append(f"diverges on {describe(self.worst_rho.car)} (spectral radius {self.worst_rho.rho:.6f})")
+        a = self.worst_adapted
+        if a is not None and a.adapted_rho > RHO_MAX:
+            why.append(
+                f"diverges even with its latencies learnt on {describe(a.car)} (spectral radius {a.adapted_rho:.6f})"
+            )
         if math.isfinite(self.worst_bias.bias_error_m) and self.worst_bias.bias_error_m > SETTLED_M:
             why.append(
                 f"settles {self.worst_bias.bias_error_m:.2f} m off with bias and offset on "
@@ -154,7 +168,7 @@ def check_car(config: ControllerConfig, nominal: Nominal, car: CarSample, speed_
     loop = closed_loop(truth_for(car, speed_mps, L, dt), nominal)
     rho = loop.spectral_radius
     if rho > RHO_MAX:
-        return CarResult(car, rho, math.inf, math.inf)
+        return CarResult(car, rho, math.inf, math.inf, adapted_rho(config, nominal, car, speed_mps))
     # Bias and offset each at their worst sign (they turn the car the same way).
     worst = max(
         closed_loop(
@@ -167,7 +181,27 @@ def check_car(config: ControllerConfig, nominal: Nominal, car: CarSample, speed_
     bend = closed_loop(
         truth_for(car, speed_mps, L, dt, psi_dot_d_rps=speed_mps * tightest_curvature(speed_mps)), nominal
     ).steady_lateral_error_m()
-    return CarResult(car, rho, worst, bend)
+    return CarResult(car, rho, worst, bend, adapted_rho(config, nominal, car, speed_mps))
+
+
+#: The latencies the online estimates may settle at, about the car's own: theirs, and a period either way.
+ADAPTED_OFFSETS = ((0, 0), (1, 1), (-1, -1), (1, -1), (-1, 1))
+
+
+def adapted_rho(config: ControllerConfig, nominal: Nominal, car: CarSample, speed_mps: float) -> float | None:
+    """The worst spectral radius with the controller compensating what its
+    online estimates converge to (None: adaptation is off). The law and the
+    filter gain do not depend on the latencies: only the compensation moves."""
+    if not config.adaptation.enabled:
+        return None
+    dt = config.mpc.dt_s
+    truth = truth_for(car, speed_mps, config.lookahead_m, dt)
+    own = (truth.camera_steps, truth.dead_steps + int(round(truth.tau_s / dt)))
+    worst = 0.0
+    for dc, da in ADAPTED_OFFSETS:
+        compensating = nominal._replace(camera_steps=max(own[0] + dc, 0), actuator_steps=max(own[1] + da, 0))
+        worst = max(worst, closed_loop(truth, compensating).spectral_radius)
+    return worst
 
 
 def check_speed(config: ControllerConfig, speed_mps: float, samples: list[CarSample]) -> RobustSpeed:
@@ -177,6 +211,7 @@ def check_speed(config: ControllerConfig, speed_mps: float, samples: list[CarSam
         results.append(check_car(config, nominal, car, speed_mps))
         check_interrupted()
     converging = [r for r in results if r.rho <= RHO_MAX] or results
+    adapted = [r for r in results if r.adapted_rho is not None]
     return RobustSpeed(
         float(speed_mps),
         len(results),
@@ -184,6 +219,7 @@ def check_speed(config: ControllerConfig, speed_mps: float, samples: list[CarSam
         max(converging, key=lambda r: r.bias_error_m),
         max(converging, key=lambda r: r.bend_error_m),
         sum(not r.ok for r in results),
+        max(adapted, key=lambda r: r.adapted_rho) if adapted else None,
     )
 
 
@@ -193,11 +229,12 @@ def check(config: ControllerConfig, speeds, samples: list[CarSample] | None = No
 
 
 def format_table(results: list[RobustSpeed]) -> str:
-    head = f"{'speed':>6} {'cars':>5} {'worst rho':>10} {'bias+offset m':>14} {'bend m':>8}  verdict"
+    head = f"{'speed':>6} {'cars':>5} {'worst rho':>10} {'learnt rho':>10} {'bias+offset m':>14} {'bend m':>8}  verdict"
     lines = [head]
     for r in results:
+        learnt = f"{r.worst_adapted.adapted_rho:10.6f}" if r.worst_adapted is not None else f"{'-':>10}"
         lines.append(
-            f"{r.speed_mps:6.1f} {r.cars:5d} {r.worst_rho.rho:10.6f} {r.worst_bias.bias_error_m:14.3f} "
+            f"{r.speed_mps:6.1f} {r.cars:5d} {r.worst_rho.rho:10.6f} {learnt} {r.worst_bias.bias_error_m:14.3f} "
             f"{r.worst_bend.bend_error_m:8.3f}  " + ("PASS" if r.ok else "FAIL: " + r.failure())
         )
     failed = [r for r in results if not r.ok]
@@ -205,6 +242,7 @@ def format_table(results: list[RobustSpeed]) -> str:
     lines.append(
         f"{len(results) - len(failed)} of {len(results)} speeds pass on every car of the uncertainty set"
         + (f"; fails at {', '.join(f'{r.speed_mps:g}' for r in failed)} m/s" if failed else "")
-        + f"  (margin to rho = 1: {margin:.2e}; settled errors at most {SETTLED_M:g} m)"
+        + f"  (margin to rho = 1: {margin:.2e}; learnt: the latencies compensated as the online estimates "
+        f"settle, the car's own +-1 period; settled errors at most {SETTLED_M:g} m)"
     )
     return "\n".join(lines)

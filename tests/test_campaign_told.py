@@ -1,0 +1,73 @@
+"""What a campaign's controller knows of the plant (``told``): the truth (the
+reference, the easy case, as every campaign before it), nothing (the
+defaults, online estimation off), the defaults as they are (online), or what
+hil identify finds on the same car's identification drive."""
+
+import tomllib
+
+import pytest
+
+from hil.campaign.run import run_one
+from hil.campaign.spec import campaign_from_dict
+from hil.config.settings import ControllerConfig, config_from_dict
+from hil.tables import ConfigError
+
+LATE = {
+    "base": "lane_change",
+    "duration_s": 12,
+    "requests": [{"t_s": 3, "target_m": 3.5, "duration_s": 4}],
+    "camera": {"latency_steps": 12},
+    "eps": {"dead_time_steps": 4, "tau_s": 0.03},
+    "vehicle_scale": {"cf": 1.2, "cr": 0.8},
+}
+
+
+def configs(told):
+    c = campaign_from_dict({"scenario": LATE, "axes": {"told": told}})
+    return [(r.told, config_from_dict(tomllib.loads(r.controller))) for r in c.runs()], c
+
+
+def test_told_the_truth_the_controller_has_the_plants_car_and_latencies_and_learns_nothing():
+    [(told, config)], _ = configs(["truth"])
+    assert told == "truth"
+    assert (config.estimator.camera_latency_steps, config.estimator.actuator_latency_steps) == (12, 7)
+    assert config.vehicle.cf_n_per_rad == pytest.approx(1.2 * 80000.0)  # the sedan, scaled as the plant's
+    assert not config.adaptation.enabled
+
+
+def test_told_nothing_the_controller_has_the_defaults_with_or_without_online_estimation():
+    runs, _ = configs(["nothing", "online", "identified"])
+    default = ControllerConfig()
+    for told, config in runs:
+        assert config.estimator == default.estimator and config.vehicle == default.vehicle
+        assert config.adaptation.enabled == (told == "online")
+
+
+def test_each_told_is_its_own_run_and_a_told_truth_campaign_keeps_its_keys():
+    runs, c = configs(["truth", "nothing", "online", "identified"])
+    assert len({r.key for r in c.runs()}) == 4
+    plain = campaign_from_dict({"scenario": LATE})  # told = truth, as every campaign before told existed
+    assert plain.runs()[0].key == c.runs()[0].key
+
+
+@pytest.mark.parametrize(
+    ("doc", "words"),
+    [
+        ({"told": "everything"}, "told must be one of truth, nothing, online, identified"),
+        ({"axes": {"told": ["truth", "most"]}}, "axes.told: each value must be one of"),
+        ({"derived": {"told": "1"}}, "derived.told"),
+    ],
+)
+def test_a_bad_told_is_an_error_naming_it(doc, words):
+    with pytest.raises(ConfigError, match=words):
+        campaign_from_dict(doc)
+
+
+def test_an_identified_run_drives_the_identification_first_and_steers_with_what_it_found():
+    c = campaign_from_dict({"scenario": LATE, "told": "identified", "time_limit_s": 300})
+    result = run_one(c.runs()[0])
+    assert result["status"] == "ok", result["error"]
+    figures = result["figures"]
+    assert figures["identified_camera_steps"] == 12
+    assert abs(figures["identified_actuator_steps"] - 7) <= 1
+    assert figures["identified_yaw_gain"] > 0 and figures["max_eyL_error_m"] < 1.0
