@@ -188,8 +188,13 @@ BUILTIN: dict[str, Scenario] = {
     "identification": Scenario(
         "identification",
         duration_s=60.0,
-        road=(Segment(300.0, 0.0), Segment(300.0, 0.004), Segment(200.0, 0.0), Segment(300.0, -0.004),
-              Segment(2000.0, 0.0)),  # fmt: skip
+        road=(
+            Segment(300.0, 0.0),
+            Segment(300.0, 0.004),
+            Segment(200.0, 0.0),
+            Segment(300.0, -0.004),
+            Segment(2000.0, 0.0),
+        ),
         speed=((0.0, 20.0),),
         requests=(Request(5.0, LANE, 4.0), Request(15.0, 0.0, 4.0), Request(40.0, -LANE, 5.0), Request(50.0, 0.0, 4.0)),
         camera=CameraParams(latency_steps=10, lat_offset_noise_m=0.005, heading_noise_rad=0.0005),
