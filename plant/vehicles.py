@@ -13,7 +13,7 @@ actual, positive to the left.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -41,13 +41,7 @@ class VehicleScale:
             bounds.number(name, getattr(self, name), *SCALE_RANGE, "times the preset's")
 
     def apply(self, params: VehicleParams) -> VehicleParams:
-        return replace(
-            params,
-            mass_kg=params.mass_kg * self.mass,
-            yaw_inertia_kgm2=params.yaw_inertia_kgm2 * self.inertia,
-            cf_n_per_rad=params.cf_n_per_rad * self.cf,
-            cr_n_per_rad=params.cr_n_per_rad * self.cr,
-        )
+        return params.scaled(self.cf, self.cr, self.mass, self.inertia)
 
 
 @dataclass(frozen=True)

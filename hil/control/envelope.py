@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import replace
 from typing import NamedTuple
 
 import numpy as np
@@ -74,14 +73,7 @@ class CarSample(NamedTuple):
 
     def params(self, presets: dict) -> VehicleParams:
         """The vehicle's parameters with the sample's scales applied."""
-        base = presets[self.vehicle]
-        return replace(
-            base,
-            mass_kg=base.mass_kg * self.mass_scale,
-            yaw_inertia_kgm2=base.yaw_inertia_kgm2 * self.inertia_scale,
-            cf_n_per_rad=base.cf_n_per_rad * self.cf_scale,
-            cr_n_per_rad=base.cr_n_per_rad * self.cr_scale,
-        )
+        return presets[self.vehicle].scaled(self.cf_scale, self.cr_scale, self.mass_scale, self.inertia_scale)
 
 
 def uncertainty_corners(u: Uncertainty = UNCERTAINTY) -> list[CarSample]:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from hil.tables import Bound, check_bounds
 
@@ -24,6 +24,18 @@ class VehicleParams:
 
     def __post_init__(self) -> None:
         check_bounds(self, VEHICLE_BOUNDS, "vehicle")
+
+    def scaled(self, cf: float = 1.0, cr: float = 1.0, mass: float = 1.0, inertia: float = 1.0) -> VehicleParams:
+        """This car with its cornering stiffnesses, mass and yaw inertia scaled:
+        the same car loaded, on other tyres (the uncertainty set, the plant's
+        ``vehicle_scale``)."""
+        return replace(
+            self,
+            mass_kg=self.mass_kg * mass,
+            yaw_inertia_kgm2=self.yaw_inertia_kgm2 * inertia,
+            cf_n_per_rad=self.cf_n_per_rad * cf,
+            cr_n_per_rad=self.cr_n_per_rad * cr,
+        )
 
     @property
     def wheelbase_m(self) -> float:
