@@ -292,3 +292,15 @@ def test_the_controller_restores_and_compensates_what_was_kept():
     a.camera_steps, a.actuator_steps = 12, 4
     assert controller.restore_adaptation(a.state()) == ""
     assert controller.estimator.latencies == (12, 4)
+
+
+def test_periods_without_measurements_keep_the_history_in_step_and_bounded():
+    """commanded() without observe() (no camera, IMU or speed ever seen): nothing
+    is learnt, and the history does not grow without end."""
+    a = fresh()
+    for k in range(20000):
+        a.commanded(0.01 * math.sin(0.02 * k), 20.0)
+    assert max(len(h) for h in a._hist.values()) < 200 and a.latencies == (7, 7)
+    # and then measurements again: it learns as if from the start
+    feed(a, 3000, steady_drive)
+    assert all(len(h) < 200 for h in a._hist.values())

@@ -142,6 +142,7 @@ class Adaptation:
         self._cam_window: list[tuple[float, float]] = []  #: (yaw integral, road integral - e_psi), last N + 1
         self._agree = {"camera": 0, "actuator": 0}
         self._period = 0
+        self._observed = False  #: observe() came this period
         step = JUDGE_PERIODS // 6
         self._work = {
             0: lambda: self._take("camera"),
@@ -161,6 +162,7 @@ class Adaptation:
         """This period's measurements, before the command is chosen."""
         if not self.config.enabled:
             return
+        self._observed = True
         finite = all(math.isfinite(v) for v in (s.heading_rad, s.curvature_1pm, s.yaw_rps, s.speed_mps,
                                                  s.eps_angle_rad))  # fmt: skip
         usable = s.steering and finite and s.speed_mps >= MIN_SPEED_MPS
@@ -200,6 +202,9 @@ class Adaptation:
         (:data:`JUDGE_PERIODS`)."""
         if not self.config.enabled:
             return
+        if not self._observed:  # a period without measurements: every fit's history stays in step, unused
+            self._observe_nothing()
+        self._observed = False
         a = angle_rad if math.isfinite(angle_rad) else 0.0
         lagged = self._lagged
         for i, alpha in enumerate(self._alpha):
@@ -211,18 +216,25 @@ class Adaptation:
         if work is not None:
             work()
 
+    def _observe_nothing(self) -> None:
+        self._steered = self._filled = 0
+        self._last = None
+        self._cam_window.clear()
+        self._hist["yaw"].append((self._model.yaw_rate,))
+        self._hist["camera"].append((0.0,))
+
     def _take(self, name: str) -> None:
-        """The periods since the last time into the sums of fit ``name``."""
+        """The periods since the last time into the sums of fit ``name``; the
+        history is cut to what the next responses can reach back to."""
         fit = {"camera": self._camera, "eps": self._eps, "yaw": self._yaw}[name]
         hist, pending = self._hist[name], self._pending[name]
-        if not pending:
-            return
         keep = fit.max_steps + 1 + len(pending)  # what the oldest pending response can reach back to
         drop = max(len(hist) - keep, 0)
-        ends, ys, use = zip(*pending)
-        fit.add_batch(np.asarray(hist[drop:]), np.asarray(ends) - drop, np.asarray(ys), np.asarray(use))
+        if pending:
+            ends, ys, use = zip(*pending)
+            fit.add_batch(np.asarray(hist[drop:]), np.asarray(ends) - drop, np.asarray(ys), np.asarray(use))
+            pending.clear()
         del hist[:drop]
-        pending.clear()
 
     @property
     def latencies(self) -> tuple[int, int]:
