@@ -304,3 +304,34 @@ def test_periods_without_measurements_keep_the_history_in_step_and_bounded():
     # and then measurements again: it learns as if from the start
     feed(a, 3000, steady_drive)
     assert all(len(h) < 200 for h in a._hist.values())
+
+
+def test_hil_run_starts_from_the_kept_state_and_keeps_its_own(tmp_path, caplog):
+    import logging
+
+    from hil.cli.run import _restore_adaptation
+    from hil.supervisor.controller import Controller
+
+    path = tmp_path / "adaptation.json"
+    config = replace(ControllerConfig(), adaptation=AdaptationConfig(state_file=path))
+    caplog.set_level(logging.INFO)
+    saver = _restore_adaptation(Controller(config))  # none kept yet: a note, not a warning
+    saver.stop()
+    assert "none kept yet" in caplog.text and not [r for r in caplog.records if r.levelno >= logging.WARNING]
+    kept = json.loads(path.read_text())
+    kept.update(camera_latency_steps=12, actuator_latency_steps=3)
+    path.write_text(json.dumps(kept))
+    controller = Controller(config)
+    saver = _restore_adaptation(controller)
+    assert controller.estimator.latencies == (12, 3)
+    saver.stop()
+    path.write_text("garbage")
+    caplog.clear()
+    controller = Controller(config)
+    _restore_adaptation(controller).stop()
+    assert "unreadable" in caplog.text and controller.estimator.latencies == (7, 7)
+    missing = replace(config, adaptation=AdaptationConfig(state_file=tmp_path / "no" / "a.json"))
+    from hil.errors import UserError
+
+    with pytest.raises(UserError, match="does not exist"):
+        _restore_adaptation(Controller(missing))
