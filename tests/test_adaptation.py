@@ -16,7 +16,6 @@ from hypothesis import strategies as st
 from hil.cli.main import main
 from hil.config.settings import ControllerConfig
 from hil.control.adaptation import (
-    JUDGE_PERIODS,
     Adaptation,
     AdaptationConfig,
     Sample,
@@ -214,7 +213,7 @@ def test_whatever_the_inputs_no_estimate_leaves_its_bounds(chunks, repeat):
         jitter = 1e-3 * math.sin(0.7 * k)
         a.observe(Sample(steering, new, heading + jitter, kappa, yaw + jitter, speed, eps - jitter))
         a.commanded(command + jitter, speed)
-        if k % JUDGE_PERIODS == 0:
+        if k % a.judge_periods == 0:
             lo_c, hi_c = a.camera_range
             lo_a, hi_a = a.actuator_range
             assert lo_c <= a.camera_steps <= hi_c and lo_a <= a.actuator_steps <= hi_a
@@ -335,3 +334,25 @@ def test_hil_run_starts_from_the_kept_state_and_keeps_its_own(tmp_path, caplog):
 
     with pytest.raises(UserError, match="does not exist"):
         _restore_adaptation(Controller(missing))
+
+
+def test_the_controllers_batches_equal_the_sums_one_period_at_a_time():
+    """Adaptation's own path (its histories, ends and batches) against a fit fed period by period."""
+    from hil.control.adaptation import LAG_GRID_S
+
+    a = fresh()
+    lam = math.exp(-DT / a.config.memory_s)
+    ref = DelayFit(a.actuator_range[1], lam, rows=len(LAG_GRID_S))
+    alpha = [1.0 if t == 0 else 1.0 - math.exp(-DT / t) for t in LAG_GRID_S]
+    lagged = [0.0] * len(LAG_GRID_S)
+    for k in range(1000):
+        sample, command = steady_drive(k)
+        a.observe(sample)
+        if k + 1 > a.actuator_range[1] + 1:  # every candidate delay's window steered
+            ref.add(sample.eps_angle_rad)
+        a.commanded(command, sample.speed_mps)
+        lagged = [x + al * (command - x) for x, al in zip(lagged, alpha)]
+        ref.push_regressor(lagged)
+    a._take("eps")
+    for name in ("w", "sx", "sxx", "sxy", "sy", "syy"):
+        np.testing.assert_allclose(getattr(a._eps, name), getattr(ref, name), rtol=1e-9, atol=1e-12)

@@ -43,10 +43,10 @@ def test_told_nothing_the_controller_has_the_defaults_with_or_without_online_est
         assert config.adaptation.enabled == (told == "online")
 
 
-def test_each_told_is_its_own_run_and_a_told_truth_campaign_keeps_its_keys():
+def test_each_told_is_its_own_run_and_told_truth_is_a_campaign_without_told():
     runs, c = configs(["truth", "nothing", "online", "identified"])
     assert len({r.key for r in c.runs()}) == 4
-    plain = campaign_from_dict({"scenario": LATE})  # told = truth, as every campaign before told existed
+    plain = campaign_from_dict({"scenario": LATE})  # no told: the truth, as every campaign before told existed
     assert plain.runs()[0].key == c.runs()[0].key
 
 

@@ -100,3 +100,31 @@ def test_latencies_changed_on_the_way_are_compensated_from_then_on(fine_model):
         est.set_latencies(21, 0)
     with pytest.raises(ValueError):
         est.set_latencies(0, -1)
+
+
+@pytest.mark.parametrize(("before", "after"), [(3, 2), (2, 3), (1, 2), (4, 1)])  # up one at a time, as adoption moves
+def test_a_new_camera_latency_moves_the_estimate_with_it(fine_model, before, after):
+    """No noise, a moving car, the camera's latency changing at k = 300 as the
+    filter is told: right after the change the estimate of now is as good as
+    before it (predicted on over a shorter latency, held over a longer one),
+    not a period off."""
+    da = 2
+    est = LateralEstimator(EstimatorConfig(camera_latency_steps=before, actuator_latency_steps=da))
+    K = steady_state_gain(fine_model, NONE)
+    x = np.array([0.3, 0.4, 0.02, 0.05])
+    ys, sent, truth, estimates = [], [0.0] * 10, [], []
+    for k in range(340):
+        if k == 300:
+            est.set_latencies(after, da)
+        dc = before if k < 300 else after
+        ys.append(fine_model.C @ x)
+        cam = ys[-1 - dc] if k >= dc else None
+        estimates.append(est.update(fine_model, K, None if cam is None else (cam[0], cam[1]), ys[-1][2], 0.0))
+        u = 0.003 * np.sin(0.05 * k)
+        est.commanded(u)
+        sent.append(u)
+        truth.append(x.copy())
+        x = fine_model.step(x, sent[-1 - da])
+    err = np.abs(np.array(estimates[:-da]) - np.array(truth[da:]))[:, 0]
+    before_change, after_change = err[280:300].max(), err[300:320].max()
+    assert after_change <= 3 * before_change + 1e-9

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from hil.cli.main import main
-from hil.config.settings import ControllerConfig, load_config
+from hil.config.settings import ControllerConfig, config_from_dict, load_config
 from hil.control.delay_fit import DelayFit, YawModel
 from hil.control.vehicle import BMW_320I, SEDAN
 from hil.tools.identify import identify, read_drive
@@ -136,7 +136,7 @@ def test_the_delay_fit_finds_a_delay_made_by_hand(delay, noise):
     assert est.gain == pytest.approx(1.7, rel=0.02) and est.intercept == pytest.approx(0.3, abs=0.02)
 
 
-def test_the_delay_fit_forgets_and_freezes():
+def test_the_delay_fit_forgets():
     fit = DelayFit(5, forgetting=0.99)
     assert fit.estimate() is None  # nothing yet
     rng = np.random.default_rng(1)
@@ -146,9 +146,6 @@ def test_the_delay_fit_forgets_and_freezes():
         d = 2 if k < 1500 else 4
         fit.add(xs[k - d] if k >= d else 0.0)
     assert fit.estimate().delay_steps == 4
-    w = fit.w.copy()
-    fit.freeze()  # a period not used changes nothing: what was learnt stays
-    assert np.array_equal(fit.w, w)
     with pytest.raises(ValueError, match="forgetting"):
         DelayFit(5, forgetting=1.5)
 
@@ -164,3 +161,29 @@ def test_the_yaw_model_holds_the_single_track_cars_steady_state():
                 v / (vehicle.wheelbase_m + vehicle.understeer_gradient_rad_per_mps2 * v**2)
             )
     assert math.isfinite(YawModel(SEDAN, 0.01).step(0.01, 0.0))  # below walking pace: no division by zero
+
+
+def test_an_eps_that_reports_no_angle_gives_the_yaw_rates_latency_and_says_so(drive_log):
+    log, scenario = drive_log
+    drive = read_drive(log, CanMatrix())
+    blind = replace(drive, eps_angle_rad=np.zeros(len(drive)))  # a column angle that never moves, or none
+    result = identify(blind, SEDAN, 0.01)
+    truth = scenario.eps.dead_time_steps + round(scenario.eps.tau_s / 0.01)
+    assert result.actuator is None and result.yaw is not None and result.problems == ()
+    assert abs(result.actuator_latency_steps - truth) <= 2  # the car's dynamics count in it
+    assert any("does not follow the commands" in n for n in result.notes)
+    assert result.steady is None  # the steady fit reads that angle: not used
+
+
+def test_an_eps_slower_than_the_controller_compensates_is_written_at_the_bound():
+    from hil.control.delay_fit import DelayEstimate
+    from hil.tools.identify import Identified, toml_snippet
+
+    slow = DelayEstimate(19, 19, 19, 1.0, 0.0, 0.99, 0.01, 5000.0, 5)
+    result = Identified(60.0, 60.0, 20.0, slow, 0.1, slow, 0.1, slow, 1.0, 0.01, 0.0, None, (), (), 0.01)
+    assert result.actuator_latency_steps == 29
+    text = toml_snippet(result, SEDAN)
+    assert "actuator_latency_steps = 20  # measured 29" in text
+    import tomllib
+
+    assert config_from_dict(tomllib.loads(text)).estimator.actuator_latency_steps == 20

@@ -203,7 +203,7 @@ class Campaign:
             raise ConfigError(f"controller at {where}: {err}") from None
         text = dump_config(config)
         what = {"scenario": resolved, "controller": text, "version": version, "run": self.kind}
-        if told_here != "truth":  # the keys of earlier campaigns stay as they were
+        if told_here != "truth":  # told = truth adds nothing: a campaign without told has the same keys
             what["told"] = told_here
         digest = hashlib.sha256(json.dumps(what).encode()).hexdigest()[:16]
         return RunSpec(index, digest, values, resolved, text, self.kind, self.time_limit_s, told_here)

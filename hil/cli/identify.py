@@ -53,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json is not None:
         args.json.write_text(json.dumps(result.as_dict(), indent=2) + "\n")
         print(f"wrote {args.json}")
-    if result.camera is None or result.actuator is None:
+    if result.camera is None or result.actuator_latency_steps is None:
         raise UserError(
             "the drive cannot give the latencies: "
             + "; ".join(result.problems)

@@ -35,25 +35,26 @@ import numpy as np
 
 from hil.control.delay_fit import DelayEstimate, DelayFit, YawModel
 from hil.control.envelope import UNCERTAINTY
+from hil.control.estimator import MAX_LATENCY_STEPS
 from hil.control.vehicle import VehicleParams
 from hil.tables import Bound, check_bounds
 
 #: Lags tried with the actuator's dead time (the identification's grid, coarser: each row costs every period).
 LAG_GRID_S = (0.0, 0.04, 0.08)
 CAMERA_WINDOW = 20  #: periods, as hil identify
-#: A fit is confident with this much behind it: weight of samples (periods),
+#: A fit is confident with this much behind it: seconds of samples (weighed),
 #: regressor standard deviation, share of the response explained, interval.
-MIN_WEIGHT = 500.0
+MIN_SAMPLES_S = 5.0
 MIN_YAW_STD_RPS = 0.01
 MIN_HEADING_STD_RAD = 0.002
 MIN_EPS_STD_RAD = 0.002
 MIN_R2 = 0.9
 MAX_INTERVAL_STEPS = 2
 #: Each fit takes its samples, and each estimate is judged, once every this
-#: many periods, each in a period of its own (either costs 40-70 us: a
-#: period bears at most one of the six).
-JUDGE_PERIODS = 30
-#: A confident estimate holds for this many judgements (0.6 s) before the latency in use moves a period.
+#: long, each in a period of its own (either costs 40-70 us: a period bears
+#: at most one of the six).
+JUDGE_S = 0.3
+#: The same confident target for this many judgements in a row (0.6 s) before the latency in use moves a period.
 AGREE_JUDGEMENTS = 2
 YAW_GAIN_BOUNDS = (0.5, 2.0)  #: beyond them it is another car, or a broken sensor
 OFFSET_BOUND_RAD = math.radians(1.0)  #: twice the set's largest offset
@@ -116,9 +117,15 @@ class Adaptation:
         actuator_steps: int,
     ) -> None:
         self.config, self.dt = config, float(dt_s)
-        # The set's range, and the configured value if that lies beyond it.
-        self.camera_range = _widened(steps_bounds(UNCERTAINTY.camera_latency_s, dt_s), camera_steps)
-        self.actuator_range = _widened(steps_bounds(UNCERTAINTY.actuator_latency_s, dt_s), actuator_steps)
+        #: The configured vehicle, as the state file names it: estimates of another car are not used.
+        self.vehicle_key = [vehicle.mass_kg, vehicle.yaw_inertia_kgm2, vehicle.lf_m, vehicle.lr_m,
+                            vehicle.cf_n_per_rad, vehicle.cr_n_per_rad]  # fmt: skip
+        # The set's range (no more than the filter compensates), and the
+        # configured value if that lies beyond it.
+        self.camera_range = _widened(_capped(steps_bounds(UNCERTAINTY.camera_latency_s, dt_s)), camera_steps)
+        self.actuator_range = _widened(_capped(steps_bounds(UNCERTAINTY.actuator_latency_s, dt_s)), actuator_steps)
+        self.judge_periods = max(6, int(round(JUDGE_S / dt_s)))
+        self.min_weight = MIN_SAMPLES_S / dt_s
         #: Where the configuration started (a state file of another start is not used).
         self.nominal = (int(camera_steps), int(actuator_steps))
         self.camera_steps = _clamp(camera_steps, self.camera_range)
@@ -129,7 +136,7 @@ class Adaptation:
         self._yaw = DelayFit(self.actuator_range[1], lam)
         self._alpha = [1.0 if t == 0 else 1.0 - math.exp(-dt_s / t) for t in LAG_GRID_S]
         self._lagged = [0.0] * len(LAG_GRID_S)
-        self._model = YawModel(vehicle, dt_s)
+        self._model = YawModel(vehicle, dt_s, prepared=True)
         # The camera's windows: integrals of the yaw rate and of V kappa - e_psi.
         self._yaw_int = self._road_int = 0.0
         self._last: Sample | None = None
@@ -140,10 +147,11 @@ class Adaptation:
         self._hist: dict[str, list] = {"camera": [], "eps": [], "yaw": []}
         self._pending: dict[str, list] = {"camera": [], "eps": [], "yaw": []}
         self._cam_window: list[tuple[float, float]] = []  #: (yaw integral, road integral - e_psi), last N + 1
-        self._agree = {"camera": 0, "actuator": 0}
+        self._agree = {"camera": (None, 0), "actuator": (None, 0)}  #: the target, and how often in a row
+        self._speed = MIN_SPEED_MPS  #: the last measured speed
         self._period = 0
         self._observed = False  #: observe() came this period
-        step = JUDGE_PERIODS // 6
+        step = self.judge_periods // 6
         self._work = {
             0: lambda: self._take("camera"),
             step: self._judge_camera,
@@ -166,6 +174,8 @@ class Adaptation:
         finite = all(math.isfinite(v) for v in (s.heading_rad, s.curvature_1pm, s.yaw_rps, s.speed_mps,
                                                  s.eps_angle_rad))  # fmt: skip
         usable = s.steering and finite and s.speed_mps >= MIN_SPEED_MPS
+        if finite:
+            self._speed = s.speed_mps
         self._steered = self._steered + 1 if usable else 0
         ready = self._steered > self.actuator_range[1] + 1
         hist, pending = self._hist, self._pending
@@ -199,7 +209,7 @@ class Adaptation:
     def commanded(self, angle_rad: float, speed_mps: float) -> None:
         """The command sent this period (after the limits): the period ends.
         Now and then a fit takes the periods since, or an estimate is judged
-        (:data:`JUDGE_PERIODS`)."""
+        (:data:`JUDGE_S`)."""
         if not self.config.enabled:
             return
         if not self._observed:  # a period without measurements: every fit's history stays in step, unused
@@ -212,7 +222,7 @@ class Adaptation:
         self._hist["eps"].append(tuple(lagged))
         self._model.advance(a, speed_mps if math.isfinite(speed_mps) and speed_mps >= 1.0 else MIN_SPEED_MPS)
         self._period += 1
-        work = self._work.get(self._period % JUDGE_PERIODS)
+        work = self._work.get(self._period % self.judge_periods)
         if work is not None:
             work()
 
@@ -243,37 +253,42 @@ class Adaptation:
 
     def _judge_camera(self) -> None:
         cam = self._camera.estimate()
-        self.camera_confident = _confident(cam, MIN_HEADING_STD_RAD)
-        if self.camera_confident:
-            self.camera_steps = self._move("camera", self.camera_steps, cam.delay_steps, self.camera_range)
+        self.camera_confident = _confident(cam, MIN_HEADING_STD_RAD, self.min_weight)
+        target = cam.delay_steps if self.camera_confident else None
+        self.camera_steps = self._move("camera", self.camera_steps, target, self.camera_range)
 
     def _judge_actuator(self) -> None:
         eps = self._eps.estimate()
-        self.actuator_confident = _confident(eps, MIN_EPS_STD_RAD)
-        if self.actuator_confident:
-            target = eps.delay_steps + int(round(LAG_GRID_S[eps.row] / self.dt))
-            self.actuator_steps = self._move("actuator", self.actuator_steps, target, self.actuator_range)
+        self.actuator_confident = _confident(eps, MIN_EPS_STD_RAD, self.min_weight)
+        target = eps.delay_steps + int(round(LAG_GRID_S[eps.row] / self.dt)) if self.actuator_confident else None
+        self.actuator_steps = self._move("actuator", self.actuator_steps, target, self.actuator_range)
 
     def _judge_yaw(self) -> None:
         yaw = self._yaw.estimate()
-        self.yaw_confident = _confident(yaw, MIN_YAW_STD_RPS) and yaw.gain > 0
+        self.yaw_confident = _confident(yaw, MIN_YAW_STD_RPS, self.min_weight) and yaw.gain > 0
         if self.yaw_confident:
             self.yaw_gain = _clamp_float(yaw.gain, YAW_GAIN_BOUNDS)
-            speed = self._last.speed_mps if self._last is not None else MIN_SPEED_MPS
-            offset = yaw.intercept / (yaw.gain * self._model.steady_gain(speed))
+            offset = yaw.intercept / (yaw.gain * self._model.steady_gain(self._speed))
             self.steer_offset_rad = _clamp_float(offset, (-OFFSET_BOUND_RAD, OFFSET_BOUND_RAD))
             self.rejected += (self.yaw_gain != yaw.gain) + (self.steer_offset_rad != offset)
 
-    def _move(self, name: str, current: int, target: int, bounds: tuple[int, int]) -> int:
+    def _move(self, name: str, current: int, target: int | None, bounds: tuple[int, int]) -> int:
+        """One period toward ``target`` once the same target has been judged
+        confident :data:`AGREE_JUDGEMENTS` times in a row (None: not confident)."""
+        if target is None:
+            self._agree[name] = (None, 0)
+            return current
         clamped = _clamp(target, bounds)
         self.rejected += clamped != target
         if clamped == current:
-            self._agree[name] = 0
+            self._agree[name] = (None, 0)
             return current
-        self._agree[name] += 1
-        if self._agree[name] < AGREE_JUDGEMENTS:
+        last, count = self._agree[name]
+        count = count + 1 if last == clamped else 1
+        if count < AGREE_JUDGEMENTS:
+            self._agree[name] = (clamped, count)
             return current
-        self._agree[name] = 0
+        self._agree[name] = (None, 0)
         return current + (1 if clamped > current else -1)
 
     @property
@@ -295,6 +310,8 @@ class Adaptation:
         return {
             "version": STATE_VERSION,
             "nominal": {"camera_latency_steps": self.nominal[0], "actuator_latency_steps": self.nominal[1]},
+            "period_s": self.dt,
+            "vehicle": self.vehicle_key,
             "camera_latency_steps": self.camera_steps,
             "actuator_latency_steps": self.actuator_steps,
             "camera_confident": self.camera_confident,
@@ -320,7 +337,11 @@ class Adaptation:
                 return "latencies are not whole periods"
             if not (math.isfinite(gain) and math.isfinite(offset)):
                 return "a figure is not finite"
-        except (KeyError, TypeError, ValueError, AttributeError) as err:
+            if state.get("period_s") != self.dt:
+                return f"made at a camera period of {state.get('period_s')!r} s, not {self.dt:g}"
+            if state.get("vehicle") != self.vehicle_key:
+                return "made for another configured vehicle"
+        except (KeyError, TypeError, ValueError, AttributeError, OverflowError) as err:
             return f"malformed ({type(err).__name__}: {err})"
         self.camera_steps = _clamp(cam, self.camera_range)
         self.actuator_steps = _clamp(act, self.actuator_range)
@@ -329,17 +350,21 @@ class Adaptation:
         return ""
 
 
-STATE_VERSION = 1
+STATE_VERSION = 2
 
 
-def _confident(est: DelayEstimate | None, min_std: float) -> bool:
+def _confident(est: DelayEstimate | None, min_std: float, min_weight: float) -> bool:
     return (
         est is not None
-        and est.samples >= MIN_WEIGHT
+        and est.samples >= min_weight
         and est.regressor_std >= min_std
         and est.r2 >= MIN_R2
         and est.interval_width <= MAX_INTERVAL_STEPS
     )
+
+
+def _capped(bounds: tuple[int, int]) -> tuple[int, int]:
+    return min(bounds[0], MAX_LATENCY_STEPS), min(bounds[1], MAX_LATENCY_STEPS)
 
 
 def _widened(bounds: tuple[int, int], value: int) -> tuple[int, int]:

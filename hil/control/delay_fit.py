@@ -62,9 +62,9 @@ class DelayFit:
     filters, say), from running sums.
 
     ``forgetting`` in (0, 1]: each period's samples weigh that much less than
-    the next one's (1: a batch fit). A period that is not to be used
-    (:meth:`freeze`) changes nothing: while the car is not steered, what was
-    learnt stays."""
+    the next one's (1: a batch fit). A period that is not to be used is not
+    added: it changes nothing (while the car is not steered, what was learnt
+    stays)."""
 
     def __init__(self, max_steps: int, forgetting: float = 1.0, rows: int = 1) -> None:
         if not 0.0 < forgetting <= 1.0:
@@ -134,9 +134,6 @@ class DelayFit:
         self.sy += wy.sum()
         self.syy += wy @ ys
 
-    def freeze(self) -> None:
-        """A period not to be used (invalid inputs, not steering): nothing changes."""
-
     def estimate(self) -> DelayEstimate | None:
         """The best delay and its interval; None before two samples at every
         delay, or while the regressor has not moved."""
@@ -179,13 +176,23 @@ class YawModel:
     2006, eq. 2.31), stepped exactly (zero-order hold) at the speed of each
     period, cached per 0.5 m/s."""
 
-    def __init__(self, vehicle: VehicleParams, dt_s: float) -> None:
+    #: Speeds the model is prepared for (0.5 m/s apart); beyond them, the nearest.
+    SPEEDS = (1.0, 60.0)
+
+    def __init__(self, vehicle: VehicleParams, dt_s: float, prepared: bool = False) -> None:
+        """``prepared``: every speed's matrices made now, so that no step ever
+        pays for a matrix exponential (the control loop's)."""
         self.vehicle, self.dt = vehicle, float(dt_s)
         self.state = np.zeros(2)  # [v_y, r]
         self._cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        if prepared:
+            lo, hi = self.SPEEDS
+            for i in range(int((hi - lo) * 2) + 1):
+                self._matrices(lo + 0.5 * i)
 
     def _matrices(self, speed_mps: float) -> tuple[np.ndarray, np.ndarray]:
-        key = round(max(speed_mps, 1.0) * 2.0) / 2.0
+        lo, hi = self.SPEEDS
+        key = round(min(max(speed_mps, lo), hi) * 2.0) / 2.0
         if key not in self._cache:
             import scipy.linalg
 

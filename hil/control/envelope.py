@@ -79,8 +79,8 @@ class CarSample(NamedTuple):
 def uncertainty_corners(u: Uncertainty = UNCERTAINTY) -> list[CarSample]:
     """Every corner of the set: each latency at its ends (the actuator's as all
     dead time or all lag), each scale at its ends, every vehicle, the bias and
-    the offset at their worst sign together (they add: both turn the car the
-    same way)."""
+    the offset at their largest (``hil check --robust`` tries each pair of
+    signs: by speed they add or partly cancel)."""
     cam_lo, cam_hi = u.camera_latency_s
     act_lo, act_hi = u.actuator_latency_s
     actuators = ((act_lo, 0.0), (act_hi, 0.0), (act_lo, act_hi - act_lo))  # (dead time, lag)

@@ -92,6 +92,7 @@ class LateralEstimator:
         self._commands: deque[float] = deque([0.0] * depth, maxlen=depth)  # [-1] is c_(k-1)
         self._yaw: deque[float] = deque([0.0] * (MAX_LATENCY_STEPS + 1), maxlen=MAX_LATENCY_STEPS + 1)  # [-1] now
         self.x = np.zeros(N_STATES)  #: estimate at the camera's time, k - d_c
+        self._shift = 0  #: a change of d_c not yet applied to x
         self.initialised = False
         self._gate = tuple(config.innovation_gate)
         self._gate_frames = config.gate_frames
@@ -108,10 +109,15 @@ class LateralEstimator:
     def set_latencies(self, camera_steps: int, actuator_steps: int) -> None:
         """Compensate other latencies from the next period on (an online
         estimate's). The estimate is at the camera's time, so a new camera
-        latency moves it: it is predicted forward (or held) over the change."""
+        latency moves it: at the next update it is predicted forward over a
+        shorter latency, or held over a longer one (exact for one period more;
+        a larger jump up leaves it ahead of the camera until it has waited
+        the jump out)."""
         dc, da = int(camera_steps), int(actuator_steps)
         if not (0 <= dc <= MAX_LATENCY_STEPS and 0 <= da <= MAX_LATENCY_STEPS):
             raise ValueError(f"latencies must be in 0..{MAX_LATENCY_STEPS} periods, got {dc} and {da}")
+        if self.initialised:  # periods the estimate must move on (negative: wait) at the next update
+            self._shift += self._dc - dc
         self._dc, self._da = dc, da
 
     @property
@@ -141,7 +147,15 @@ class LateralEstimator:
         periods ahead of now). ``camera`` is ``(e_yL, e_psi)``, or None when no
         new camera frame came this period."""
         self._yaw.append(yaw_rate)
-        x = model.step(self.x, self._applied(-1 - self._dc), psi_dot_d)
+        # From the camera's time of the last period to this one's: one step, or
+        # as many as a new camera latency moved it (none while the camera's
+        # time waits for a longer latency to catch up).
+        steps, self._shift = 1 + self._shift, 0
+        x = self.x
+        for j in range(steps):
+            x = model.step(x, self._applied(-1 - self._dc - (steps - 1) + j), psi_dot_d)
+        if steps < 0:
+            self._shift = steps  # a jump of more than a period: wait the rest out
         if camera is not None:
             y = np.array([camera[0], camera[1], self._yaw[-1 - self._dc]])
             if self.initialised:
@@ -161,6 +175,7 @@ class LateralEstimator:
             if not self.initialised:  # start from the measurement; de_y/dt converges within a few periods
                 x = np.array([y[0], 0.0, y[1], y[2]])
                 self.initialised = True
+                self._shift = 0
         self.x = x
         for offset in range(-self._dc, self._da):
             x = model.step(x, self._applied(offset), psi_dot_d)

@@ -45,11 +45,10 @@ def save(path: Path, state: dict) -> None:
 
 
 def check_writable(path: Path) -> None:
-    """Before the loop starts: the directory must exist (the file is written later, from a thread)."""
-    if not path.parent.is_dir():
-        raise UserError(f"adaptation.state_file {path}: directory {path.parent} does not exist")
-    if path.exists() and not path.is_file():
-        raise UserError(f"adaptation.state_file {path}: not a file")
+    """Before the loop starts: the file must be writable (it is written later, from a thread)."""
+    from hil.paths import check_writable as writable
+
+    writable(path, "adaptation.state_file")
 
 
 class Saver:

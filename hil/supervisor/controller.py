@@ -44,9 +44,6 @@ from hil.wire.secoc import for_node
 
 log = logging.getLogger(__name__)
 
-#: CTRL_ADAPT goes out every this many cycles (its DBC cycle time, 100 ms).
-ADAPT_PERIODS = 10
-
 #: Driver torque above which the driver has taken over, Nm.
 DRIVER_OVERRIDE_NM = 3.0
 
@@ -136,6 +133,8 @@ class Controller:
         )
         self.estimator.set_latencies(*self.adaptation.latencies)
         self._extra: list[tuple[int, bytes]] = []  #: CTRL_ADAPT, sent with the cycle's status
+        #: CTRL_ADAPT goes out every this many cycles (its cycle time in the DBC).
+        self._adapt_periods = max(1, int(round(self.matrix["CTRL_ADAPT"].cycle_ns / (timing.period_ms * 1e6))))
         self._period_ns = int(round(timing.period_ms * 1e6))
         self._offsets_s = config.mpc.horizon.output_offsets * period_s
         # Each grid point serves half a step either side: a car held at the
@@ -399,16 +398,16 @@ class Controller:
         self.estimator.commanded(command.angle_rad)
         speed = self.inputs.latest("VEH_SPEED")
         self.adaptation.commanded(command.angle_rad, speed.speed_mps if speed is not None else 0.0)
-        if self.stats.ticks % ADAPT_PERIODS == 0:
+        if self.stats.ticks % self._adapt_periods == 0:
             e, enabled = self.adaptation.estimates, self.config.adaptation.enabled
-            self._extra.append(
+            self._extra[:] = [  # the latest only: a shell that never asks for outgoing() keeps one frame
                 self.codec.encode(
                     AdaptationFrame(
                         e.camera_steps, e.actuator_steps, e.camera_confident, e.actuator_confident,
                         e.yaw_gain, e.steer_offset_rad, e.yaw_confident, enabled,
                     )
                 )
-            )  # fmt: skip
+            ]  # fmt: skip
         return TickResult(self.codec.encode(command), command, self.state, self.reason, solved)
 
     def fallback(self, t_ns: int) -> Callable[[], tuple[SteerCommand, tuple[int, bytes]]]:

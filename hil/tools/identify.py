@@ -253,7 +253,7 @@ class Identified:
     dt_s: float = 0.01
 
     def _steps(self, fit: DelayEstimate | None, lag_s: float) -> int | None:
-        return None if fit is None else fit.delay_steps + int(round(lag_s / self.dt_s))
+        return _total_steps(fit, lag_s, self.dt_s)
 
     @property
     def actuator_latency_steps(self) -> int | None:
@@ -308,6 +308,11 @@ class Identified:
             "problems": list(self.problems),
             "notes": list(self.notes),
         }
+
+
+def _total_steps(fit: DelayEstimate | None, lag_s: float, dt_s: float) -> int | None:
+    """Dead time plus lag, in periods."""
+    return None if fit is None else fit.delay_steps + int(round(lag_s / dt_s))
 
 
 #: The EPS's angle explains its command this well, or it is not a measured angle.
@@ -367,7 +372,15 @@ def identify(drive: Drive, vehicle: VehicleParams, dt_s: float) -> Identified:
         yaw_gain = yaw.gain
         yaw_ci = 1.96 * math.sqrt(max(mse, 0.0) / (w * yaw.regressor_std**2) * SAMPLES_PER_INDEPENDENT)
         offset = yaw.intercept / (yaw.gain * YawModel(vehicle, dt_s).steady_gain(speed)) if yaw.gain > 0 else None
-    steady = steady_fit(drive, vehicle, dt_s)
+    # The steady moments read EPS_STATUS's angle: not where it does not follow the commands.
+    steady = steady_fit(drive, vehicle, dt_s) if act is not None else None
+    total = _total_steps(act, lag_s, dt_s) if act is not None else _total_steps(yaw, yaw_lag_s, dt_s)
+    if total is not None and total > MAX_DELAY_STEPS:
+        notes.append(
+            f"the actuator's latency ({total} periods) is beyond what the controller "
+            f"compensates ({MAX_DELAY_STEPS}): an EPS that slow cannot be steered through; the snippet says "
+            f"{MAX_DELAY_STEPS}"
+        )
     return Identified(
         float(len(drive) * dt_s), steered_s, speed, act, lag_s, yaw, yaw_lag_s, cam, yaw_gain, yaw_ci, offset,
         steady, tuple(problems), tuple(notes), dt_s,
@@ -380,8 +393,14 @@ def toml_snippet(result: Identified, vehicle: VehicleParams) -> str:
     est = []
     if result.camera is not None:
         est.append(f"camera_latency_steps = {result.camera.delay_steps}")
-    if result.actuator is not None:
-        est.append(f"actuator_latency_steps = {result.actuator_latency_steps}")
+    if result.actuator_latency_steps is not None:
+        steps = min(result.actuator_latency_steps, MAX_DELAY_STEPS)
+        note = (
+            ""
+            if steps == result.actuator_latency_steps
+            else f"  # measured {result.actuator_latency_steps}: beyond the bound"
+        )
+        est.append(f"actuator_latency_steps = {steps}{note}")
     if est:
         lines += ["[estimator]", *est]
     cr = _rear_stiffness_for(vehicle, result.steady.understeer) if result.steady is not None else None

@@ -34,7 +34,7 @@ from pathlib import Path
 from hil.config.settings import ControllerConfig, RealtimeConfig, dump_config
 from hil.errors import UserError
 from hil.tables import toml_value
-from hil.tools.pairing import controller_config_for, plant_secoc_options, with_throwaway_keys
+from hil.tools.pairing import controller_config_for, plant_secoc_options, simulation_config, with_throwaway_keys
 from plant.scenario import MAX_DURATION_S, load_scenario
 
 log = logging.getLogger(__name__)
@@ -286,7 +286,7 @@ def _run_live(options: LiveOptions, work: Path) -> dict:
         lock_memory=config.realtime.lock_memory,
     )
     config_path = work / "live_controller.toml"
-    config_path.write_text(dump_config(replace(config, realtime=realtime, bus=None)))
+    config_path.write_text(dump_config(replace(simulation_config(config), realtime=realtime, bus=None)))
     summary_path = work / "live_plant.json"
     bus_args = _bus_args(bus)
     ctl_log, plant_log = work / "controller.log", work / "plant.log"

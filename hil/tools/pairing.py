@@ -113,6 +113,15 @@ def _run_pair(scenario, channel, lockstep, keep_series, log_path, config, stop):
     return summary, emulator, service
 
 
+def simulation_config(config: ControllerConfig) -> ControllerConfig:
+    """``config`` for a controller that steers a simulated plant: it keeps no
+    online estimates (what it learns of the emulator must never reach the
+    car whose configuration this is, nor the car's estimates the emulator)."""
+    if config.adaptation.state_file is None:
+        return config
+    return replace(config, adaptation=replace(config.adaptation, state_file=None))
+
+
 def plant_freshness_file(config: ControllerConfig) -> Path | None:
     """Where a plant paired with ``config``'s controller keeps its freshness
     values: next to the controller's (each sender needs its own file)."""
@@ -167,7 +176,7 @@ def run_two_processes(
     work = out or Path(tempfile.mkdtemp())
     summary_path, series = work / "demo_summary.json", work / "demo_series.csv"
     config_path = work / "demo_controller.toml"
-    config_path.write_text(dump_config(config))
+    config_path.write_text(dump_config(simulation_config(config)))
     bus = ["--interface", "socketcan", "--channel", channel]
     controller = subprocess.Popen(
         [sys.executable, "-m", "hil", "run", "--config", str(config_path), *bus, "--lockstep"]

@@ -3,7 +3,7 @@ car of the uncertainty set (hil/control/envelope.py), at a speed of its schedule
 
 For each car: the spectral radius of the loop (hil/control/robustness.py),
 and where the loop settles on a straight road with the IMU's yaw-rate bias
-and the wheel's angle offset at their worst, and in the tightest bend of
+and the wheel's angle offset at their worst signs, and in the tightest bend of
 the envelope at that speed. A speed passes when every car converges and
 settles within :data:`SETTLED_M` of the lane centre.
 """
@@ -39,7 +39,7 @@ INTERIOR_SAMPLES = 64
 class CarResult:
     car: CarSample
     rho: float
-    bias_error_m: float  #: settled |e_yL| on a straight road, bias and offset at their worst
+    bias_error_m: float  #: settled |e_yL| on a straight road, bias and offset at their worst signs
     bend_error_m: float  #: settled |e_yL| in the tightest bend
     #: With online estimation: the largest spectral radius with the controller
     #: compensating the car's own latencies, give or take a period (what its
@@ -169,14 +169,15 @@ def check_car(config: ControllerConfig, nominal: Nominal, car: CarSample, speed_
     rho = loop.spectral_radius
     if rho > RHO_MAX:
         return CarResult(car, rho, math.inf, math.inf, adapted_rho(config, nominal, car, speed_mps))
-    # Bias and offset each at their worst sign (they turn the car the same way).
+    # Bias and offset at each pair of signs (they partly cancel or add, by speed).
     worst = max(
         closed_loop(
-            truth_for(car, speed_mps, L, dt, yaw_bias_rps=sign * car.yaw_rate_bias_rps,
-                      steer_offset_rad=sign * car.steer_offset_rad),
+            truth_for(car, speed_mps, L, dt, yaw_bias_rps=b * car.yaw_rate_bias_rps,
+                      steer_offset_rad=o * car.steer_offset_rad),
             nominal,
         ).steady_lateral_error_m()
-        for sign in (1.0, -1.0)
+        for b in (1.0, -1.0)
+        for o in (1.0, -1.0)
     )  # fmt: skip
     bend = closed_loop(
         truth_for(car, speed_mps, L, dt, psi_dot_d_rps=speed_mps * tightest_curvature(speed_mps)), nominal
