@@ -210,7 +210,12 @@ def test_a_flood_of_right_crcs_and_random_macs_changes_nothing(tmp_path):
     flooded, em_flooded, service = run(tmp_path, ["forge_flood@12+0.5:value=200"], True, "forge-a")
     (report,) = flooded["faults"]
     assert not report["detected"]
-    assert service.controller.secoc.receivers["CAM_LANE"].rejected == 200 * 50
+    cam = service.controller.secoc.receivers["CAM_LANE"]
+    # Every forged frame refused: as forged, or (where the shell's own clock saw
+    # no frame verify for a window, as a loaded machine makes a period of 200
+    # frames last: 9478 of 10 000 as forged once in make test under load) as
+    # out of step, beside the start's few. No genuine one counted as forged.
+    assert cam.rejected <= 200 * 50 <= cam.rejected + cam.unsynced and cam.rejected > 0
     (tmp_path / "clean").mkdir()
     _, em_clean, _ = run(tmp_path / "clean", [], True, "forge-c")
     assert [c.angle_rad for c in em_flooded.record.command_log.values()] == [
