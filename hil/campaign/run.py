@@ -72,6 +72,7 @@ def identified_config(scenario, config, channel: str):
     from pathlib import Path
 
     from hil.tools.identify import identify, read_drive
+    from hil.wire.matrix import CanMatrix
     from plant.scenario import BUILTIN
 
     drive = replace(
@@ -89,7 +90,7 @@ def identified_config(scenario, config, channel: str):
     with tempfile.TemporaryDirectory(prefix="hil-identify-") as work:
         log = Path(work) / "drive.log"
         run_pair(drive, channel, keep_series=False, log_path=log, config=config)
-        result = identify(read_drive(log, config_matrix(config)), config.vehicle, config.timing.period_ms / 1e3)
+        result = identify(read_drive(log, CanMatrix(config.dbc)), config.vehicle, config.timing.period_ms / 1e3)
     est = config.estimator
     camera = result.camera.delay_steps if result.camera is not None else est.camera_latency_steps
     actuator = result.actuator_latency_steps
@@ -100,12 +101,6 @@ def identified_config(scenario, config, channel: str):
         "identified_actuator_steps": float(actuator),
         "identified_yaw_gain": float("nan") if result.yaw_gain is None else result.yaw_gain,
     }
-
-
-def config_matrix(config):
-    from hil.wire.matrix import CanMatrix
-
-    return CanMatrix(config.dbc)
 
 
 def _empty(spec: RunSpec) -> tuple[str, str, dict]:

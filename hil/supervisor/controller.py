@@ -132,7 +132,7 @@ class Controller:
             config.adaptation, config.vehicle, period_s, est.camera_latency_steps, est.actuator_latency_steps
         )
         self.estimator.set_latencies(*self.adaptation.latencies)
-        self._extra: list[tuple[int, bytes]] = []  #: CTRL_ADAPT, sent with the cycle's status
+        self._adapt_frame: tuple[int, bytes] | None = None  #: CTRL_ADAPT, sent with the cycle's status
         #: CTRL_ADAPT goes out every this many cycles (its cycle time in the DBC).
         self._adapt_periods = max(1, int(round(self.matrix["CTRL_ADAPT"].cycle_ns / (timing.period_ms * 1e6))))
         self._period_ns = int(round(timing.period_ms * 1e6))
@@ -217,8 +217,11 @@ class Controller:
         """Frames to send besides the cycle's own: freshness synchronisation
         (requests for our inputs, answers for EPS_CMD; none without SecOC),
         and CTRL_ADAPT every 100 ms."""
-        extra, self._extra = self._extra, []
-        return (self.secoc.take_outgoing() if self.secoc is not None else []) + extra
+        frames = self.secoc.take_outgoing() if self.secoc is not None else []
+        if self._adapt_frame is not None:
+            frames = [*frames, self._adapt_frame]
+            self._adapt_frame = None
+        return frames
 
     def on_sim_step(self, data: bytes) -> int | None:
         """Lock-step: the step of a SIM_STEP frame to tick at, or None
@@ -276,7 +279,8 @@ class Controller:
         cannot_follow = ""
         u_req = self.output.last.angle_rad
         if cam is not None and imu is not None and speed is not None:
-            self._adapt(reason, eps, cam, imu, speed)
+            if self.config.adaptation.enabled:
+                self._adapt(reason, eps, cam, imu, speed)
             op = self.schedule.at(speed.speed_mps)
             self._angle_limit(op.u_max_rad)
             psi_dot_d = op.speed_mps * cam.curvature_1pm
@@ -400,14 +404,12 @@ class Controller:
         self.adaptation.commanded(command.angle_rad, speed.speed_mps if speed is not None else 0.0)
         if self.stats.ticks % self._adapt_periods == 0:
             e, enabled = self.adaptation.estimates, self.config.adaptation.enabled
-            self._extra[:] = [  # the latest only: a shell that never asks for outgoing() keeps one frame
-                self.codec.encode(
-                    AdaptationFrame(
-                        e.camera_steps, e.actuator_steps, e.camera_confident, e.actuator_confident,
-                        e.yaw_gain, e.steer_offset_rad, e.yaw_confident, enabled,
-                    )
-                )
-            ]  # fmt: skip
+            # The latest only: a shell that never asks for outgoing() holds one frame.
+            frame = AdaptationFrame(
+                e.camera_steps, e.actuator_steps, e.camera_confident, e.actuator_confident,
+                e.yaw_gain, e.steer_offset_rad, e.yaw_confident, enabled,
+            )  # fmt: skip
+            self._adapt_frame = self.codec.encode(frame)
         return TickResult(self.codec.encode(command), command, self.state, self.reason, solved)
 
     def fallback(self, t_ns: int) -> Callable[[], tuple[SteerCommand, tuple[int, bytes]]]:

@@ -67,7 +67,7 @@ def run_pair(
     of ``channel``; returns the plant's summary, the emulator and the service.
 
     The controller runs ``config`` (default: :func:`controller_config_for`
-    the scenario); an authenticated one with throw-away keys, as every
+    the scenario: told the plant's truth, the easy case); an authenticated one with throw-away keys, as every
     simulation (a configuration's own keys, with counters started again for
     a simulated plant, would make frames a replay could use). Setting
     ``stop`` ends the run within a bus poll, with the summary of the steps done.
