@@ -2,6 +2,8 @@ import numpy as np
 import pytest
 
 from hil.control.estimator import EstimatorConfig, LateralEstimator, steady_state_gain
+from hil.control.model import discretise, lateral_error_model
+from hil.control.vehicle import SEDAN
 
 #: These runs' plant has exactly the latencies each test names (none unless it says).
 NONE = EstimatorConfig(camera_latency_steps=0, actuator_latency_steps=0)
@@ -128,3 +130,63 @@ def test_a_new_camera_latency_moves_the_estimate_with_it(fine_model, before, aft
     err = np.abs(np.array(estimates[:-da]) - np.array(truth[da:]))[:, 0]
     before_change, after_change = err[280:300].max(), err[300:320].max()
     assert after_change <= 3 * before_change + 1e-9
+
+
+def _run_on(plant, model, dc, yaw_gain, steps=600, spike_at=None, spike=1.0):
+    """The filter of ``model`` on the linear plant ``plant`` (another car), its
+    camera ``dc`` periods late and its IMU on time; (true states, estimates of now)."""
+    config = EstimatorConfig(camera_latency_steps=dc, actuator_latency_steps=0)
+    est = LateralEstimator(config)
+    K = steady_state_gain(model, config)
+    x = np.array([0.2, 0.1, 0.01, 0.0])
+    ys, truth, estimates = [], [], []
+    for k in range(steps):
+        ys.append(plant.C @ x)
+        cam = ys[-1 - dc] if k >= dc else None
+        yaw = ys[-1][2] + (spike if k == spike_at else 0.0)
+        estimates.append(est.update(model, K, None if cam is None else (cam[0], cam[1]), yaw, 0.0, yaw_gain))
+        u = 0.004 * np.sin(0.03 * k)
+        est.commanded(u)
+        truth.append(x.copy())
+        x = plant.step(x, u)
+    return np.array(truth), np.array(estimates)
+
+
+def test_the_imus_yaw_rates_across_the_camera_latency_correct_a_model_that_is_not_the_car(fine_model):
+    """A car with front tyres 30 % stiffer and rear ones 30 % softer than the
+    model, a camera 150 ms late: predicted on the model alone, the estimate of
+    now is off in yaw rate and heading; with the IMU's yaw rates of those
+    periods fused on the way it is many times closer in both. (Its lateral
+    speed moves further from the car's, to what the model needs to turn at
+    the yaw rate measured: the loop is what judges that,
+    tests/test_robustness.py.)"""
+    from hil.control.estimator import yaw_rate_gain
+
+    car = discretise(lateral_error_model(SEDAN.scaled(1.3, 0.7, 1.0, 1.0), 30.0, 10.0), 0.01)
+    truth, alone = _run_on(car, fine_model, 15, None)
+    _, fused = _run_on(car, fine_model, 15, yaw_rate_gain(fine_model, NONE))
+    err_alone, err_fused = np.abs(alone - truth)[100:].max(axis=0), np.abs(fused - truth)[100:].max(axis=0)
+    assert err_fused[3] < err_alone[3] / 10  # yaw rate
+    assert err_fused[2] < err_alone[2] / 3  # heading
+
+
+def test_a_yaw_rate_out_of_the_gate_does_not_move_the_prediction_and_without_latency_there_is_nothing_to_fuse(
+    fine_model,
+):
+    """The yaw rates between the camera's time and now pass the innovation
+    gate as the camera-time one does: a 1 rad/s spike now leaves the estimate
+    of now where it was (the camera-time fusion judges it 15 periods later),
+    one of 0.005 rad/s inside the gate moves it. With no camera latency the
+    filter is the one without them, exactly."""
+    from hil.control.estimator import yaw_rate_gain
+
+    gain = yaw_rate_gain(fine_model, NONE)
+    _, clean = _run_on(fine_model, fine_model, 15, gain, steps=300)
+    _, spiked = _run_on(fine_model, fine_model, 15, gain, steps=300, spike_at=299)
+    np.testing.assert_array_equal(spiked[299], clean[299])
+    _, inside = _run_on(fine_model, fine_model, 15, gain, steps=300, spike_at=299, spike=0.005)
+    assert abs(inside[299][3] - clean[299][3]) > 0.002
+    truth, none = _run_on(fine_model, fine_model, 0, None, steps=300)
+    _, zero = _run_on(fine_model, fine_model, 0, gain, steps=300)
+    np.testing.assert_array_equal(zero, none)
+    assert np.abs(none - truth)[50:].max() < 1e-3

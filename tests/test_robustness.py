@@ -44,7 +44,7 @@ def run_by_hand(truth: Truth, config: ControllerConfig, speed: float, x0, steps:
         view = x[[0, 2]]
         cams.append(view)
         seen = cams.pop(0) if truth.camera_steps else view
-        pred = est.update(nominal.model, nominal.gain, (seen[0], seen[1]), x[3] + bias, pdd)
+        pred = est.update(nominal.model, nominal.gain, (seen[0], seen[1]), x[3] + bias, pdd, nominal.yaw_gain)
         c_prev = est.last_command
         p = np.concatenate([pred, [c_prev, pdd], np.zeros(len(law) - N_STATES - 2)])
         c = c_prev + law @ p
@@ -188,3 +188,17 @@ def test_hil_check_robust_passes_slow_speeds_fails_fast_ones_and_writes_both_tab
 def test_hil_check_robust_refuses_bad_options(args, message):
     r = hil("check", *args)
     assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr
+
+
+def test_the_imus_yaw_rates_across_the_camera_latency_hold_a_car_the_model_alone_lets_diverge():
+    """The oversteering BMW (front tyres x1.3, rear x0.7), camera 150 ms and EPS
+    100 ms late, at 20 m/s, the default controller: the filter predicting
+    across the camera's latency on its model alone lets it diverge; fusing
+    the IMU's yaw rates of those periods holds it."""
+    config = ControllerConfig()
+    car = CarSample("bmw_320i", 1.3, 0.7, 0.8, 0.8, 0.15, 0.10, 0.0)
+    truth = truth_for(car, 20.0, config.lookahead_m, config.mpc.dt_s)
+    nominal = nominal_at(config, 20.0)
+    assert nominal.yaw_gain is not None
+    assert closed_loop(truth, nominal._replace(yaw_gain=None)).spectral_radius > 1.0
+    assert closed_loop(truth, nominal).spectral_radius < 1.0

@@ -5,9 +5,10 @@ with the known sensor and actuator latencies compensated by prediction.
 ``e_psi`` (camera), ``psi_dot`` (IMU) and the steer applied. A camera
 measurement that is ``d_c`` periods old is fused at its own time, with the yaw
 rate of that time, and the estimate is then predicted forward over the inputs
-applied since. A command takes effect ``d_a`` periods after it is sent, so the
-MPC starts from the state predicted ``d_a`` periods ahead, over the commands
-already in flight.
+applied since, fusing the yaw rate the IMU reported at each of those periods
+(the IMU is not late). A command takes effect ``d_a`` periods after it is
+sent, so the MPC starts from the state predicted ``d_a`` periods ahead, over
+the commands already in flight.
 """
 
 from __future__ import annotations
@@ -66,13 +67,36 @@ ESTIMATOR_BOUNDS = {
 }
 
 
-def steady_state_gain(model: DiscreteModel, config: EstimatorConfig) -> np.ndarray:
-    """Kalman gain ``K`` (4 x 3) of the filter ``x+ = x- + K (y - C x-)``."""
+def _prior_covariance(model: DiscreteModel, config: EstimatorConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The filter's steady-state a priori covariance, and its measurement noise covariance."""
     Q = np.diag(np.square(config.process_std))
     R = np.diag(np.square(config.measurement_std))
+    return scipy.linalg.solve_discrete_are(model.Phi.T, model.C.T, Q, R), R
+
+
+def steady_state_gain(model: DiscreteModel, config: EstimatorConfig) -> np.ndarray:
+    """Kalman gain ``K`` (4 x 3) of the filter ``x+ = x- + K (y - C x-)``."""
+    P, R = _prior_covariance(model, config)
     C = model.C
-    P = scipy.linalg.solve_discrete_are(model.Phi.T, C.T, Q, R)  # a priori covariance
     return P @ C.T @ np.linalg.inv(C @ P @ C.T + R)
+
+
+def yaw_rate_gain(model: DiscreteModel, config: EstimatorConfig) -> np.ndarray:
+    """Gain (4,) of the IMU's yaw rate alone, fused at each period between the
+    camera's time and now while the estimate is predicted forward. The IMU is
+    not late: without these the prediction over the camera's latency runs on
+    the model alone, and on a car whose tyres are not the model's it is wrong
+    by the time it reaches now (``tools/robust_sweep.py cars``: at 30 m/s 38
+    of 256 cars diverged without them, 25 with them). The full filter's
+    covariance stands in for the one after each of these updates: an
+    approximation, which the robustness check judges with the rest of the
+    loop. On such a car it moves the lateral speed away from the car's, to
+    what the model needs to turn at the yaw rate measured; corrections of the
+    yaw rate and heading alone held fewer cars on the map (at 30 m/s 33 of
+    208 diverging, 25 with this gain)."""
+    P, R = _prior_covariance(model, config)
+    c = model.C[2]
+    return P @ c / (c @ P @ c + R[2, 2])
 
 
 class LateralEstimator:
@@ -142,10 +166,13 @@ class LateralEstimator:
         camera: tuple[float, float] | None,
         yaw_rate: float,
         psi_dot_d: float,
+        yaw_gain: np.ndarray | None = None,
     ) -> np.ndarray:
         """Advance one period; return the state the MPC starts from (``d_a``
         periods ahead of now). ``camera`` is ``(e_yL, e_psi)``, or None when no
-        new camera frame came this period."""
+        new camera frame came this period. ``yaw_gain`` (:func:`yaw_rate_gain`)
+        fuses the yaw rates since the camera's time on the way to now; None:
+        the model alone (the filter as it was, for comparison)."""
         self._yaw.append(yaw_rate)
         # From the camera's time of the last period to this one's: one step, or
         # as many as a new camera latency moved it (none while the camera's
@@ -179,6 +206,12 @@ class LateralEstimator:
         self.x = x
         for offset in range(-self._dc, self._da):
             x = model.step(x, self._applied(offset), psi_dot_d)
+            if offset < 0 and yaw_gain is not None and self.initialised:
+                # The yaw rate of period k + offset + 1, as the IMU reported it;
+                # out of the gate it is left to the camera's time to judge.
+                innovation = self._yaw[offset] - float(x[3])
+                if abs(innovation) <= self._gate[2]:
+                    x = x + yaw_gain * innovation
         return x
 
     def commanded(self, u: float) -> None:

@@ -53,6 +53,7 @@ class Nominal(NamedTuple):
     camera_steps: int  #: d_c the filter compensates
     actuator_steps: int  #: d_a the filter compensates
     law: np.ndarray  #: du = law @ [x, u(k-1), psi_dot_d, r~] (hil/control/stability.py)
+    yaw_gain: np.ndarray | None = None  #: of the yaw rates on the way to now (None: the model alone)
 
 
 class Loop(NamedTuple):
@@ -112,6 +113,9 @@ def _tick(s: np.ndarray, truth: Truth, nominal: Nominal, layout: dict[str, slice
     pred = xh_new
     for offset in range(-dc, da):
         pred = nm.Phi @ pred + np.outer(nm.Gamma2, c[da - offset - 1]) + np.outer(nm.Gammaq, psi_dot_d)
+        if offset < 0 and nominal.yaw_gain is not None:  # the IMU's yaw rate of period k + offset + 1
+            r_then = r_now if offset == -1 else yaw[-offset - 2]
+            pred = pred + np.outer(nominal.yaw_gain, r_then - pred[3])
     # The MPC's first move without its limits.
     law = nominal.law
     c_now = c[0] + law[:N_STATES] @ pred + law[N_STATES] * c[0] + law[N_STATES + 1] * psi_dot_d

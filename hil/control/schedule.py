@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.control.estimator import EstimatorConfig, steady_state_gain
+from hil.control.estimator import EstimatorConfig, steady_state_gain, yaw_rate_gain
 from hil.control.model import DiscreteModel, discretise, lateral_error_model
 from hil.control.mpc import Mpc, MpcConfig, condense
 from hil.control.prediction import lift
@@ -23,6 +23,7 @@ class OperatingPoint:
     model: DiscreteModel
     gain: np.ndarray  #: steady-state Kalman gain
     mpc: Mpc
+    yaw_gain: np.ndarray  #: of the yaw rates between the camera's time and now (estimator.yaw_rate_gain)
 
     @property
     def u_max_rad(self) -> float:
@@ -56,7 +57,7 @@ class SpeedSchedule:
         # lateral-acceleration limit wherever in its cell the car is.
         limited = mpc_config.at_speed(vehicle, speed + 0.5 * step)
         mpc = Mpc(condense(lift(model, mpc_config.horizon), limited))
-        return OperatingPoint(speed, model, steady_state_gain(model, est_config), mpc)
+        return OperatingPoint(speed, model, steady_state_gain(model, est_config), mpc, yaw_rate_gain(model, est_config))
 
     def at(self, speed_mps: float) -> OperatingPoint:
         """The grid point nearest to ``speed_mps`` (clamped to the grid)."""

@@ -285,7 +285,7 @@ class Controller:
             self._angle_limit(op.u_max_rad)
             psi_dot_d = op.speed_mps * cam.curvature_1pm
             camera = (cam.lat_offset_m, cam.heading_err_rad) if self._camera_new else None
-            x0 = self.estimator.update(op.model, op.gain, camera, imu.yaw_rate_rps, psi_dot_d)
+            x0 = self.estimator.update(op.model, op.gain, camera, imu.yaw_rate_rps, psi_dot_d, op.yaw_gain)
             self._camera_new = False
             if self.estimator.implausible and reason == 0:
                 # A stuck or drifting sensor passes every frame check: only the

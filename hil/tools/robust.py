@@ -18,7 +18,7 @@ import numpy as np
 
 from hil.config.settings import ControllerConfig
 from hil.control.envelope import CarSample, tightest_curvature, uncertainty_corners, uncertainty_interior
-from hil.control.estimator import steady_state_gain
+from hil.control.estimator import steady_state_gain, yaw_rate_gain
 from hil.control.model import DiscreteModel, discretise, lateral_error_model
 from hil.control.mpc import Mpc, condense
 from hil.control.prediction import lift
@@ -142,6 +142,7 @@ def nominal_at(config: ControllerConfig, speed_mps: float) -> Nominal:
         est.camera_latency_steps,
         est.actuator_latency_steps,
         unconstrained_law(mpc.qp),
+        yaw_rate_gain(model, est),
     )
 
 
