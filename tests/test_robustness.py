@@ -202,3 +202,32 @@ def test_the_imus_yaw_rates_across_the_camera_latency_hold_a_car_the_model_alone
     assert nominal.yaw_gain is not None
     assert closed_loop(truth, nominal._replace(yaw_gain=None)).spectral_radius > 1.0
     assert closed_loop(truth, nominal).spectral_radius < 1.0
+
+
+def test_the_offset_its_estimate_converges_to_compensated_the_car_settles_near_the_lane_centre():
+    """On a straight road with the wheels 0.5 deg off and the IMU biased, the
+    online estimate converges to the offset plus the bias over the car's yaw
+    gain (the two share the fit's intercept at one speed). Compensating that
+    settles the worst of the corners (every eighth here, each sign pair of
+    bias and offset) three times closer than compensating nothing. (Over 208
+    cars, 8 of 832 cases settle a little further: a bias with no offset.)"""
+    from hil.control.delay_fit import YawModel
+
+    config = ControllerConfig()
+    worst_none = worst_compensated = 0.0
+    for speed in (10.0, 30.0):
+        nominal = nominal_at(config, speed)
+        for car in uncertainty_corners()[::8]:
+            if closed_loop(truth_for(car, speed, 10.0, 0.01), nominal).spectral_radius >= 1.0:
+                continue
+            gain = YawModel(car.params(PRESETS), 0.01).steady_gain(speed)
+            for b in (1.0, -1.0):
+                for o in (1.0, -1.0):
+                    bias, offset = b * car.yaw_rate_bias_rps, o * car.steer_offset_rad
+                    truth = truth_for(car, speed, 10.0, 0.01, yaw_bias_rps=bias, steer_offset_rad=offset)
+                    none = closed_loop(truth, nominal).steady_lateral_error_m()
+                    compensated = closed_loop(truth, nominal._replace(offset_rad=offset + bias / gain))
+                    worst_none = max(worst_none, none)
+                    worst_compensated = max(worst_compensated, compensated.steady_lateral_error_m())
+    assert worst_none > 0.15
+    assert worst_compensated < worst_none / 3

@@ -20,3 +20,10 @@ def limit_steer(u_rad: float, u_prev_rad: float, u_max_rad: float, du_max_rad: f
         u_rad = u_prev_rad
     u = min(max(u_rad, -u_max_rad), u_max_rad)
     return min(max(u, u_prev_rad - du_max_rad), u_prev_rad + du_max_rad)
+
+
+def limit_steer_about(u_rad: float, u_prev_rad: float, centre_rad: float, u_max_rad: float, du_max_rad: float) -> float:
+    """:func:`limit_steer` about ``centre_rad`` instead of zero: the angle limit
+    is ``|u - centre| <= u_max``, where ``centre`` is the command that steers
+    the road wheels straight ahead (minus a steering offset learnt online)."""
+    return centre_rad + limit_steer(u_rad - centre_rad, u_prev_rad - centre_rad, u_max_rad, du_max_rad)

@@ -54,6 +54,7 @@ class Nominal(NamedTuple):
     actuator_steps: int  #: d_a the filter compensates
     law: np.ndarray  #: du = law @ [x, u(k-1), psi_dot_d, r~] (hil/control/stability.py)
     yaw_gain: np.ndarray | None = None  #: of the yaw rates on the way to now (None: the model alone)
+    offset_rad: float = 0.0  #: the steering offset it compensates (its online estimate's)
 
 
 class Loop(NamedTuple):
@@ -122,7 +123,8 @@ def _tick(s: np.ndarray, truth: Truth, nominal: Nominal, layout: dict[str, slice
     # The actuator: the command D periods old, through its lag, off by the offset.
     target = c_now if truth.dead_steps == 0 else c[truth.dead_steps - 1]
     alpha = 1.0 if truth.tau_s == 0 else 1.0 - math.exp(-nm.dt_s / truth.tau_s)
-    a_now = a_prev + alpha * (target + truth.steer_offset_rad * one - a_prev)
+    # The EPS is sent the wheels' angle less the offset compensated; the wheels stand the true offset off it.
+    a_now = a_prev + alpha * (target + (truth.steer_offset_rad - nominal.offset_rad) * one - a_prev)
     tm = truth.model
     x_new = tm.Phi @ x + np.outer(tm.Gamma2, a_now) + np.outer(tm.Gammaq, psi_dot_d)
 

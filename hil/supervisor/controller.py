@@ -14,6 +14,7 @@ source, and a command is never NaN or Inf (:func:`hil.control.limits.limit_steer
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -23,14 +24,14 @@ import numpy as np
 from hil.config.settings import ControllerConfig
 from hil.control.adaptation import Adaptation, Sample
 from hil.control.estimator import LateralEstimator
-from hil.control.limits import limit_steer
+from hil.control.limits import limit_steer_about
 from hil.control.model import MIN_SPEED_MPS
 from hil.control.mpc import Receding
 from hil.control.schedule import SpeedSchedule
 from hil.control.shaping import SteerLimits
 from hil.inputs.validity import InputMonitor, Reason, Verdict, input_code
 from hil.supervisor.lockstep import StepClock
-from hil.supervisor.output import SteerOutput
+from hil.supervisor.output import MAX_CENTRE_RAD, SteerOutput
 from hil.supervisor.probe import NO_PROBE, Probe
 from hil.supervisor.requests import LateralRequests
 from hil.supervisor.states import Mode, Supervisor, Tick
@@ -61,6 +62,10 @@ MIN_TICK_SHARE = 0.5
 #: A plan that leaves its output limits by more than this share of them means
 #: the controller cannot follow (CTRL_STATUS.Limited).
 SLACK_REPORTED = 1e-3
+#: How fast the steering offset compensated follows its online estimate: 0.5
+#: deg in 4.4 s. A slow ramp is a disturbance the loop rides out; a new
+#: estimate is never a step in what the car does.
+OFFSET_RATE_RPS = 0.002
 
 
 @dataclass
@@ -152,6 +157,12 @@ class Controller:
         self.requests = LateralRequests(config.vehicle, limits, self._speed_range[0])
         self.steps = StepClock(self.codec, config.validity.max_delta_counter)
         self.output = SteerOutput(u_max, mpc.du_max_rad, self._period_ns)
+        #: The steering offset compensated now: the wheels stand this far from
+        #: the EPS's angle, by the online estimate. The MPC, the estimator and
+        #: the request shaping work in the wheels' angle about straight ahead
+        #: (the EPS's plus this); the EPS is sent its own (the wheels' minus this).
+        self.offset_rad = 0.0
+        self._offset_step = OFFSET_RATE_RPS * period_s
         self.supervisor = Supervisor(timing.ready_cycles, timing.hold_cycles)
         self.receding = Receding(mpc.horizon)
         self.stats = CycleStats()
@@ -277,7 +288,9 @@ class Controller:
 
         solved = qp_failed = False
         cannot_follow = ""
-        u_req = self.output.last.angle_rad
+        if self.config.adaptation.enabled:
+            self._follow_offset()
+        u_req = self.output.last.angle_rad + self.offset_rad  # the wheels', as the MPC's u
         if cam is not None and imu is not None and speed is not None:
             if self.config.adaptation.enabled:
                 self._adapt(reason, eps, cam, imu, speed)
@@ -342,6 +355,18 @@ class Controller:
             log.info("compensating camera %d and actuator %d periods (online estimate)", *self.adaptation.latencies)
             self.estimator.set_latencies(*self.adaptation.latencies)
 
+    def _follow_offset(self) -> None:
+        """The offset compensated, a step toward the estimate (kept within the
+        output's window: :data:`hil.supervisor.output.MAX_CENTRE_RAD`); a
+        non-finite estimate holds it where it is."""
+        estimate = self.adaptation.steer_offset_rad
+        if not math.isfinite(estimate):
+            estimate = self.offset_rad
+        target = min(max(estimate, -MAX_CENTRE_RAD), MAX_CENTRE_RAD)
+        step = self._offset_step
+        self.offset_rad = min(max(target, self.offset_rad - step), self.offset_rad + step)
+        self.output.centre = -self.offset_rad
+
     def restore_adaptation(self, state: dict) -> str:
         """Start from estimates kept across a restart; returns why they were not used ("" if they were)."""
         why = self.adaptation.restore(state)
@@ -362,7 +387,7 @@ class Controller:
 
     def _command_for(self, mode: Mode, u_req: float, eps) -> SteerCommand:
         if mode is Mode.STEER:
-            return SteerCommand(u_req, True)
+            return SteerCommand(u_req - self.offset_rad, True)  # the EPS's angle for the wheels' u_req
         if mode is Mode.HOLD:
             return SteerCommand(self.output.last.angle_rad, True)
         if mode is Mode.RAMP:
@@ -399,7 +424,7 @@ class Controller:
 
     def _send(self, command: SteerCommand, solved: bool, t_ns: int) -> TickResult:
         command = self.output.limit(command, t_ns)
-        self.estimator.commanded(command.angle_rad)
+        self.estimator.commanded(command.angle_rad + self.offset_rad)
         speed = self.inputs.latest("VEH_SPEED")
         self.adaptation.commanded(command.angle_rad, speed.speed_mps if speed is not None else 0.0)
         if self.stats.ticks % self._adapt_periods == 0:
@@ -427,11 +452,12 @@ class Controller:
         if speed is not None:  # the limit of the speed known now, not of the last tick's
             self._angle_limit(self.schedule.at(speed.speed_mps).u_max_rad)
         codec, u_max, du_max = self.codec, self.output.u_max, self.output.step_at(t_ns)
+        offset, centre = self.offset_rad, self.output.centre
         steering = self.state is ControllerState.ACTIVE and last.active and plan is not None
 
         def make() -> tuple[SteerCommand, tuple[int, bytes]]:
-            angle = plan.input_at(age) if steering else last.angle_rad
-            command = SteerCommand(limit_steer(angle, last.angle_rad, u_max, du_max), last.active)
+            angle = plan.input_at(age) - offset if steering else last.angle_rad  # the plan is the wheels'
+            command = SteerCommand(limit_steer_about(angle, last.angle_rad, centre, u_max, du_max), last.active)
             return command, codec.encode(command, counter)
 
         return make
@@ -439,7 +465,7 @@ class Controller:
     def fallback_sent(self, command: SteerCommand) -> None:
         """The deadline guard sent ``command`` instead of this cycle's own."""
         self.output.replaced(command)
-        self.estimator.correct_last(command.angle_rad)
+        self.estimator.correct_last(command.angle_rad + self.offset_rad)
 
     def status(self, cycle_time_us: int, deadline_missed: bool) -> tuple[int, bytes]:
         """The CTRL_STATUS frame for the cycle that just ended."""
