@@ -63,7 +63,9 @@ class Emulator:
         self._requests = sorted(scenario.requests, key=lambda r: r.t_s)
         self._target = (0.0, 1.0)
         self.k = 0
-        self.record = RunRecord(keep_series, keep_log=keep_series or bool(scenario.faults))
+        self.record = RunRecord(
+            keep_series, keep_log=keep_series or bool(scenario.faults), wheel_offset_rad=scenario.eps.angle_offset_rad
+        )
         # Until told the controller's own (hil/tools/pairing.py), commands are
         # judged by the default preset's limits for this vehicle.
         mpc, vehicle = MPC_PRESETS[DEFAULT_PRESET], PRESETS[scenario.vehicle]

@@ -23,7 +23,7 @@ DEADLINE_MISSES_MODULO = 128
 
 
 class RunRecord:
-    def __init__(self, keep_series: bool, keep_log: bool) -> None:
+    def __init__(self, keep_series: bool, keep_log: bool, wheel_offset_rad: float = 0.0) -> None:
         self._keep_series = keep_series
         self._keep_log = keep_log  #: the per-step logs the fault reports read
         #: step -> (state, reason, limited) of the CTRL_STATUS that followed the step's EPS_CMD
@@ -41,6 +41,7 @@ class RunRecord:
         #: (step, {"angle_rad" or "step_rad": value, "limit": "angle" or "rate"}) of each
         self.violation_log: list[tuple[int, dict]] = []
         self._limits: tuple[Callable[[float], float], float, float] | None = None
+        self._wheel_offset_rad = wheel_offset_rad  #: the wheels' offset from the EPS's angle (the plant's truth)
         self._previous: tuple[int, SteerCommand] | None = None
         self.cycle_us: list[int] = []  #: as the controller reports them in CTRL_STATUS
         self.response_us: list[int] = []  #: lock-step: from SIM_STEP sent to EPS_CMD received, as seen here
@@ -91,7 +92,10 @@ class RunRecord:
             if self._limits is not None:
                 angle_limit, step_limit, tolerance = self._limits
                 beyond = False
-                if abs(command.angle_rad) > angle_limit(speed_mps) + tolerance:
+                # The angle limit is the wheels' about straight ahead: the
+                # command plus the wheels' offset (a controller that
+                # compensates the offset is sent the EPS's angle for it).
+                if abs(command.angle_rad + self._wheel_offset_rad) > angle_limit(speed_mps) + tolerance:
                     self.violation_log.append((step, {"angle_rad": command.angle_rad, "limit": "angle"}))
                     beyond = True
                 if step_rad > step_limit:

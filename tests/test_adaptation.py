@@ -412,3 +412,43 @@ def test_the_controllers_batches_equal_the_sums_one_period_at_a_time():
     a._take("eps")
     for name in ("w", "sx", "sxx", "sxy", "sy", "syy"):
         np.testing.assert_allclose(getattr(a._eps, name), getattr(ref, name), rtol=1e-9, atol=1e-12)
+
+
+def test_with_an_offset_wider_than_the_angle_limit_the_ramp_out_ends_at_the_window_and_lets_go():
+    """The BMW at 36 m/s, where the lateral-acceleration limit leaves an angle
+    limit (0.0068 rad) narrower than the offset compensated (0.5 deg): the
+    EPS's zero is outside the window about straight ahead. When the camera is
+    lost the ramp-out ends at the window's edge nearest it and the request is
+    released, within the hold and the ramp at the rate limit (found by an
+    adversarial review: it ramped toward 0 for ever, never letting go)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from road_rig import RoadRig
+
+    from hil.control.vehicle import PRESETS
+    from hil.supervisor.output import MAX_CENTRE_RAD
+    from hil.wire import frames as F
+
+    rig = RoadRig(replace(ControllerConfig(), vehicle=PRESETS["bmw_320i"]))
+    rig.speed = 36.0
+    rig.lane = F.CameraLane(0.0, 0.0, 0.0, F.LaneQuality.HIGH)
+    rig.ctl.adaptation.steer_offset_rad = MAX_CENTRE_RAD
+
+    def step():
+        r = rig.step()
+        rig.eps = F.EpsStatus(F.EpsState.ACTIVE if r.command.active else F.EpsState.READY, r.command.angle_rad, 0.0)
+        return r
+
+    for _ in range(800):
+        r = step()
+    assert r.command.active and rig.ctl.offset_rad == MAX_CENTRE_RAD
+    assert rig.ctl.output.u_max < MAX_CENTRE_RAD  # 0 is outside the window about -offset
+    rig.send.discard("CAM_LANE")
+    results = [step() for _ in range(300)]
+    released = next(i for i, r in enumerate(results) if not r.command.active)
+    assert released < 200
+    edge = -MAX_CENTRE_RAD + rig.ctl.output.u_max
+    assert results[released - 1].command.angle_rad == pytest.approx(edge, abs=1e-9)
+    assert all(not r.command.active for r in results[released:])

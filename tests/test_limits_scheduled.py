@@ -157,3 +157,21 @@ def test_the_envelopes_tightest_bend_at_low_speed_with_noise_free_sensors(speed,
     record = emulator.record
     assert record.dropouts == 0 and record.limit_violations == 0
     assert record.final_error_m < 0.5 and math.isfinite(record.max_unflagged_error_m)
+
+
+def test_the_plant_judges_the_angle_limit_on_the_wheels_about_straight_ahead():
+    """With the wheels 0.004 rad off the EPS's angle, a command of -(limit +
+    0.004) puts them at -limit: within it (a controller compensating the
+    offset saturates there); a command at +limit puts them 0.004 beyond it."""
+    from hil.wire.frames import SteerCommand
+
+    record = RunRecord(False, False, wheel_offset_rad=0.004)
+    record.watch_limits(lambda speed: 0.01, 1.0, 1e-6)
+    record.command(0, SteerCommand(-0.014, True), 0, 20.0)
+    assert record.limit_violations == 0
+    record.command(1, SteerCommand(0.01, True), 1, 20.0)
+    assert record.limit_violations == 1
+    plain = RunRecord(False, False)
+    plain.watch_limits(lambda speed: 0.01, 1.0, 1e-6)
+    plain.command(0, SteerCommand(-0.014, True), 0, 20.0)
+    assert plain.limit_violations == 1

@@ -28,9 +28,13 @@ def config_with(dc: int, da: int, **estimator) -> ControllerConfig:
     )
 
 
-def run_by_hand(truth: Truth, config: ControllerConfig, speed: float, x0, steps: int, bias=0.0, offset=0.0, pdd=0.0):
+def run_by_hand(
+    truth: Truth, config: ControllerConfig, speed: float, x0, steps: int, bias=0.0, offset=0.0, pdd=0.0, comp=0.0
+):
     """The plant of ``truth`` with its delay lines, and the controller's real
-    LateralEstimator with the MPC's unconstrained law, stepped tick by tick."""
+    LateralEstimator with the MPC's unconstrained law, stepped tick by tick;
+    ``comp`` the steering offset it compensates (the EPS is sent the wheels'
+    angle less it, as hil/supervisor/controller.py does)."""
     nominal = nominal_at(config, speed)
     est = LateralEstimator(config.estimator)
     est.initialised = True  # from x^ = 0, as the map starts
@@ -50,7 +54,7 @@ def run_by_hand(truth: Truth, config: ControllerConfig, speed: float, x0, steps:
         c = c_prev + law @ p
         est.commanded(c)
         commands.append(c)
-        target = commands[-1 - truth.dead_steps]
+        target = commands[-1 - truth.dead_steps] - comp
         a = a + alpha * (target + offset - a)
         x = truth.model.Phi @ x + truth.model.Gamma2 * a + truth.model.Gammaq * pdd
         xs.append(x)
@@ -68,12 +72,12 @@ def run_by_hand(truth: Truth, config: ControllerConfig, speed: float, x0, steps:
 )
 def test_the_map_is_the_estimator_and_the_law_stepped_by_hand(car, dc, da, speed):
     config = config_with(dc, da, innovation_gate=OPEN_GATE)
-    bias, offset, pdd = 0.003, 0.004, 0.02
+    bias, offset, pdd, comp = 0.003, 0.004, 0.02, 0.0025
     truth = truth_for(car, speed, config.lookahead_m, config.mpc.dt_s)
     x0 = (0.3, -0.1, 0.02, 0.01)
-    by_hand = run_by_hand(truth, config, speed, x0, 200, bias, offset, pdd)
+    by_hand = run_by_hand(truth, config, speed, x0, 200, bias, offset, pdd, comp)
     loop = closed_loop(truth._replace(yaw_bias_rps=bias, steer_offset_rad=offset, psi_dot_d_rps=pdd),
-                       nominal_at(config, speed))  # fmt: skip
+                       nominal_at(config, speed)._replace(offset_rad=comp))  # fmt: skip
     s = np.zeros(len(loop.d))
     s[loop.layout["x"]] = x0
     for k in range(200):
@@ -212,6 +216,7 @@ def test_the_offset_its_estimate_converges_to_compensated_the_car_settles_near_t
     bias and offset) three times closer than compensating nothing. (Over 208
     cars, 8 of 832 cases settle a little further: a bias with no offset.)"""
     from hil.control.delay_fit import YawModel
+    from hil.supervisor.output import MAX_CENTRE_RAD
 
     config = ControllerConfig()
     worst_none = worst_compensated = 0.0
@@ -226,7 +231,8 @@ def test_the_offset_its_estimate_converges_to_compensated_the_car_settles_near_t
                     bias, offset = b * car.yaw_rate_bias_rps, o * car.steer_offset_rad
                     truth = truth_for(car, speed, 10.0, 0.01, yaw_bias_rps=bias, steer_offset_rad=offset)
                     none = closed_loop(truth, nominal).steady_lateral_error_m()
-                    compensated = closed_loop(truth, nominal._replace(offset_rad=offset + bias / gain))
+                    estimate = min(max(offset + bias / gain, -MAX_CENTRE_RAD), MAX_CENTRE_RAD)  # as compensated
+                    compensated = closed_loop(truth, nominal._replace(offset_rad=estimate))
                     worst_none = max(worst_none, none)
                     worst_compensated = max(worst_compensated, compensated.steady_lateral_error_m())
     assert worst_none > 0.15

@@ -327,7 +327,13 @@ class Controller:
 
         self.requests.report(t_ns * 1e-9, cannot_follow)
         mode = self.supervisor.update(
-            Tick(reason, qp_failed, self._no_plan(qp_failed), REASON_QP_FALLBACK, self.output.last.angle_rad)
+            Tick(
+                reason,
+                qp_failed,
+                self._no_plan(qp_failed),
+                REASON_QP_FALLBACK,
+                self.output.last.angle_rad - self._ramp_end(),
+            )
         )
         return self._send(self._command_for(mode, u_req, eps), solved, t_ns)
 
@@ -354,6 +360,13 @@ class Controller:
         if self.adaptation.latencies != self.estimator.latencies:
             log.info("compensating camera %d and actuator %d periods (online estimate)", *self.adaptation.latencies)
             self.estimator.set_latencies(*self.adaptation.latencies)
+
+    def _ramp_end(self) -> float:
+        """Where a ramp-out ends before the release: the EPS's zero, or, where
+        the window about the straight-ahead command leaves it out (an angle
+        limit at speed narrower than the offset compensated), its nearest edge."""
+        centre, u_max = self.output.centre, self.output.u_max
+        return min(max(0.0, centre - u_max), centre + u_max)
 
     def _follow_offset(self) -> None:
         """The offset compensated, a step toward the estimate (kept within the
@@ -391,7 +404,7 @@ class Controller:
         if mode is Mode.HOLD:
             return SteerCommand(self.output.last.angle_rad, True)
         if mode is Mode.RAMP:
-            return SteerCommand(0.0, True)  # the output turns this into one rate-limited step
+            return SteerCommand(self._ramp_end(), True)  # the output turns this into one rate-limited step
         if mode is Mode.PASSIVE:
             # Not steering: the EPS follows the driver, so the MPC's u(k-1) is the wheel angle.
             return SteerCommand(eps.steer_angle_rad if eps is not None else 0.0, False)

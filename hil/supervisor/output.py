@@ -16,9 +16,10 @@ from hil.wire.frames import SteerCommand
 #: The angle field of an inactive command only needs the NaN guard.
 INACTIVE_RANGE_RAD = 0.5
 #: The farthest the straight-ahead command may be from the EPS's zero: the
-#: uncertainty set's largest steering offset, 0.5 deg (hil/control/envelope.py),
-#: so that no estimate, right or wrong, moves the window further than the
-#: robustness check covers.
+#: uncertainty set's largest steering offset, 0.5 deg (hil/control/envelope.py).
+#: A wrong estimate is bounded by it, not covered: one at the edge against an
+#: offset at the other side's is 1 deg for the car (settling twice as far
+#: off as the uncompensated worst case on the linear loop).
 MAX_CENTRE_RAD = math.radians(0.5)
 
 

@@ -47,7 +47,9 @@ class Tick(NamedTuple):
     qp_failed: bool = False  #: the MPC ran and gave no plan
     no_plan: bool = False  #: nothing to steer by: no plan made yet, or the last one has run out
     qp_reason: int = 0  #: the reason to publish for a failed QP while steering
-    last_angle_rad: float = 0.0  #: the last command sent
+    #: The last command sent, from where a ramp-out ends (the EPS's zero, or
+    #: the nearest angle to it the output's window allows).
+    ramp_left_rad: float = 0.0
 
 
 class Supervisor:
@@ -81,13 +83,13 @@ class Supervisor:
         if state is State.FAULT:
             return State.FAULT, Mode.FAULT
         if state is State.DEGRADED:
-            return self._degrading(tick.last_angle_rad)
+            return self._degrading(tick.ramp_left_rad)
         if state is State.ACTIVE:
             if ok and not tick.no_plan:
                 return State.ACTIVE, Mode.STEER
             self._valid_run = 0
             self._degraded_for = 0
-            return self._degrading(tick.last_angle_rad)
+            return self._degrading(tick.ramp_left_rad)
         if not ok:  # INIT, READY
             return State.INIT, Mode.PASSIVE
         if state is State.INIT:
@@ -96,12 +98,12 @@ class Supervisor:
             return State.ACTIVE, Mode.STEER
         return State.READY, Mode.PASSIVE
 
-    def _degrading(self, last_angle_rad: float) -> tuple[State, Mode]:
+    def _degrading(self, ramp_left_rad: float) -> tuple[State, Mode]:
         """Hold the last request, then ramp it out at the rate limit, then release."""
         self._degraded_for += 1
         if self._degraded_for <= self.hold_cycles:
             return State.DEGRADED, Mode.HOLD
-        if abs(last_angle_rad) > CENTRED_RAD:
+        if abs(ramp_left_rad) > CENTRED_RAD:
             return State.DEGRADED, Mode.RAMP
         return State.INIT, Mode.RELEASE
 
