@@ -67,18 +67,20 @@ ESTIMATOR_BOUNDS = {
 }
 
 
-def _prior_covariance(model: DiscreteModel, config: EstimatorConfig) -> tuple[np.ndarray, np.ndarray]:
-    """The filter's steady-state a priori covariance, and its measurement noise covariance."""
+def filter_gains(model: DiscreteModel, config: EstimatorConfig) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`steady_state_gain` and :func:`yaw_rate_gain` from one solution
+    of the Riccati equation (the schedule needs both at every speed)."""
     Q = np.diag(np.square(config.process_std))
     R = np.diag(np.square(config.measurement_std))
-    return scipy.linalg.solve_discrete_are(model.Phi.T, model.C.T, Q, R), R
+    C = model.C
+    P = scipy.linalg.solve_discrete_are(model.Phi.T, C.T, Q, R)  # a priori covariance
+    c = C[2]
+    return P @ C.T @ np.linalg.inv(C @ P @ C.T + R), P @ c / (c @ P @ c + R[2, 2])
 
 
 def steady_state_gain(model: DiscreteModel, config: EstimatorConfig) -> np.ndarray:
     """Kalman gain ``K`` (4 x 3) of the filter ``x+ = x- + K (y - C x-)``."""
-    P, R = _prior_covariance(model, config)
-    C = model.C
-    return P @ C.T @ np.linalg.inv(C @ P @ C.T + R)
+    return filter_gains(model, config)[0]
 
 
 def yaw_rate_gain(model: DiscreteModel, config: EstimatorConfig) -> np.ndarray:
@@ -94,9 +96,7 @@ def yaw_rate_gain(model: DiscreteModel, config: EstimatorConfig) -> np.ndarray:
     what the model needs to turn at the yaw rate measured; corrections of the
     yaw rate and heading alone held fewer cars on the map (at 30 m/s 33 of
     208 diverging, 25 with this gain)."""
-    P, R = _prior_covariance(model, config)
-    c = model.C[2]
-    return P @ c / (c @ P @ c + R[2, 2])
+    return filter_gains(model, config)[1]
 
 
 class LateralEstimator:

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.control.estimator import EstimatorConfig, steady_state_gain, yaw_rate_gain
+from hil.control.estimator import EstimatorConfig, filter_gains
 from hil.control.model import DiscreteModel, discretise, lateral_error_model
 from hil.control.mpc import Mpc, MpcConfig, condense
 from hil.control.prediction import lift
@@ -57,7 +57,8 @@ class SpeedSchedule:
         # lateral-acceleration limit wherever in its cell the car is.
         limited = mpc_config.at_speed(vehicle, speed + 0.5 * step)
         mpc = Mpc(condense(lift(model, mpc_config.horizon), limited))
-        return OperatingPoint(speed, model, steady_state_gain(model, est_config), mpc, yaw_rate_gain(model, est_config))
+        gain, yaw_gain = filter_gains(model, est_config)
+        return OperatingPoint(speed, model, gain, mpc, yaw_gain)
 
     def at(self, speed_mps: float) -> OperatingPoint:
         """The grid point nearest to ``speed_mps`` (clamped to the grid)."""

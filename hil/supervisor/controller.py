@@ -31,7 +31,7 @@ from hil.control.schedule import SpeedSchedule
 from hil.control.shaping import SteerLimits
 from hil.inputs.validity import InputMonitor, Reason, Verdict, input_code
 from hil.supervisor.lockstep import StepClock
-from hil.supervisor.output import MAX_CENTRE_RAD, SteerOutput
+from hil.supervisor.output import SteerOutput
 from hil.supervisor.probe import NO_PROBE, Probe
 from hil.supervisor.requests import LateralRequests
 from hil.supervisor.states import Mode, Supervisor, Tick
@@ -369,16 +369,15 @@ class Controller:
         return min(max(0.0, centre - u_max), centre + u_max)
 
     def _follow_offset(self) -> None:
-        """The offset compensated, a step toward the estimate (kept within the
-        output's window: :data:`hil.supervisor.output.MAX_CENTRE_RAD`); a
-        non-finite estimate holds it where it is."""
+        """The offset compensated, a step toward the estimate, as far as the
+        output's window lets the straight-ahead command go
+        (:data:`hil.supervisor.output.MAX_CENTRE_RAD`); a non-finite estimate
+        holds it where it is."""
         estimate = self.adaptation.steer_offset_rad
-        if not math.isfinite(estimate):
-            estimate = self.offset_rad
-        target = min(max(estimate, -MAX_CENTRE_RAD), MAX_CENTRE_RAD)
-        step = self._offset_step
-        self.offset_rad = min(max(target, self.offset_rad - step), self.offset_rad + step)
-        self.output.centre = -self.offset_rad
+        if math.isfinite(estimate):
+            step = self._offset_step
+            self.output.centre = -min(max(estimate, self.offset_rad - step), self.offset_rad + step)
+            self.offset_rad = -self.output.centre
 
     def restore_adaptation(self, state: dict) -> str:
         """Start from estimates kept across a restart; returns why they were not used ("" if they were)."""

@@ -18,7 +18,7 @@ import numpy as np
 
 from hil.config.settings import ControllerConfig
 from hil.control.envelope import CarSample, tightest_curvature, uncertainty_corners, uncertainty_interior
-from hil.control.estimator import steady_state_gain, yaw_rate_gain
+from hil.control.estimator import filter_gains
 from hil.control.model import DiscreteModel, discretise, lateral_error_model
 from hil.control.mpc import Mpc, condense
 from hil.control.prediction import lift
@@ -136,13 +136,9 @@ def nominal_at(config: ControllerConfig, speed_mps: float) -> Nominal:
     model = _model(config.vehicle, float(speed_mps), config.lookahead_m, config.mpc.dt_s)
     mpc = Mpc(condense(lift(model, config.mpc.horizon), config.mpc))
     est = config.estimator
+    gain, yaw_gain = filter_gains(model, est)
     return Nominal(
-        model,
-        steady_state_gain(model, est),
-        est.camera_latency_steps,
-        est.actuator_latency_steps,
-        unconstrained_law(mpc.qp),
-        yaw_rate_gain(model, est),
+        model, gain, est.camera_latency_steps, est.actuator_latency_steps, unconstrained_law(mpc.qp), yaw_gain
     )
 
 
