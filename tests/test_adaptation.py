@@ -16,11 +16,12 @@ from hypothesis import strategies as st
 from hil.cli.main import main
 from hil.config.settings import ControllerConfig
 from hil.control.adaptation import (
+    UNDERSTEER_STEP,
     Adaptation,
     AdaptationConfig,
     Sample,
 )
-from hil.control.delay_fit import DelayFit
+from hil.control.delay_fit import DelayFit, YawModel
 from hil.control.vehicle import SEDAN
 from hil.runtime.adaptation_store import Saver, load
 from hil.tools.logfile import messages
@@ -275,6 +276,7 @@ def test_whatever_the_inputs_no_estimate_leaves_its_bounds(chunks, repeat):
             assert lo_c <= a.camera_steps <= hi_c and lo_a <= a.actuator_steps <= hi_a
             assert 0.5 <= a.yaw_gain <= 2.0 and abs(a.steer_offset_rad) <= math.radians(1.0) + 1e-12
             assert math.isfinite(a.yaw_gain) and math.isfinite(a.steer_offset_rad)
+            assert a.understeer_range[0] <= a.understeer <= a.understeer_range[1]
     json.dumps(a.state(), allow_nan=False)  # a state that can always be kept
 
 
@@ -330,6 +332,7 @@ def test_hil_adaptation_show_and_reset(tmp_path, capsys):
     assert main(["adaptation", "show", str(path)]) == 0
     out = capsys.readouterr().out
     assert "camera latency     10 periods = 100 ms  (confident)" in out and "begins from these" in out
+    assert "understeer         +0.00176 rad s^2/m in the model (configured vehicle: +0.00176)" in out
     other = tmp_path / "other.toml"
     other.write_text("[estimator]\ncamera_latency_steps = 3\n")
     assert main(["adaptation", "show", str(path), "--config", str(other)]) == 0
@@ -452,3 +455,97 @@ def test_with_an_offset_wider_than_the_angle_limit_the_ramp_out_ends_at_the_wind
     edge = -MAX_CENTRE_RAD + rig.ctl.output.u_max
     assert results[released - 1].command.angle_rad == pytest.approx(edge, abs=1e-9)
     assert all(not r.command.active for r in results[released:])
+
+
+def drive_car(a: Adaptation, car, speed: float, periods: int, **sample) -> None:
+    """``car`` on a road of steady bends (the wheel held 3 s at each of seven
+    angles, up to about 2 m/s^2) at ``speed``, its yaw rate as the IMU reports
+    it; the rest of the sample as steady_drive's, and ``sample``'s fields."""
+    truth = YawModel(car, DT)
+    for k in range(periods):
+        c = 0.004 * math.sin(2 * math.pi * (k // 300) / 7.0) * (20.0 / speed) ** 2
+        base, _ = steady_drive(k, speed=speed)
+        a.observe(base._replace(yaw_rps=truth.yaw_rate, eps_angle_rad=c, **sample))
+        a.commanded(c, speed)
+        truth.advance(c, speed)
+
+
+def test_a_car_that_understeers_otherwise_gets_its_gradient_into_the_model():
+    """The sedan on other tyres (front x1.3, rear x0.7) oversteers. The
+    steady moments of a drive give its understeer gradient, to a step, at any
+    speed from 10 m/s, and whoever steers; the model takes it."""
+    car = SEDAN.scaled(1.3, 0.7)
+    for speed, sample in ((20.0, {}), (35.0, {}), (20.0, {"steering": False})):
+        a = fresh()
+        assert a.understeer == SEDAN.understeer_gradient_rad_per_mps2
+        drive_car(a, car, speed, 3000, **sample)
+        assert a.understeer_confident, (speed, sample)
+        assert abs(a.understeer - car.understeer_gradient_rad_per_mps2) <= UNDERSTEER_STEP, (speed, sample)
+        assert a.estimates.understeer_rad_per_mps2 == a.understeer
+
+
+def test_the_understeer_is_not_learnt_from_invalid_inputs_slow_driving_or_a_straight_road():
+    car = SEDAN.scaled(1.3, 0.7)
+    for speed, sample in ((20.0, {"valid": False}), (8.0, {})):
+        a = fresh()
+        drive_car(a, car, speed, 3000, **sample)
+        assert not a.understeer_confident and a.understeer == SEDAN.understeer_gradient_rad_per_mps2
+    straight = fresh()
+    feed(straight, 3000, lambda k: steady_drive(k, command=lambda k: 0.0, eps=lambda k: 0.0, yaw=lambda k: 0.0))
+    assert not straight.understeer_confident and straight.understeer == SEDAN.understeer_gradient_rad_per_mps2
+
+
+def test_a_learnt_understeer_beyond_the_sets_cars_stops_at_their_end_and_says_it_clamped():
+    car = SEDAN.scaled(2.0, 0.5)  # no car of the set oversteers so much (critical speed 23 m/s)
+    a = fresh()
+    drive_car(a, car, 15.0, 3000)
+    assert a.understeer == a.understeer_range[0] and a.rejected > 0
+    assert a.understeer_range[0] > car.understeer_gradient_rad_per_mps2
+
+
+def test_the_learnt_understeer_is_kept_across_a_restart_and_a_state_from_before_it_is_still_read():
+    a = fresh()
+    a.understeer = -0.002
+    b = fresh()
+    assert b.restore(a.state()) == "" and b.understeer == -0.002
+    old = {k: v for k, v in a.state().items() if k != "understeer_rad_per_mps2"} | {"version": 2}
+    c = fresh()
+    assert c.restore(old) == "" and c.understeer == SEDAN.understeer_gradient_rad_per_mps2
+    wild = fresh()
+    assert wild.restore({**a.state(), "understeer_rad_per_mps2": -1.0}) == ""
+    assert wild.understeer == wild.understeer_range[0]
+    assert "not finite" in fresh().restore({**a.state(), "understeer_rad_per_mps2": math.nan})
+
+
+def test_the_controller_rebuilds_its_schedule_for_a_learnt_understeer_one_point_a_period():
+    """Nearest the speed driven first; the angle limits stay the configured
+    car's; a kept state is built in whole before the first cycle."""
+    from hil.control.model import discretise, lateral_error_model
+    from hil.supervisor.controller import Controller
+
+    controller = Controller(ControllerConfig())
+    schedule = controller.schedule
+    limits = [p.u_max_rad for p in schedule.points]
+    before = [p.model for p in schedule.points]
+    controller.adaptation.understeer = -0.002
+    here = schedule.index(30.0)
+    controller._follow_understeer(30.0)
+    changed = [i for i, p in enumerate(schedule.points) if p.model is not before[i]]
+    assert changed == [here]
+    controller._follow_understeer(30.0)
+    changed = {i for i, p in enumerate(schedule.points) if p.model is not before[i]}
+    assert len(changed) == 2 and here in changed and max(abs(i - here) for i in changed) == 1
+    for _ in range(len(schedule.points)):
+        controller._follow_understeer(31.0)
+    assert all(m.understeer_gradient_rad_per_mps2 == pytest.approx(-0.002) for m in schedule.models)
+    assert [p.u_max_rad for p in schedule.points] == limits
+    expected = SEDAN.with_understeer(-0.002)
+    config = ControllerConfig()
+    model = discretise(lateral_error_model(expected, float(schedule.speeds[here]), config.lookahead_m), DT)
+    assert schedule.points[here].model.Phi == pytest.approx(model.Phi)
+    kept = Controller(ControllerConfig())
+    assert kept.restore_adaptation(controller.adaptation.state()) == ""
+    assert all(m.understeer_gradient_rad_per_mps2 == pytest.approx(-0.002) for m in kept.schedule.models)
+    off = Controller(replace(ControllerConfig(), adaptation=AdaptationConfig(enabled=False)))
+    assert off.restore_adaptation(controller.adaptation.state()) == ""
+    assert all(m is SEDAN for m in off.schedule.models)  # adaptation off: the configured car, whatever was kept

@@ -237,3 +237,24 @@ def test_the_offset_its_estimate_converges_to_compensated_the_car_settles_near_t
                     worst_compensated = max(worst_compensated, compensated.steady_lateral_error_m())
     assert worst_none > 0.15
     assert worst_compensated < worst_none / 3
+
+
+def test_with_its_understeer_learnt_the_oversteering_car_the_latencies_alone_cannot_hold_converges():
+    """The BMW on front tyres x1.3 and rear x0.7, loaded (its critical speed
+    26.5 m/s), camera 150 ms and EPS 100 ms late, at 35 m/s: the default
+    compensating the car's own latencies still diverges on the sedan's model;
+    with the model at the car's understeer gradient (what the online steady
+    fit finds) it converges, and check_car counts that as learnt."""
+    from hil.tools.robust import RHO_MAX, adapted_rho, learnt_nominal
+
+    config = ControllerConfig()
+    car = CarSample("bmw_320i", 1.3, 0.7, 1.2, 1.2, 0.15, 0.10, 0.0)
+    truth = truth_for(car, 35.0, config.lookahead_m, config.mpc.dt_s)
+    nominal = nominal_at(config, 35.0)
+    own = nominal._replace(camera_steps=15, actuator_steps=10)
+    assert closed_loop(truth, own).spectral_radius > 1.0
+    learnt = learnt_nominal(config, car, 35.0)
+    assert closed_loop(truth, learnt._replace(camera_steps=15, actuator_steps=10)).spectral_radius < 1.0
+    assert adapted_rho(config, nominal, car, 35.0) <= RHO_MAX
+    off = replace(config, adaptation=replace(config.adaptation, enabled=False))
+    assert adapted_rho(off, nominal, car, 35.0) is None

@@ -52,6 +52,12 @@ def run_show(args: argparse.Namespace) -> int:
     offset = state.get("steer_offset_rad")
     print(f"{'steering offset':<18} {offset!r} rad" if not isinstance(offset, float) else
           f"{'steering offset':<18} {offset:+.5f} rad")  # fmt: skip
+    understeer = state.get("understeer_rad_per_mps2")
+    configured = config.vehicle.understeer_gradient_rad_per_mps2
+    if isinstance(understeer, float):
+        print(f"{'understeer':<18} {understeer:+.5f} rad s^2/m in the model (configured vehicle: {configured:+.5f})")
+    else:
+        print(f"{'understeer':<18} not kept (the configured vehicle's, {configured:+.5f} rad s^2/m)")
     if refused:
         print(f"the next start will not use them: {refused}")
     else:

@@ -8,7 +8,14 @@ recursive, with a forgetting factor, one period at a time:
 - the actuator: the commands sent, through a few first-order lags, against
   the angle EPS_STATUS reports;
 - the yaw gain and offset: the yaw rate of the configured vehicle under the
-  commands against the yaw rate measured.
+  commands against the yaw rate measured;
+- the understeer gradient: ``hil identify``'s steady-state fit
+  (``delta - l r / V = K_us V r - offset``, the constant-radius method of
+  ISO 4138) over the quasi-steady moments of the drive, whoever steers. The
+  controller's model takes it (hil/supervisor/controller.py rebuilds its
+  schedule for it). Only steady moments: a yaw gain fitted to the dynamic
+  response says little of a car near its critical speed (fitted 2.1 where
+  the steady gain is 4.5, at 35 m/s).
 
 Bounded and gated:
 
@@ -19,7 +26,9 @@ Bounded and gated:
 - an estimate is *confident* only with enough samples, enough excitation, a
   fit that explains the response and a narrow interval;
 - the latencies compensated move one period at a time toward a confident
-  estimate, and only after it has held for :data:`AGREE_JUDGEMENTS`.
+  estimate, and only after it has held for :data:`AGREE_JUDGEMENTS`; the
+  model's understeer gradient moves, in steps of :data:`UNDERSTEER_STEP`, to
+  one that has.
 
 Pure: samples in, latencies out; the shell persists :meth:`Adaptation.state`.
 """
@@ -34,9 +43,9 @@ from typing import NamedTuple
 import numpy as np
 
 from hil.control.delay_fit import DelayEstimate, DelayFit, YawModel
-from hil.control.envelope import UNCERTAINTY
+from hil.control.envelope import UNCERTAINTY, understeer_range
 from hil.control.estimator import MAX_LATENCY_STEPS
-from hil.control.vehicle import VehicleParams
+from hil.control.vehicle import PRESETS, VehicleParams
 from hil.tables import Bound, check_bounds
 
 #: Lags tried with the actuator's dead time (the identification's grid, coarser: each row costs every period).
@@ -59,6 +68,25 @@ AGREE_JUDGEMENTS = 2
 YAW_GAIN_BOUNDS = (0.5, 2.0)  #: beyond them it is another car, or a broken sensor
 OFFSET_BOUND_RAD = math.radians(1.0)  #: twice the set's largest offset
 MIN_SPEED_MPS = 5.0
+#: Steady moments count only this fast: slower, ``l / V^2`` is most of the
+#: steer, and a wheelbase a centimetre off would read as understeer.
+UNDERSTEER_MIN_SPEED_MPS = 10.0
+#: A moment is quasi-steady when the yaw rate and the wheel angle have stayed
+#: within these for STEADY_S (hil identify's spans; here within half of each
+#: of where the moment began: a few comparisons a period, no window to scan).
+STEADY_S = 0.5
+STEADY_YAW_RPS = 0.004
+STEADY_STEER_RAD = 0.0005
+#: The fit is confident with this much steady driving behind it (weighed), this
+#: spread of lateral acceleration, and its 95 % interval this narrow.
+MIN_STEADY_SAMPLES = 200
+MIN_LAT_ACCEL_STD_MPS2 = 0.5
+MAX_UNDERSTEER_CI = 5e-4
+#: Steady samples are one moment per half a second: counted as that many.
+SAMPLES_PER_STEADY = 50
+#: The model's understeer gradient changes in steps of this (rad s^2/m; 5 % of
+#: yaw gain at 30 m/s): smaller changes do not pay for a rebuilt schedule.
+UNDERSTEER_STEP = 2.5e-4
 
 
 @dataclass(frozen=True)
@@ -95,6 +123,8 @@ class Sample(NamedTuple):
     yaw_rps: float  #: IMU's
     speed_mps: float
     eps_angle_rad: float  #: EPS_STATUS's
+    #: The inputs are valid (whoever steers: the steady fit's physics does not care)
+    valid: bool = True
 
 
 class Estimates(NamedTuple):
@@ -105,6 +135,9 @@ class Estimates(NamedTuple):
     yaw_gain: float
     steer_offset_rad: float
     yaw_confident: bool
+    #: The understeer gradient of the controller's model now (the configured
+    #: vehicle's until a confident yaw gain at speed says otherwise), rad s^2/m.
+    understeer_rad_per_mps2: float = 0.0
 
 
 class Adaptation:
@@ -124,6 +157,9 @@ class Adaptation:
         # configured value if that lies beyond it.
         self.camera_range = _widened(_capped(steps_bounds(UNCERTAINTY.camera_latency_s, dt_s)), camera_steps)
         self.actuator_range = _widened(_capped(steps_bounds(UNCERTAINTY.actuator_latency_s, dt_s)), actuator_steps)
+        self.vehicle = vehicle
+        self.understeer_range = understeer_bounds(vehicle)
+        configured = vehicle.understeer_gradient_rad_per_mps2
         self.judge_periods = max(6, int(round(JUDGE_S / dt_s)))
         self.min_weight = MIN_SAMPLES_S / dt_s
         #: Where the configuration started (a state file of another start is not used).
@@ -151,7 +187,7 @@ class Adaptation:
         self._speed = MIN_SPEED_MPS  #: the last measured speed
         self._period = 0
         self._observed = False  #: observe() came this period
-        step = self.judge_periods // 6
+        step = self.judge_periods // 7
         self._work = {
             0: lambda: self._take("camera"),
             step: self._judge_camera,
@@ -159,8 +195,17 @@ class Adaptation:
             3 * step: self._judge_actuator,
             4 * step: lambda: self._take("yaw"),
             5 * step: self._judge_yaw,
+            6 * step: self._judge_understeer,
         }
         self.yaw_gain, self.steer_offset_rad, self.yaw_confident = 1.0, 0.0, False
+        self.understeer = configured  #: of the model in use
+        self._understeer_pending: float | None = None  #: a new gradient judged once, to be confirmed
+        self.understeer_confident = False
+        self._steady = DelayFit(0, lam)  #: y = K_us a_y + c, no delay: steady
+        self._steady_n = max(int(round(STEADY_S / dt_s)), 2)
+        self._steady_ref: tuple[float, float] | None = None  #: (r, delta) where the steady moment began
+        self._steady_run = 0  #: periods since
+        self._steady_new: list[tuple[float, float]] = []  #: (a_y, delta - l r / V) of the steady periods since
         self.camera_confident = self.actuator_confident = False
         self.rejected = 0  #: estimates that fell outside their bounds (clamped, counted)
 
@@ -184,7 +229,22 @@ class Adaptation:
         # Yaw: the configured car's yaw rate under the commands so far, against the measured one.
         hist["yaw"].append((self._model.yaw_rate,))
         pending["yaw"].append((len(hist["yaw"]), s.yaw_rps if finite else 0.0, ready))
+        self._observe_steady(s, s.valid and finite and s.speed_mps >= UNDERSTEER_MIN_SPEED_MPS)
         self._observe_camera(s, usable and s.camera_new)
+
+    def _observe_steady(self, s: Sample, valid: bool) -> None:
+        """A steady period for the understeer fit, if it is one. The physics
+        holds whoever steers, so the inputs need only be valid."""
+        ref, r, delta = self._steady_ref, s.yaw_rps, s.eps_angle_rad
+        if not valid:
+            self._steady_ref, self._steady_run = None, 0
+            return
+        if ref is None or abs(r - ref[0]) > 0.5 * STEADY_YAW_RPS or abs(delta - ref[1]) > 0.5 * STEADY_STEER_RAD:
+            self._steady_ref, self._steady_run = (r, delta), 1
+            return
+        self._steady_run += 1
+        if self._steady_run >= self._steady_n:
+            self._steady_new.append((s.speed_mps * r, delta - self.vehicle.wheelbase_m * r / s.speed_mps))
 
     def _observe_camera(self, s: Sample, usable: bool) -> None:
         last, dt, window = self._last, self.dt, self._cam_window
@@ -227,6 +287,7 @@ class Adaptation:
             work()
 
     def _observe_nothing(self) -> None:
+        self._steady_ref, self._steady_run = None, 0
         self._steered = self._filled = 0
         self._last = None
         self._cam_window.clear()
@@ -272,6 +333,33 @@ class Adaptation:
             self.steer_offset_rad = _clamp_float(offset, (-OFFSET_BOUND_RAD, OFFSET_BOUND_RAD))
             self.rejected += (self.yaw_gain != yaw.gain) + (self.steer_offset_rad != offset)
 
+    def _take_steady(self) -> None:
+        """The steady periods since the last time into the steady fit."""
+        new = self._steady_new
+        if new:
+            ay, y = np.asarray(new).T
+            self._steady.add_batch(ay[:, None], np.arange(1, len(ay) + 1), y, np.ones(len(ay), dtype=bool))
+            new.clear()
+
+    def _judge_understeer(self) -> None:
+        """The steady fit's gradient, on the grid of :data:`UNDERSTEER_STEP`,
+        within the set's; taken once judged twice in a row."""
+        self._take_steady()
+        fit = steady_estimate(self._steady)
+        self.understeer_confident = fit is not None and fit[1] <= MAX_UNDERSTEER_CI
+        if not self.understeer_confident:
+            self._understeer_pending = None
+            return
+        k = fit[0]
+        target = learnt_understeer(k, self.understeer_range)
+        self.rejected += target != round(k / UNDERSTEER_STEP) * UNDERSTEER_STEP
+        if abs(target - self.understeer) < 0.5 * UNDERSTEER_STEP:
+            self._understeer_pending = None
+        elif self._understeer_pending is not None and abs(target - self._understeer_pending) < 1.5 * UNDERSTEER_STEP:
+            self.understeer, self._understeer_pending = target, None
+        else:
+            self._understeer_pending = target
+
     def _move(self, name: str, current: int, target: int | None, bounds: tuple[int, int]) -> int:
         """One period toward ``target`` once the same target has been judged
         confident :data:`AGREE_JUDGEMENTS` times in a row (None: not confident)."""
@@ -301,6 +389,7 @@ class Adaptation:
             self.yaw_gain,
             self.steer_offset_rad,
             self.yaw_confident,
+            self.understeer,
         )
 
     # -- across restarts ------------------------------------------------------
@@ -319,6 +408,7 @@ class Adaptation:
             "yaw_gain": self.yaw_gain,
             "steer_offset_rad": self.steer_offset_rad,
             "yaw_confident": self.yaw_confident,
+            "understeer_rad_per_mps2": self.understeer,
         }
 
     def restore(self, state: dict) -> str:
@@ -326,16 +416,17 @@ class Adaptation:
         Only a state of the same nominal latencies is used (a changed
         configuration starts over), and only within the bounds."""
         try:
-            if state.get("version") != STATE_VERSION:
+            if state.get("version") not in (2, STATE_VERSION):  # 2: before the understeer was learnt
                 return f"version {state.get('version')!r}, not {STATE_VERSION}"
             nominal = state["nominal"]
             if (nominal["camera_latency_steps"], nominal["actuator_latency_steps"]) != self.nominal:
                 return "made with other configured latencies"
             cam, act = state["camera_latency_steps"], state["actuator_latency_steps"]
             gain, offset = float(state["yaw_gain"]), float(state["steer_offset_rad"])
+            understeer = float(state.get("understeer_rad_per_mps2", self.understeer))
             if not all(isinstance(v, int) and not isinstance(v, bool) for v in (cam, act)):
                 return "latencies are not whole periods"
-            if not (math.isfinite(gain) and math.isfinite(offset)):
+            if not (math.isfinite(gain) and math.isfinite(offset) and math.isfinite(understeer)):
                 return "a figure is not finite"
             if state.get("period_s") != self.dt:
                 return f"made at a camera period of {state.get('period_s')!r} s, not {self.dt:g}"
@@ -347,10 +438,43 @@ class Adaptation:
         self.actuator_steps = _clamp(act, self.actuator_range)
         self.yaw_gain = _clamp_float(gain, YAW_GAIN_BOUNDS)
         self.steer_offset_rad = _clamp_float(offset, (-OFFSET_BOUND_RAD, OFFSET_BOUND_RAD))
+        self.understeer = _clamp_float(understeer, self.understeer_range)
         return ""
 
 
-STATE_VERSION = 2
+STATE_VERSION = 3
+
+
+def steady_estimate(fit: DelayFit) -> tuple[float, float] | None:
+    """``(K_us, half-width of its 95 % interval)`` from the steady fit's sums;
+    None with too few samples or too little spread of lateral acceleration."""
+    w = float(fit.w[0, 0])
+    if w < MIN_STEADY_SAMPLES:
+        return None
+    mx, my = float(fit.sx[0, 0]) / w, float(fit.sy[0, 0]) / w
+    var_x = float(fit.sxx[0, 0]) / w - mx * mx
+    if not var_x >= MIN_LAT_ACCEL_STD_MPS2**2:
+        return None
+    cov = float(fit.sxy[0, 0]) / w - mx * my
+    gain = cov / var_x
+    mse = max(float(fit.syy[0, 0]) / w - my * my - cov * gain, 0.0)
+    n_eff = w / SAMPLES_PER_STEADY
+    return gain, 1.96 * math.sqrt(mse / (max(n_eff - 2.0, 1.0) * var_x))
+
+
+def understeer_bounds(vehicle: VehicleParams) -> tuple[float, float]:
+    """What the model's understeer gradient may learn: the set's cars', and
+    the configured car's if beyond them."""
+    lo, hi = understeer_range(PRESETS)
+    configured = vehicle.understeer_gradient_rad_per_mps2
+    return min(lo, configured), max(hi, configured)
+
+
+def learnt_understeer(gradient: float, bounds: tuple[float, float]) -> float:
+    """The understeer gradient a model takes for an estimate: on the grid of
+    :data:`UNDERSTEER_STEP`, within ``bounds`` (``hil check --robust`` checks
+    the loop at what a car's own gradient becomes here)."""
+    return _clamp_float(round(gradient / UNDERSTEER_STEP) * UNDERSTEER_STEP, bounds)
 
 
 def _confident(est: DelayEstimate | None, min_std: float, min_weight: float) -> bool:

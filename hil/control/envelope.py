@@ -93,6 +93,19 @@ def uncertainty_corners(u: Uncertainty = UNCERTAINTY) -> list[CarSample]:
     ]
 
 
+def understeer_range(presets: dict, u: Uncertainty = UNCERTAINTY) -> tuple[float, float]:
+    """The understeer gradients of the set's cars, rad s^2/m: what a learnt
+    model may take (hil/control/adaptation.py). ``K_us`` is monotonic in each
+    stiffness and linear in mass, so its ends are at the corners."""
+    gradients = [
+        presets[v].scaled(cf, cr, m).understeer_gradient_rad_per_mps2
+        for v, cf, cr, m in itertools.product(
+            u.vehicles, u.cornering_stiffness_scale, u.cornering_stiffness_scale, u.mass_scale
+        )
+    ]
+    return min(gradients), max(gradients)
+
+
 def uncertainty_interior(n: int, seed: int = 0, u: Uncertainty = UNCERTAINTY) -> list[CarSample]:
     """``n`` cars sampled inside the set (a Latin hypercube, so that each axis
     is covered evenly however small ``n`` is), every vehicle in turn."""

@@ -1,6 +1,11 @@
 """Gain scheduling on speed: the model, its Kalman gain and a ready MPC solver
 for every point of a speed grid, all built at start-up. Switching speed in the
-loop is a lookup, so it never costs a rebuild inside the 10 ms cycle."""
+loop is a lookup, so it never costs a rebuild inside the 10 ms cycle.
+
+A point can be rebuilt for another model of the car (:meth:`SpeedSchedule.rebuild`,
+one point about 2 ms): the controller does so, one point a period, when its
+online estimate of the car's understeer changes. The angle limits stay those
+of the configured vehicle: an estimate never moves a limit."""
 
 from __future__ import annotations
 
@@ -46,26 +51,47 @@ class SpeedSchedule:
         self.speeds = speed_min_mps + speed_step_mps * np.arange(n)
         self._min, self._step = speed_min_mps, speed_step_mps
         _check_limits(vehicle, mpc, self.speeds + 0.5 * speed_step_mps)
-        self.points = tuple(
-            self._build(vehicle, float(v), lookahead_m, mpc, estimator, speed_step_mps) for v in self.speeds
-        )
+        self.vehicle = vehicle  #: the configured one: the angle limits' (and the model's until rebuilt)
+        self._args = (lookahead_m, mpc, estimator, speed_step_mps)
+        self.points = [build_point(vehicle, vehicle, float(v), *self._args) for v in self.speeds]
+        #: The model vehicle each point was built for.
+        self.models = [vehicle] * n
 
-    @staticmethod
-    def _build(vehicle, speed, lookahead_m, mpc_config, est_config, step) -> OperatingPoint:
-        model = discretise(lateral_error_model(vehicle, speed, lookahead_m), mpc_config.dt_s)
-        # The angle limit of the fastest speed this point serves: within the
-        # lateral-acceleration limit wherever in its cell the car is.
-        limited = mpc_config.at_speed(vehicle, speed + 0.5 * step)
-        mpc = Mpc(condense(lift(model, mpc_config.horizon), limited))
-        gain, yaw_gain = filter_gains(model, est_config)
-        return OperatingPoint(speed, model, gain, mpc, yaw_gain)
+    def rebuild(self, index: int, model_vehicle: VehicleParams) -> None:
+        """Point ``index`` for a car of ``model_vehicle``'s dynamics, within the configured limits."""
+        self.points[index] = build_point(model_vehicle, self.vehicle, float(self.speeds[index]), *self._args)
+        self.models[index] = model_vehicle
+
+    def index(self, speed_mps: float) -> int:
+        """The grid point nearest to ``speed_mps`` (clamped to the grid; the lowest if not finite)."""
+        if not math.isfinite(speed_mps):
+            return 0
+        i = int(round((speed_mps - self._min) / self._step))
+        return min(max(i, 0), len(self.points) - 1)
 
     def at(self, speed_mps: float) -> OperatingPoint:
         """The grid point nearest to ``speed_mps`` (clamped to the grid)."""
-        if not math.isfinite(speed_mps):
-            return self.points[0]
-        i = int(round((speed_mps - self._min) / self._step))
-        return self.points[min(max(i, 0), len(self.points) - 1)]
+        return self.points[self.index(speed_mps)]
+
+
+def build_point(
+    model_vehicle: VehicleParams,
+    limit_vehicle: VehicleParams,
+    speed: float,
+    lookahead_m: float,
+    mpc_config: MpcConfig,
+    est_config: EstimatorConfig,
+    step: float,
+) -> OperatingPoint:
+    """One grid point: the model, filter and MPC of ``model_vehicle`` at
+    ``speed``, with the angle limit ``limit_vehicle`` gives."""
+    model = discretise(lateral_error_model(model_vehicle, speed, lookahead_m), mpc_config.dt_s)
+    # The angle limit of the fastest speed this point serves: within the
+    # lateral-acceleration limit wherever in its cell the car is.
+    limited = mpc_config.at_speed(limit_vehicle, speed + 0.5 * step)
+    mpc = Mpc(condense(lift(model, mpc_config.horizon), limited))
+    gain, yaw_gain = filter_gains(model, est_config)
+    return OperatingPoint(speed, model, gain, mpc, yaw_gain)
 
 
 def _check_limits(vehicle: VehicleParams, mpc: MpcConfig, speeds: np.ndarray) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 from hil.tables import Bound, check_bounds
@@ -36,6 +37,19 @@ class VehicleParams:
             cf_n_per_rad=self.cf_n_per_rad * cf,
             cr_n_per_rad=self.cr_n_per_rad * cr,
         )
+
+    def with_understeer(self, gradient_rad_per_mps2: float) -> VehicleParams:
+        """This car with the understeer gradient ``K_us`` given, by its front and
+        rear stiffnesses scaled by ``1/s`` and ``s``: the model of a car whose
+        yaw gain was measured (hil/control/adaptation.py). A yaw gain tells
+        only ``K_us`` (at low speed every car turns at ``V / l``), so the
+        product ``cf cr`` is kept; any gradient is reached, unlike by one axle
+        alone (``s`` solves ``a s^2 - q s - b = 0``)."""
+        m, lf, lr = self.mass_kg, self.lf_m, self.lr_m
+        a, b = lr / (2 * self.cf_n_per_rad), lf / (2 * self.cr_n_per_rad)
+        q = gradient_rad_per_mps2 * self.wheelbase_m / m
+        s = (q + math.sqrt(q * q + 4 * a * b)) / (2 * a)
+        return replace(self, cf_n_per_rad=self.cf_n_per_rad / s, cr_n_per_rad=self.cr_n_per_rad * s)
 
     @property
     def wheelbase_m(self) -> float:

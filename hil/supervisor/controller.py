@@ -137,6 +137,10 @@ class Controller:
             config.adaptation, config.vehicle, period_s, est.camera_latency_steps, est.actuator_latency_steps
         )
         self.estimator.set_latencies(*self.adaptation.latencies)
+        #: The understeer gradient the schedule is being built for, and the points still to rebuild.
+        self._model_understeer = config.vehicle.understeer_gradient_rad_per_mps2
+        self._model_vehicle = config.vehicle
+        self._rebuild: list[int] = []
         self._adapt_frame: tuple[int, bytes] | None = None  #: CTRL_ADAPT, sent with the cycle's status
         #: CTRL_ADAPT goes out every this many cycles (its cycle time in the DBC).
         self._adapt_periods = max(1, int(round(self.matrix["CTRL_ADAPT"].cycle_ns / (timing.period_ms * 1e6))))
@@ -355,6 +359,8 @@ class Controller:
                 imu.yaw_rate_rps,
                 speed.speed_mps,
                 eps.steer_angle_rad if eps is not None else 0.0,
+                # Valid, whoever steers: the driver, or the EPS not yet ready.
+                eps is not None and reason in (0, REASON_EPS_NOT_READY, REASON_DRIVER_OVERRIDE),
             )
         )
         if self.adaptation.latencies != self.estimator.latencies:
@@ -379,10 +385,32 @@ class Controller:
             self.output.centre = -min(max(estimate, self.offset_rad - step), self.offset_rad + step)
             self.offset_rad = -self.output.centre
 
+    def _follow_understeer(self, speed_mps: float) -> None:
+        """The schedule's model follows the understeer gradient the online
+        estimate has taken: one point a period (about 2 ms each), the speed
+        driven now first and then outward, so no cycle pays for more than one.
+        Until a point is rebuilt, the old model serves there."""
+        target = self.adaptation.understeer
+        if target != self._model_understeer:
+            log.info("the car's model: understeer gradient %.5f rad s^2/m (online estimate)", target)
+            self._model_understeer = target
+            vehicle = self.config.vehicle
+            configured = target == vehicle.understeer_gradient_rad_per_mps2
+            self._model_vehicle = vehicle if configured else vehicle.with_understeer(target)
+            here, n = self.schedule.index(speed_mps), len(self.schedule.points)
+            self._rebuild = sorted(range(n), key=lambda i: abs(i - here), reverse=True)  # popped nearest first
+        if self._rebuild:
+            self.schedule.rebuild(self._rebuild.pop(), self._model_vehicle)
+
     def restore_adaptation(self, state: dict) -> str:
-        """Start from estimates kept across a restart; returns why they were not used ("" if they were)."""
+        """Start from estimates kept across a restart; returns why they were not used ("" if they were).
+        A learnt understeer is built into the whole schedule now, before the first cycle."""
         why = self.adaptation.restore(state)
         self.estimator.set_latencies(*self.adaptation.latencies)
+        if self.config.adaptation.enabled:
+            self._follow_understeer(math.nan)
+            while self._rebuild:
+                self._follow_understeer(math.nan)
         return why
 
     def _angle_limit(self, u_max_rad: float) -> None:
@@ -439,12 +467,14 @@ class Controller:
         self.estimator.commanded(command.angle_rad + self.offset_rad)
         speed = self.inputs.latest("VEH_SPEED")
         self.adaptation.commanded(command.angle_rad, speed.speed_mps if speed is not None else 0.0)
+        if self.config.adaptation.enabled:
+            self._follow_understeer(speed.speed_mps if speed is not None else math.nan)
         if self.stats.ticks % self._adapt_periods == 0:
             e, enabled = self.adaptation.estimates, self.config.adaptation.enabled
             # The latest only: a shell that never asks for outgoing() holds one frame.
             frame = AdaptationFrame(
                 e.camera_steps, e.actuator_steps, e.camera_confident, e.actuator_confident,
-                e.yaw_gain, e.steer_offset_rad, e.yaw_confident, enabled,
+                e.yaw_gain, e.steer_offset_rad, e.yaw_confident, enabled, self._model_understeer,
             )  # fmt: skip
             self._adapt_frame = self.codec.encode(frame)
         return TickResult(self.codec.encode(command), command, self.state, self.reason, solved)

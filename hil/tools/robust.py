@@ -17,6 +17,7 @@ from functools import lru_cache
 import numpy as np
 
 from hil.config.settings import ControllerConfig
+from hil.control.adaptation import learnt_understeer, understeer_bounds
 from hil.control.envelope import CarSample, tightest_curvature, uncertainty_corners, uncertainty_interior
 from hil.control.estimator import filter_gains
 from hil.control.model import DiscreteModel, discretise, lateral_error_model
@@ -24,7 +25,7 @@ from hil.control.mpc import Mpc, condense
 from hil.control.prediction import lift
 from hil.control.robustness import Nominal, Truth, closed_loop
 from hil.control.stability import unconstrained_law
-from hil.control.vehicle import PRESETS
+from hil.control.vehicle import PRESETS, VehicleParams
 from hil.errors import check_interrupted
 
 RHO_MAX = 1.0 - 1e-6  #: as the nominal check: at 1 the loop does not converge
@@ -42,8 +43,9 @@ class CarResult:
     bias_error_m: float  #: settled |e_yL| on a straight road, bias and offset at their worst signs
     bend_error_m: float  #: settled |e_yL| in the tightest bend
     #: With online estimation: the largest spectral radius with the controller
-    #: compensating the car's own latencies, give or take a period (what its
-    #: estimates converge to); None without it.
+    #: compensating the car's own latencies, give or take a period, its model
+    #: at the car's own understeer gradient (what its estimates converge to);
+    #: None without it.
     adapted_rho: float | None = None
 
     @property
@@ -129,11 +131,13 @@ def cars(interior: int = INTERIOR_SAMPLES) -> list[CarSample]:
     return uncertainty_corners() + uncertainty_interior(interior)
 
 
-def nominal_at(config: ControllerConfig, speed_mps: float) -> Nominal:
+def nominal_at(config: ControllerConfig, speed_mps: float, vehicle: VehicleParams | None = None) -> Nominal:
     """The controller's linear loop at a speed of its schedule, as
     hil/control/schedule.py builds it (the angle limit is irrelevant here:
-    the law is the MPC's without its limits)."""
-    model = _model(config.vehicle, float(speed_mps), config.lookahead_m, config.mpc.dt_s)
+    the law is the MPC's without its limits); its model ``vehicle``'s, the
+    configured one's unless given (a learnt understeer)."""
+    vehicle = config.vehicle if vehicle is None else vehicle
+    model = _model(vehicle, float(speed_mps), config.lookahead_m, config.mpc.dt_s)
     mpc = Mpc(condense(lift(model, config.mpc.horizon), config.mpc))
     est = config.estimator
     gain, yaw_gain = filter_gains(model, est)
@@ -188,18 +192,36 @@ ADAPTED_OFFSETS = ((0, 0), (1, 1), (-1, -1), (1, -1), (-1, 1))
 
 def adapted_rho(config: ControllerConfig, nominal: Nominal, car: CarSample, speed_mps: float) -> float | None:
     """The worst spectral radius with the controller compensating what its
-    online estimates converge to (None: adaptation is off). The law and the
-    filter gain do not depend on the latencies: only the compensation moves."""
+    online estimates converge to (None: adaptation is off): the latencies
+    (the law and the filter gain do not depend on them: only the
+    compensation moves) and the model at the car's understeer gradient."""
     if not config.adaptation.enabled:
         return None
     dt = config.mpc.dt_s
     truth = truth_for(car, speed_mps, config.lookahead_m, dt)
     own = (truth.camera_steps, truth.dead_steps + int(round(truth.tau_s / dt)))
+    learnt = learnt_nominal(config, car, speed_mps)
     worst = 0.0
     for dc, da in ADAPTED_OFFSETS:
-        compensating = nominal._replace(camera_steps=max(own[0] + dc, 0), actuator_steps=max(own[1] + da, 0))
+        compensating = learnt._replace(camera_steps=max(own[0] + dc, 0), actuator_steps=max(own[1] + da, 0))
         worst = max(worst, closed_loop(truth, compensating).spectral_radius)
     return worst
+
+
+def learnt_nominal(config: ControllerConfig, car: CarSample, speed_mps: float) -> Nominal:
+    """The controller's loop with its model at the understeer gradient the
+    online estimate takes for ``car`` (hil/control/adaptation.py)."""
+    bounds = understeer_bounds(config.vehicle)
+    k = learnt_understeer(car.params(PRESETS).understeer_gradient_rad_per_mps2, bounds)
+    return _learnt_nominal(config, float(speed_mps), k)
+
+
+@lru_cache(maxsize=1024)
+def _learnt_nominal(config: ControllerConfig, speed_mps: float, gradient: float) -> Nominal:
+    vehicle = config.vehicle
+    if gradient != vehicle.understeer_gradient_rad_per_mps2:
+        vehicle = vehicle.with_understeer(gradient)
+    return nominal_at(config, speed_mps, vehicle)
 
 
 def check_speed(config: ControllerConfig, speed_mps: float, samples: list[CarSample]) -> RobustSpeed:

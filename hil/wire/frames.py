@@ -86,6 +86,8 @@ class Adaptation(NamedTuple):
     steer_offset_rad: float  #: the wheel stands this far left of the angle reported (0 until known)
     yaw_confident: bool
     enabled: bool  #: [adaptation] enabled: false sends the configured latencies, never confident
+    #: The vehicle model's understeer gradient now, rad s^2/m (the configured car's until learnt)
+    understeer_rad_per_mps2: float = 0.0
 
 
 class SimStep(NamedTuple):

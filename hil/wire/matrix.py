@@ -115,6 +115,7 @@ SPECS: tuple[MessageSpec, ...] = (
             Field("steer_offset_rad", "SteerOffset", 1e-5, overflow=Overflow.SATURATE),
             Field("yaw_confident", "YawConfident", kind=bool),
             Field("enabled", "Enabled", kind=bool),
+            Field("understeer_rad_per_mps2", "Understeer", 5e-6, overflow=Overflow.SATURATE),
         ),
     ),
     MessageSpec("SIM_STEP", frames.SimStep, (Field("step", "Step", 1, int, Overflow.WRAP),)),
