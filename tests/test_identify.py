@@ -66,7 +66,12 @@ def test_hil_identify_writes_json_and_a_snippet_the_controller_loads(drive_log, 
     config = load_config(out)
     assert config.estimator.camera_latency_steps == 10
     assert abs(config.estimator.actuator_latency_steps - 8) <= 1
-    assert config.vehicle.cf_n_per_rad == SEDAN.cf_n_per_rad and config.vehicle.cr_n_per_rad != SEDAN.cr_n_per_rad
+    # The configured car at the gradient measured, as the online estimate builds it into the model.
+    measured = json.loads(js.read_text())["steady_state"]["understeer_rad_s2_per_m"]
+    assert config.vehicle.understeer_gradient_rad_per_mps2 == pytest.approx(measured, abs=1e-6)
+    assert config.vehicle.cf_n_per_rad * config.vehicle.cr_n_per_rad == pytest.approx(
+        SEDAN.cf_n_per_rad * SEDAN.cr_n_per_rad, rel=1e-4
+    )
     doc = json.loads(js.read_text())
     assert doc["camera_latency"]["steps"] == 10 and doc["problems"] == []
     assert doc["actuator_latency"]["steps"] == doc["actuator_latency_steps"]

@@ -23,8 +23,9 @@ import numpy as np
 
 from hil.control.delay_fit import SAMPLES_PER_INDEPENDENT, DelayEstimate, DelayFit, YawModel
 from hil.control.estimator import ESTIMATOR_BOUNDS
-from hil.control.vehicle import VEHICLE_BOUNDS, VehicleParams
+from hil.control.vehicle import VehicleParams
 from hil.errors import UserError, check_interrupted
+from hil.tables import ConfigError
 from hil.wire.codec import Codec
 from hil.wire.frames import EpsState
 from hil.wire.matrix import CanMatrix
@@ -403,32 +404,29 @@ def toml_snippet(result: Identified, vehicle: VehicleParams) -> str:
         est.append(f"actuator_latency_steps = {steps}{note}")
     if est:
         lines += ["[estimator]", *est]
-    cr = _rear_stiffness_for(vehicle, result.steady.understeer) if result.steady is not None else None
-    if cr is not None:
+    car = _vehicle_for(vehicle, result.steady.understeer) if result.steady is not None else None
+    if car is not None:
         lines += [
             "",
-            "[vehicle]  # the configured car with the rear stiffness that gives the understeer measured",
-            f"mass_kg = {vehicle.mass_kg:g}",
-            f"yaw_inertia_kgm2 = {vehicle.yaw_inertia_kgm2:g}",
-            f"lf_m = {vehicle.lf_m:g}",
-            f"lr_m = {vehicle.lr_m:g}",
-            f"cf_n_per_rad = {vehicle.cf_n_per_rad:g}",
-            f"cr_n_per_rad = {cr:.0f}",
+            "[vehicle]  # the configured car at the understeer measured (as the online estimate takes it)",
+            f"mass_kg = {car.mass_kg:g}",
+            f"yaw_inertia_kgm2 = {car.yaw_inertia_kgm2:g}",
+            f"lf_m = {car.lf_m:g}",
+            f"lr_m = {car.lr_m:g}",
+            f"cf_n_per_rad = {car.cf_n_per_rad:.0f}",
+            f"cr_n_per_rad = {car.cr_n_per_rad:.0f}",
         ]
     return "\n".join(lines) + "\n"
 
 
-def _rear_stiffness_for(vehicle: VehicleParams, understeer: float) -> float | None:
-    """The rear cornering stiffness (per tyre) that, with the front one kept,
-    gives ``understeer`` (one equation, one unknown); None if no stiffness
-    within the configuration's bounds does."""
-    p = vehicle
-    denom = p.lr_m / (2 * p.cf_n_per_rad) - understeer * p.wheelbase_m / p.mass_kg
-    if denom <= 0:
+def _vehicle_for(vehicle: VehicleParams, understeer: float) -> VehicleParams | None:
+    """The configured car with ``understeer`` (VehicleParams.with_understeer,
+    as the controller's model takes a learnt one); None if its stiffnesses
+    would leave the configuration's bounds."""
+    try:
+        return vehicle.with_understeer(understeer)
+    except ConfigError:
         return None
-    cr = p.lf_m / (2 * denom)
-    bound = VEHICLE_BOUNDS["cr_n_per_rad"]
-    return cr if bound.lo <= cr <= bound.hi else None
 
 
 def format_report(result: Identified, dt_s: float) -> str:
