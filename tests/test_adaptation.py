@@ -549,3 +549,21 @@ def test_the_controller_rebuilds_its_schedule_for_a_learnt_understeer_one_point_
     off = Controller(replace(ControllerConfig(), adaptation=AdaptationConfig(enabled=False)))
     assert off.restore_adaptation(controller.adaptation.state()) == ""
     assert all(m is SEDAN for m in off.schedule.models)  # adaptation off: the configured car, whatever was kept
+
+
+def test_with_the_truth_hidden_the_understeer_is_found_on_the_drives_bends_and_built_into_the_model(hidden_run):
+    """The identification drive's two bends (1.6 m/s^2 each way) give the
+    car's understeer gradient (stiffer tyres, 10 % heavier); the model is
+    rebuilt for it, and CTRL_ADAPT says so."""
+    scenario, _, controller, log = hidden_run
+    truth = scenario.vehicle_scale.apply(SEDAN).understeer_gradient_rad_per_mps2
+    a = controller.adaptation
+    assert a.understeer_confident
+    assert abs(a.understeer - truth) <= 2 * UNDERSTEER_STEP, (a.understeer, truth)
+    assert a.understeer != SEDAN.understeer_gradient_rad_per_mps2  # the car is another: the model moved
+    assert not controller._rebuild
+    models = controller.schedule.models
+    assert all(m.understeer_gradient_rad_per_mps2 == pytest.approx(a.understeer) for m in models)
+    frames = adapt_frames(log)
+    assert frames[0][1].understeer_rad_per_mps2 == pytest.approx(SEDAN.understeer_gradient_rad_per_mps2, abs=5e-6)
+    assert frames[-1][1].understeer_rad_per_mps2 == pytest.approx(a.understeer, abs=5e-6)

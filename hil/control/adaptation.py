@@ -71,9 +71,12 @@ MIN_SPEED_MPS = 5.0
 #: Steady moments count only this fast: slower, ``l / V^2`` is most of the
 #: steer, and a wheelbase a centimetre off would read as understeer.
 UNDERSTEER_MIN_SPEED_MPS = 10.0
-#: A moment is quasi-steady when the yaw rate and the wheel angle have stayed
-#: within these for STEADY_S (hil identify's spans; here within half of each
-#: of where the moment began: a few comparisons a period, no window to scan).
+#: A moment is quasi-steady when the yaw rate and the wheel angle, each through
+#: a first-order filter of STEADY_FILTER_S (the IMU's noise alone spans 0.004
+#: rad/s over half a second), have stayed within these for STEADY_S (hil
+#: identify's spans; here within half of each of where the moment began: a
+#: few comparisons a period, no window to scan).
+STEADY_FILTER_S = 0.2
 STEADY_S = 0.5
 STEADY_YAW_RPS = 0.004
 STEADY_STEER_RAD = 0.0005
@@ -203,6 +206,8 @@ class Adaptation:
         self.understeer_confident = False
         self._steady = DelayFit(0, lam)  #: y = K_us a_y + c, no delay: steady
         self._steady_n = max(int(round(STEADY_S / dt_s)), 2)
+        self._steady_alpha = 1.0 - math.exp(-dt_s / STEADY_FILTER_S)
+        self._steady_f: list[float] | None = None  #: (r, delta) filtered; None: start from the next sample
         self._steady_ref: tuple[float, float] | None = None  #: (r, delta) where the steady moment began
         self._steady_run = 0  #: periods since
         self._steady_new: list[tuple[float, float]] = []  #: (a_y, delta - l r / V) of the steady periods since
@@ -235,10 +240,18 @@ class Adaptation:
     def _observe_steady(self, s: Sample, valid: bool) -> None:
         """A steady period for the understeer fit, if it is one. The physics
         holds whoever steers, so the inputs need only be valid."""
-        ref, r, delta = self._steady_ref, s.yaw_rps, s.eps_angle_rad
         if not valid:
             self._steady_ref, self._steady_run = None, 0
+            self._steady_f = None
             return
+        f = self._steady_f
+        if f is None:
+            f = self._steady_f = [s.yaw_rps, s.eps_angle_rad]
+        else:
+            alpha = self._steady_alpha
+            f[0] += alpha * (s.yaw_rps - f[0])
+            f[1] += alpha * (s.eps_angle_rad - f[1])
+        ref, r, delta = self._steady_ref, f[0], f[1]
         if ref is None or abs(r - ref[0]) > 0.5 * STEADY_YAW_RPS or abs(delta - ref[1]) > 0.5 * STEADY_STEER_RAD:
             self._steady_ref, self._steady_run = (r, delta), 1
             return
@@ -287,7 +300,7 @@ class Adaptation:
             work()
 
     def _observe_nothing(self) -> None:
-        self._steady_ref, self._steady_run = None, 0
+        self._steady_ref, self._steady_run, self._steady_f = None, 0, None
         self._steered = self._filled = 0
         self._last = None
         self._cam_window.clear()
