@@ -42,7 +42,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from hil.control.delay_fit import DelayEstimate, DelayFit, YawModel
+from hil.control.delay_fit import SAMPLES_PER_STEADY, DelayEstimate, DelayFit, SteadyMoments, YawModel
 from hil.control.envelope import UNCERTAINTY, understeer_range
 from hil.control.estimator import MAX_LATENCY_STEPS
 from hil.control.vehicle import PRESETS, VehicleParams
@@ -68,25 +68,12 @@ AGREE_JUDGEMENTS = 2
 YAW_GAIN_BOUNDS = (0.5, 2.0)  #: beyond them it is another car, or a broken sensor
 OFFSET_BOUND_RAD = math.radians(1.0)  #: twice the set's largest offset
 MIN_SPEED_MPS = 5.0
-#: Steady moments count only this fast: slower, ``l / V^2`` is most of the
-#: steer, and a wheelbase a centimetre off would read as understeer.
-UNDERSTEER_MIN_SPEED_MPS = 10.0
-#: A moment is quasi-steady when the yaw rate and the wheel angle, each through
-#: a first-order filter of STEADY_FILTER_S (the IMU's noise alone spans 0.004
-#: rad/s over half a second), have stayed within these for STEADY_S (hil
-#: identify's spans; here within half of each of where the moment began: a
-#: few comparisons a period, no window to scan).
-STEADY_FILTER_S = 0.2
-STEADY_S = 0.5
-STEADY_YAW_RPS = 0.004
-STEADY_STEER_RAD = 0.0005
-#: The fit is confident with this much steady driving behind it (weighed), this
-#: spread of lateral acceleration, and its 95 % interval this narrow.
+#: The steady fit (its moments: delay_fit.SteadyMoments) is confident with
+#: this much steady driving behind it (weighed), this spread of lateral
+#: acceleration, and its 95 % interval this narrow.
 MIN_STEADY_SAMPLES = 200
 MIN_LAT_ACCEL_STD_MPS2 = 0.5
 MAX_UNDERSTEER_CI = 5e-4
-#: Steady samples are one moment per half a second: counted as that many.
-SAMPLES_PER_STEADY = 50
 #: The model's understeer gradient changes in steps of this (rad s^2/m; 5 % of
 #: yaw gain at 30 m/s): smaller changes do not pay for a rebuilt schedule.
 UNDERSTEER_STEP = 2.5e-4
@@ -205,11 +192,7 @@ class Adaptation:
         self._understeer_pending: float | None = None  #: a new gradient judged once, to be confirmed
         self.understeer_confident = False
         self._steady = DelayFit(0, lam)  #: y = K_us a_y + c, no delay: steady
-        self._steady_n = max(int(round(STEADY_S / dt_s)), 2)
-        self._steady_alpha = 1.0 - math.exp(-dt_s / STEADY_FILTER_S)
-        self._steady_f: list[float] | None = None  #: (r, delta) filtered; None: start from the next sample
-        self._steady_ref: tuple[float, float] | None = None  #: (r, delta) where the steady moment began
-        self._steady_run = 0  #: periods since
+        self._moments = SteadyMoments(vehicle.wheelbase_m, dt_s)
         self._steady_new: list[tuple[float, float]] = []  #: (a_y, delta - l r / V) of the steady periods since
         self.camera_confident = self.actuator_confident = False
         self.rejected = 0  #: estimates that fell outside their bounds (clamped, counted)
@@ -234,30 +217,18 @@ class Adaptation:
         # Yaw: the configured car's yaw rate under the commands so far, against the measured one.
         hist["yaw"].append((self._model.yaw_rate,))
         pending["yaw"].append((len(hist["yaw"]), s.yaw_rps if finite else 0.0, ready))
-        self._observe_steady(s, s.valid and finite and s.speed_mps >= UNDERSTEER_MIN_SPEED_MPS)
+        self._observe_steady(s, s.valid and finite)
         self._observe_camera(s, usable and s.camera_new)
 
     def _observe_steady(self, s: Sample, valid: bool) -> None:
         """A steady period for the understeer fit, if it is one. The physics
         holds whoever steers, so the inputs need only be valid."""
         if not valid:
-            self._steady_ref, self._steady_run = None, 0
-            self._steady_f = None
+            self._moments.reset()
             return
-        f = self._steady_f
-        if f is None:
-            f = self._steady_f = [s.yaw_rps, s.eps_angle_rad]
-        else:
-            alpha = self._steady_alpha
-            f[0] += alpha * (s.yaw_rps - f[0])
-            f[1] += alpha * (s.eps_angle_rad - f[1])
-        ref, r, delta = self._steady_ref, f[0], f[1]
-        if ref is None or abs(r - ref[0]) > 0.5 * STEADY_YAW_RPS or abs(delta - ref[1]) > 0.5 * STEADY_STEER_RAD:
-            self._steady_ref, self._steady_run = (r, delta), 1
-            return
-        self._steady_run += 1
-        if self._steady_run >= self._steady_n:
-            self._steady_new.append((s.speed_mps * r, delta - self.vehicle.wheelbase_m * r / s.speed_mps))
+        moment = self._moments.push(s.yaw_rps, s.eps_angle_rad, s.speed_mps)
+        if moment is not None:
+            self._steady_new.append(moment)
 
     def _observe_camera(self, s: Sample, usable: bool) -> None:
         last, dt, window = self._last, self.dt, self._cam_window
@@ -300,7 +271,7 @@ class Adaptation:
             work()
 
     def _observe_nothing(self) -> None:
-        self._steady_ref, self._steady_run, self._steady_f = None, 0, None
+        self._moments.reset()
         self._steered = self._filled = 0
         self._last = None
         self._cam_window.clear()

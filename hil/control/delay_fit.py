@@ -232,3 +232,58 @@ class YawModel:
         """Steady-state yaw rate per radian of road-wheel angle: ``V / (l + K_us V^2)``."""
         p, v = self.vehicle, max(speed_mps, 1.0)
         return v / (p.wheelbase_m + p.understeer_gradient_rad_per_mps2 * v * v)
+
+
+#: A moment is quasi-steady when the yaw rate and the wheel angle, each through
+#: a first-order filter of STEADY_FILTER_S (the IMU's noise alone spans 0.004
+#: rad/s over half a second), have stayed within half of these spans of where
+#: the moment began for STEADY_S.
+STEADY_S = 0.5
+STEADY_FILTER_S = 0.2
+STEADY_YAW_RPS = 0.004
+STEADY_STEER_RAD = 0.0005
+#: Steady moments count only this fast: slower, ``l / V^2`` is most of the
+#: steer, and a wheelbase a centimetre off would read as understeer.
+STEADY_MIN_SPEED_MPS = 10.0
+#: Steady samples are one moment per half a second: counted as that many.
+SAMPLES_PER_STEADY = 50
+
+
+class SteadyMoments:
+    """The quasi-steady moments of a drive, one period at a time, for the
+    steady-state understeer fit ``delta - l r / V = K_us a_y - offset`` (the
+    constant-radius method of ISO 4138; ``a_y = V r``): ``hil identify``'s
+    and the online estimate's. A few comparisons a period, no window to scan."""
+
+    def __init__(self, wheelbase_m: float, dt_s: float) -> None:
+        self.wheelbase = float(wheelbase_m)
+        self.alpha = 1.0 - math.exp(-dt_s / STEADY_FILTER_S)
+        self.periods = max(int(round(STEADY_S / dt_s)), 2)
+        self.reset()
+
+    def reset(self) -> None:
+        """A gap: the next moment begins after it."""
+        self._f: list[float] | None = None  # (r, delta) filtered
+        self._ref: tuple[float, float] | None = None  # where the moment began
+        self._run = 0
+
+    def push(self, yaw_rps: float, angle_rad: float, speed_mps: float) -> tuple[float, float] | None:
+        """One period of valid measurements; ``(a_y, delta - l r / V)`` if it
+        is steady (filtered values), else None. Too slow: a gap."""
+        if not speed_mps >= STEADY_MIN_SPEED_MPS:
+            self.reset()
+            return None
+        f = self._f
+        if f is None:
+            f = self._f = [yaw_rps, angle_rad]
+        else:
+            f[0] += self.alpha * (yaw_rps - f[0])
+            f[1] += self.alpha * (angle_rad - f[1])
+        r, delta, ref = f[0], f[1], self._ref
+        if ref is None or abs(r - ref[0]) > 0.5 * STEADY_YAW_RPS or abs(delta - ref[1]) > 0.5 * STEADY_STEER_RAD:
+            self._ref, self._run = (r, delta), 1
+            return None
+        self._run += 1
+        if self._run < self.periods:
+            return None
+        return speed_mps * r, delta - self.wheelbase * r / speed_mps

@@ -21,7 +21,14 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.control.delay_fit import SAMPLES_PER_INDEPENDENT, DelayEstimate, DelayFit, YawModel
+from hil.control.delay_fit import (
+    SAMPLES_PER_INDEPENDENT,
+    SAMPLES_PER_STEADY,
+    DelayEstimate,
+    DelayFit,
+    SteadyMoments,
+    YawModel,
+)
 from hil.control.estimator import ESTIMATOR_BOUNDS
 from hil.control.vehicle import VehicleParams
 from hil.errors import UserError, check_interrupted
@@ -39,10 +46,7 @@ MIN_YAW_STD_RPS = 0.01
 MIN_HEADING_STD_RAD = 0.002
 MIN_SECONDS = 10.0
 MIN_R2 = 0.5  #: a fit explaining less of its response is no fit
-STEADY_S = 0.5  #: a moment is quasi-steady when yaw rate and steer stay put this long
-STEADY_YAW_RPS = 0.004
-STEADY_STEER_RAD = 0.0005
-MIN_STEADY_SAMPLES = 200
+MIN_STEADY_SAMPLES = 200  #: of delay_fit.SteadyMoments' quasi-steady moments
 MIN_LAT_ACCEL_SPAN = 1.0  #: m/s^2 of lateral acceleration the steady moments must span
 
 
@@ -207,32 +211,29 @@ class SteadyFit:
 
 def steady_fit(drive: Drive, vehicle: VehicleParams, dt_s: float) -> SteadyFit | None:
     """``delta - l r / V = K_us V r - offset`` over the quasi-steady moments (None: too few)."""
-    n = max(int(round(STEADY_S / dt_s)), 2)
-    r, delta, v = drive.yaw_rps, drive.eps_angle_rad, drive.speed_mps
-    if len(drive) < n:
+    moments = SteadyMoments(vehicle.wheelbase_m, dt_s)
+    found = []
+    for r, delta, v in zip(drive.yaw_rps.tolist(), drive.eps_angle_rad.tolist(), drive.speed_mps.tolist()):
+        if math.isfinite(r) and math.isfinite(delta) and math.isfinite(v):
+            moment = moments.push(r, delta, v)
+            if moment is not None:
+                found.append(moment)
+        else:
+            moments.reset()
+    if len(found) < MIN_STEADY_SAMPLES:
         return None
-    windows = np.lib.stride_tricks.sliding_window_view
-    steady = (np.ptp(windows(r, n), axis=1) < STEADY_YAW_RPS) & (np.ptp(windows(delta, n), axis=1) < STEADY_STEER_RAD)
-    steady &= np.min(windows(v, n), axis=1) > 5.0
-    idx = np.flatnonzero(steady) + n - 1
-    if len(idx) < MIN_STEADY_SAMPLES:
-        return None
-    ay = v[idx] * r[idx]
-    y = delta[idx] - vehicle.wheelbase_m * r[idx] / v[idx]
+    ay, y = np.asarray(found).T
     span = float(np.ptp(ay))
     if span < MIN_LAT_ACCEL_SPAN:
         return None
-    x = np.column_stack([ay, -np.ones(len(idx))])
+    x = np.column_stack([ay, -np.ones(len(ay))])
     coef, *_ = np.linalg.lstsq(x, y, rcond=None)
     resid = y - x @ coef
-    dof = max(len(idx) / SAMPLES_PER_STEADY - 2, 1.0)
-    sigma2 = float(resid @ resid) / max(len(idx) - 2, 1)
-    cov = sigma2 * np.linalg.inv(x.T @ x) * (len(idx) / (dof + 2))
+    dof = max(len(ay) / SAMPLES_PER_STEADY - 2, 1.0)
+    sigma2 = float(resid @ resid) / max(len(ay) - 2, 1)
+    cov = sigma2 * np.linalg.inv(x.T @ x) * (len(ay) / (dof + 2))
     half = 1.96 * np.sqrt(np.diag(cov))
-    return SteadyFit(float(coef[0]), float(half[0]), float(coef[1]), float(half[1]), len(idx), span)
-
-
-SAMPLES_PER_STEADY = 50  #: steady samples are one moment for half a second: counted as that many
+    return SteadyFit(float(coef[0]), float(half[0]), float(coef[1]), float(half[1]), len(ay), span)
 
 
 @dataclass(frozen=True)
