@@ -457,15 +457,23 @@ def test_with_an_offset_wider_than_the_angle_limit_the_ramp_out_ends_at_the_wind
     assert all(not r.command.active for r in results[released:])
 
 
-def drive_car(a: Adaptation, car, speed: float, periods: int, **sample) -> None:
+def drive_car(a: Adaptation, car, speed: float, periods: int, eps=lambda c: c, **sample) -> None:
     """``car`` on a road of steady bends (the wheel held 3 s at each of seven
-    angles, up to about 2 m/s^2) at ``speed``, its yaw rate as the IMU reports
-    it; the rest of the sample as steady_drive's, and ``sample``'s fields."""
+    angles, up to about 2 m/s^2, with 3 s of weaving between them, which
+    tells the actuator fit that EPS_STATUS follows the commands) at
+    ``speed``, its yaw rate as the IMU reports it; EPS_STATUS's angle
+    ``eps(command)``; the rest of the sample as steady_drive's, and
+    ``sample``'s fields."""
     truth = YawModel(car, DT)
+    scale = (20.0 / speed) ** 2
     for k in range(periods):
-        c = 0.004 * math.sin(2 * math.pi * (k // 300) / 7.0) * (20.0 / speed) ** 2
+        block = k // 300
+        if block % 2:
+            c = 0.004 * math.sin(2 * math.pi * block / 14.0) * scale + 0.004 * math.sin(0.05 * k)
+        else:
+            c = 0.004 * math.sin(2 * math.pi * block / 14.0) * scale
         base, _ = steady_drive(k, speed=speed)
-        a.observe(base._replace(yaw_rps=truth.yaw_rate, eps_angle_rad=c, **sample))
+        a.observe(base._replace(yaw_rps=truth.yaw_rate, eps_angle_rad=eps(c), **sample))
         a.commanded(c, speed)
         truth.advance(c, speed)
 
@@ -473,32 +481,59 @@ def drive_car(a: Adaptation, car, speed: float, periods: int, **sample) -> None:
 def test_a_car_that_understeers_otherwise_gets_its_gradient_into_the_model():
     """The sedan on other tyres (front x1.3, rear x0.7) oversteers. The
     steady moments of a drive give its understeer gradient, to a step, at any
-    speed from 10 m/s, and whoever steers; the model takes it."""
+    speed from 10 m/s; the model takes it."""
     car = SEDAN.scaled(1.3, 0.7)
-    for speed, sample in ((20.0, {}), (35.0, {}), (20.0, {"steering": False})):
+    for speed in (20.0, 35.0):
         a = fresh()
         assert a.understeer == SEDAN.understeer_gradient_rad_per_mps2
-        drive_car(a, car, speed, 3000, **sample)
-        assert a.understeer_confident, (speed, sample)
-        assert abs(a.understeer - car.understeer_gradient_rad_per_mps2) <= UNDERSTEER_STEP, (speed, sample)
+        drive_car(a, car, speed, 6000)
+        assert a.understeer_confident, speed
+        assert abs(a.understeer - car.understeer_gradient_rad_per_mps2) <= UNDERSTEER_STEP, speed
         assert a.estimates.understeer_rad_per_mps2 == a.understeer
 
 
-def test_the_understeer_is_not_learnt_from_invalid_inputs_slow_driving_or_a_straight_road():
+def test_the_understeer_is_not_learnt_from_the_drivers_steering_slow_driving_or_a_straight_road():
+    """Only while the controller steers (the fit reads EPS_STATUS's angle,
+    which only the controller's commands can vouch for)."""
     car = SEDAN.scaled(1.3, 0.7)
-    for speed, sample in ((20.0, {"valid": False}), (8.0, {})):
+    for speed, sample in ((20.0, {"steering": False}), (8.0, {})):
         a = fresh()
-        drive_car(a, car, speed, 3000, **sample)
-        assert not a.understeer_confident and a.understeer == SEDAN.understeer_gradient_rad_per_mps2
+        drive_car(a, car, speed, 6000, **sample)
+        assert not a.understeer_confident and a.understeer == SEDAN.understeer_gradient_rad_per_mps2, speed
     straight = fresh()
     feed(straight, 3000, lambda k: steady_drive(k, command=lambda k: 0.0, eps=lambda k: 0.0, yaw=lambda k: 0.0))
     assert not straight.understeer_confident and straight.understeer == SEDAN.understeer_gradient_rad_per_mps2
 
 
+@pytest.mark.parametrize(
+    ("name", "eps"),
+    [("frozen", lambda c: 0.0), ("half again as large", lambda c: 1.5 * c), ("stuck at a bend", lambda c: 0.004)],
+)
+def test_an_eps_angle_that_does_not_follow_the_commands_teaches_no_understeer(name, eps):
+    """A frozen EPS_STATUS angle would read as the most oversteering car of
+    the set (every yaw rate with no steer), a scaled one as another car."""
+    a = fresh()
+    drive_car(a, SEDAN.scaled(1.3, 0.7), 20.0, 6000, eps=eps)
+    assert not a.understeer_confident and a.understeer == SEDAN.understeer_gradient_rad_per_mps2, name
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.floats(-1e6, 1e6), st.floats(-1e6, 1e6)), min_size=1, max_size=400))
+def test_whatever_the_steady_moments_say_the_understeer_stays_in_its_bounds(moments):
+    """The fit's own input forged: any gradient it gives is clamped."""
+    a = fresh()
+    a._eps_follows = True
+    for _ in range(3):
+        a._steady_new.extend(moments * (600 // len(moments) + 1))
+        a._judge_understeer()
+        lo, hi = a.understeer_range
+        assert lo <= a.understeer <= hi and math.isfinite(a.understeer)
+
+
 def test_a_learnt_understeer_beyond_the_sets_cars_stops_at_their_end_and_says_it_clamped():
     car = SEDAN.scaled(2.0, 0.5)  # no car of the set oversteers so much (critical speed 23 m/s)
     a = fresh()
-    drive_car(a, car, 15.0, 3000)
+    drive_car(a, car, 15.0, 6000)
     assert a.understeer == a.understeer_range[0] and a.rejected > 0
     assert a.understeer_range[0] > car.understeer_gradient_rad_per_mps2
 
@@ -529,6 +564,8 @@ def test_the_controller_rebuilds_its_schedule_for_a_learnt_understeer_one_point_
     before = [p.model for p in schedule.points]
     controller.adaptation.understeer = -0.002
     here = schedule.index(30.0)
+    controller.tick(0)  # a cycle does not rebuild: the shell's idle() does, after the frames are out
+    assert all(p.model is before[i] for i, p in enumerate(schedule.points))
     controller._follow_understeer(30.0)
     changed = [i for i, p in enumerate(schedule.points) if p.model is not before[i]]
     assert changed == [here]
@@ -551,19 +588,21 @@ def test_the_controller_rebuilds_its_schedule_for_a_learnt_understeer_one_point_
     assert all(m is SEDAN for m in off.schedule.models)  # adaptation off: the configured car, whatever was kept
 
 
-def test_with_the_truth_hidden_the_understeer_is_found_on_the_drives_bends_and_built_into_the_model(hidden_run):
+def test_with_the_truth_hidden_the_understeer_is_found_on_the_drives_bends_and_a_close_one_not_rebuilt(hidden_run):
     """The identification drive's two bends (1.6 m/s^2 each way) give the
-    car's understeer gradient (stiffer tyres, 10 % heavier); the model is
-    rebuilt for it, and CTRL_ADAPT says so."""
+    car's understeer gradient (stiffer tyres, 10 % heavier: 0.00161 against
+    the configured 0.00176). That is within the hysteresis of the model in
+    use, so the schedule is not rebuilt, and CTRL_ADAPT says so all along.
+    (The rebuild itself: test_the_controller_rebuilds_its_schedule_...)"""
+    from hil.control.adaptation import steady_estimate
+
     scenario, _, controller, log = hidden_run
     truth = scenario.vehicle_scale.apply(SEDAN).understeer_gradient_rad_per_mps2
     a = controller.adaptation
     assert a.understeer_confident
-    assert abs(a.understeer - truth) <= 2 * UNDERSTEER_STEP, (a.understeer, truth)
-    assert a.understeer != SEDAN.understeer_gradient_rad_per_mps2  # the car is another: the model moved
-    assert not controller._rebuild
-    models = controller.schedule.models
-    assert all(m.understeer_gradient_rad_per_mps2 == pytest.approx(a.understeer) for m in models)
+    assert steady_estimate(a._steady)[0] == pytest.approx(truth, abs=5e-5)
+    configured = SEDAN.understeer_gradient_rad_per_mps2
+    assert abs(truth - configured) < 0.75 * UNDERSTEER_STEP and a.understeer == configured
+    assert not controller._rebuild and all(m is SEDAN for m in controller.schedule.models)
     frames = adapt_frames(log)
-    assert frames[0][1].understeer_rad_per_mps2 == pytest.approx(SEDAN.understeer_gradient_rad_per_mps2, abs=5e-6)
-    assert frames[-1][1].understeer_rad_per_mps2 == pytest.approx(a.understeer, abs=5e-6)
+    assert all(r.understeer_rad_per_mps2 == pytest.approx(configured, abs=5e-6) for _, r in frames)

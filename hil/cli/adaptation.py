@@ -52,12 +52,14 @@ def run_show(args: argparse.Namespace) -> int:
     offset = state.get("steer_offset_rad")
     print(f"{'steering offset':<18} {offset!r} rad" if not isinstance(offset, float) else
           f"{'steering offset':<18} {offset:+.5f} rad")  # fmt: skip
-    understeer = state.get("understeer_rad_per_mps2")
     configured = config.vehicle.understeer_gradient_rad_per_mps2
-    if isinstance(understeer, float):
-        print(f"{'understeer':<18} {understeer:+.5f} rad s^2/m in the model (configured vehicle: {configured:+.5f})")
-    else:
+    if "understeer_rad_per_mps2" not in state:
         print(f"{'understeer':<18} not kept (the configured vehicle's, {configured:+.5f} rad s^2/m)")
+    elif refused:
+        print(f"{'understeer':<18} {state['understeer_rad_per_mps2']!r}")
+    else:  # as the next start takes it: within the bounds
+        model = f"{probe.understeer:+.5f} rad s^2/m in the model"
+        print(f"{'understeer':<18} {model} (configured vehicle: {configured:+.5f})")
     if refused:
         print(f"the next start will not use them: {refused}")
     else:

@@ -11,8 +11,9 @@ recursive, with a forgetting factor, one period at a time:
   commands against the yaw rate measured;
 - the understeer gradient: ``hil identify``'s steady-state fit
   (``delta - l r / V = K_us V r - offset``, the constant-radius method of
-  ISO 4138) over the quasi-steady moments of the drive, whoever steers. The
-  controller's model takes it (hil/supervisor/controller.py rebuilds its
+  ISO 4138) over the quasi-steady moments of the drive, believed only while
+  EPS_STATUS's angle follows the commands at their scale. The controller's
+  model takes it (hil/supervisor/controller.py rebuilds its
   schedule for it). Only steady moments: a yaw gain fitted to the dynamic
   response says little of a car near its critical speed (fitted 2.1 where
   the steady gain is 4.5, at 35 m/s).
@@ -60,8 +61,9 @@ MIN_EPS_STD_RAD = 0.002
 MIN_R2 = 0.9
 MAX_INTERVAL_STEPS = 2
 #: Each fit takes its samples, and each estimate is judged, once every this
-#: long, each in a period of its own (either costs 40-70 us: a period bears
-#: at most one of the six).
+#: long, each in a period of its own (each costs 40-70 us: a period bears
+#: at most one of the seven; a period longer than JUDGE_S / 7 spreads them
+#: over seven periods).
 JUDGE_S = 0.3
 #: The same confident target for this many judgements in a row (0.6 s) before the latency in use moves a period.
 AGREE_JUDGEMENTS = 2
@@ -74,9 +76,15 @@ MIN_SPEED_MPS = 5.0
 MIN_STEADY_SAMPLES = 200
 MIN_LAT_ACCEL_STD_MPS2 = 0.5
 MAX_UNDERSTEER_CI = 5e-4
+#: ... and only while EPS_STATUS's angle follows the commands (the actuator
+#: fit confident) at their scale, within this share.
+MAX_EPS_GAIN_ERROR = 0.1
 #: The model's understeer gradient changes in steps of this (rad s^2/m; 5 % of
 #: yaw gain at 30 m/s): smaller changes do not pay for a rebuilt schedule.
 UNDERSTEER_STEP = 2.5e-4
+#: The estimate must lie this many steps from the gradient in use to move it
+#: (past the midpoint to the next grid point by a quarter of a step).
+HYSTERESIS_STEPS = 0.75
 
 
 @dataclass(frozen=True)
@@ -113,8 +121,6 @@ class Sample(NamedTuple):
     yaw_rps: float  #: IMU's
     speed_mps: float
     eps_angle_rad: float  #: EPS_STATUS's
-    #: The inputs are valid (whoever steers: the steady fit's physics does not care)
-    valid: bool = True
 
 
 class Estimates(NamedTuple):
@@ -125,8 +131,8 @@ class Estimates(NamedTuple):
     yaw_gain: float
     steer_offset_rad: float
     yaw_confident: bool
-    #: The understeer gradient of the controller's model now (the configured
-    #: vehicle's until a confident yaw gain at speed says otherwise), rad s^2/m.
+    #: The understeer gradient the controller's model is to have (the
+    #: configured vehicle's until the steady fit says otherwise), rad s^2/m.
     understeer_rad_per_mps2: float = 0.0
 
 
@@ -150,7 +156,16 @@ class Adaptation:
         self.vehicle = vehicle
         self.understeer_range = understeer_bounds(vehicle)
         configured = vehicle.understeer_gradient_rad_per_mps2
-        self.judge_periods = max(6, int(round(JUDGE_S / dt_s)))
+        work = [
+            lambda: self._take("camera"),
+            self._judge_camera,
+            lambda: self._take("eps"),
+            self._judge_actuator,
+            lambda: self._take("yaw"),
+            self._judge_yaw,
+            self._judge_understeer,
+        ]
+        self.judge_periods = max(len(work), int(round(JUDGE_S / dt_s)))
         self.min_weight = MIN_SAMPLES_S / dt_s
         #: Where the configuration started (a state file of another start is not used).
         self.nominal = (int(camera_steps), int(actuator_steps))
@@ -177,16 +192,8 @@ class Adaptation:
         self._speed = MIN_SPEED_MPS  #: the last measured speed
         self._period = 0
         self._observed = False  #: observe() came this period
-        step = self.judge_periods // 7
-        self._work = {
-            0: lambda: self._take("camera"),
-            step: self._judge_camera,
-            2 * step: lambda: self._take("eps"),
-            3 * step: self._judge_actuator,
-            4 * step: lambda: self._take("yaw"),
-            5 * step: self._judge_yaw,
-            6 * step: self._judge_understeer,
-        }
+        step = self.judge_periods // len(work)
+        self._work = {i * step: w for i, w in enumerate(work)}
         self.yaw_gain, self.steer_offset_rad, self.yaw_confident = 1.0, 0.0, False
         self.understeer = configured  #: of the model in use
         self._understeer_pending: float | None = None  #: a new gradient judged once, to be confirmed
@@ -195,6 +202,7 @@ class Adaptation:
         self._moments = SteadyMoments(vehicle.wheelbase_m, dt_s)
         self._steady_new: list[tuple[float, float]] = []  #: (a_y, delta - l r / V) of the steady periods since
         self.camera_confident = self.actuator_confident = False
+        self._eps_follows = False  #: the actuator fit says EPS_STATUS's angle is the commands', at their scale
         self.rejected = 0  #: estimates that fell outside their bounds (clamped, counted)
 
     # -- per period ---------------------------------------------------------
@@ -217,12 +225,15 @@ class Adaptation:
         # Yaw: the configured car's yaw rate under the commands so far, against the measured one.
         hist["yaw"].append((self._model.yaw_rate,))
         pending["yaw"].append((len(hist["yaw"]), s.yaw_rps if finite else 0.0, ready))
-        self._observe_steady(s, s.valid and finite)
+        self._observe_steady(s, usable)
         self._observe_camera(s, usable and s.camera_new)
 
     def _observe_steady(self, s: Sample, valid: bool) -> None:
-        """A steady period for the understeer fit, if it is one. The physics
-        holds whoever steers, so the inputs need only be valid."""
+        """A steady period for the understeer fit, if it is one: only while
+        the controller steers, like the other fits. The physics would hold
+        for the driver too, but the fit reads EPS_STATUS's angle, and only
+        the controller's own commands tell whether that angle can be
+        believed (a frozen one would teach the most oversteering model)."""
         if not valid:
             self._moments.reset()
             return
@@ -305,6 +316,7 @@ class Adaptation:
     def _judge_actuator(self) -> None:
         eps = self._eps.estimate()
         self.actuator_confident = _confident(eps, MIN_EPS_STD_RAD, self.min_weight)
+        self._eps_follows = self.actuator_confident and abs(eps.gain - 1.0) <= MAX_EPS_GAIN_ERROR
         target = eps.delay_steps + int(round(LAG_GRID_S[eps.row] / self.dt)) if self.actuator_confident else None
         self.actuator_steps = self._move("actuator", self.actuator_steps, target, self.actuator_range)
 
@@ -330,14 +342,18 @@ class Adaptation:
         within the set's; taken once judged twice in a row."""
         self._take_steady()
         fit = steady_estimate(self._steady)
-        self.understeer_confident = fit is not None and fit[1] <= MAX_UNDERSTEER_CI
+        # The fit reads EPS_STATUS's angle: believed only while it follows the commands at their scale.
+        self.understeer_confident = fit is not None and fit[1] <= MAX_UNDERSTEER_CI and self._eps_follows
         if not self.understeer_confident:
             self._understeer_pending = None
             return
         k = fit[0]
         target = learnt_understeer(k, self.understeer_range)
         self.rejected += target != round(k / UNDERSTEER_STEP) * UNDERSTEER_STEP
-        if abs(target - self.understeer) < 0.5 * UNDERSTEER_STEP:
+        # Hysteresis: an estimate near the middle between two grid points does not flip the model.
+        if abs(target - self.understeer) < 0.5 * UNDERSTEER_STEP or abs(k - self.understeer) < HYSTERESIS_STEPS * (
+            UNDERSTEER_STEP
+        ):
             self._understeer_pending = None
         elif self._understeer_pending is not None and abs(target - self._understeer_pending) < 1.5 * UNDERSTEER_STEP:
             self.understeer, self._understeer_pending = target, None
@@ -407,7 +423,10 @@ class Adaptation:
                 return "made with other configured latencies"
             cam, act = state["camera_latency_steps"], state["actuator_latency_steps"]
             gain, offset = float(state["yaw_gain"]), float(state["steer_offset_rad"])
-            understeer = float(state.get("understeer_rad_per_mps2", self.understeer))
+            understeer = state.get("understeer_rad_per_mps2", self.understeer)
+            if isinstance(understeer, bool) or not isinstance(understeer, (int, float)):
+                return "the understeer is not a number"
+            understeer = float(understeer)
             if not all(isinstance(v, int) and not isinstance(v, bool) for v in (cam, act)):
                 return "latencies are not whole periods"
             if not (math.isfinite(gain) and math.isfinite(offset) and math.isfinite(understeer)):
@@ -448,10 +467,14 @@ def steady_estimate(fit: DelayFit) -> tuple[float, float] | None:
 
 def understeer_bounds(vehicle: VehicleParams) -> tuple[float, float]:
     """What the model's understeer gradient may learn: the set's cars', and
-    the configured car's if beyond them."""
+    the configured car's if beyond them; no more than the configured car's
+    stiffnesses can be scaled to within their bounds (a car far from the
+    presets reaches less)."""
     lo, hi = understeer_range(PRESETS)
     configured = vehicle.understeer_gradient_rad_per_mps2
-    return min(lo, configured), max(hi, configured)
+    reach = vehicle.understeer_reach()
+    # The configured car itself is always reachable (it is not rebuilt).
+    return min(max(min(lo, configured), reach[0]), configured), max(min(max(hi, configured), reach[1]), configured)
 
 
 def learnt_understeer(gradient: float, bounds: tuple[float, float]) -> float:

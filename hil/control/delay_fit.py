@@ -245,6 +245,7 @@ STEADY_STEER_RAD = 0.0005
 #: Steady moments count only this fast: slower, ``l / V^2`` is most of the
 #: steer, and a wheelbase a centimetre off would read as understeer.
 STEADY_MIN_SPEED_MPS = 10.0
+STEADY_MAX_SPEED_MPS = 100.0  #: beyond, no road car: a finite but absurd speed must not poison the sums
 #: Steady samples are one moment per half a second: counted as that many.
 SAMPLES_PER_STEADY = 50
 
@@ -270,7 +271,7 @@ class SteadyMoments:
     def push(self, yaw_rps: float, angle_rad: float, speed_mps: float) -> tuple[float, float] | None:
         """One period of valid measurements; ``(a_y, delta - l r / V)`` if it
         is steady (filtered values), else None. Too slow: a gap."""
-        if not speed_mps >= STEADY_MIN_SPEED_MPS:
+        if not STEADY_MIN_SPEED_MPS <= speed_mps <= STEADY_MAX_SPEED_MPS:
             self.reset()
             return None
         f = self._f

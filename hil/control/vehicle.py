@@ -41,15 +41,30 @@ class VehicleParams:
     def with_understeer(self, gradient_rad_per_mps2: float) -> VehicleParams:
         """This car with the understeer gradient ``K_us`` given, by its front and
         rear stiffnesses scaled by ``1/s`` and ``s``: the model of a car whose
-        yaw gain was measured (hil/control/adaptation.py). A yaw gain tells
-        only ``K_us`` (at low speed every car turns at ``V / l``), so the
-        product ``cf cr`` is kept; any gradient is reached, unlike by one axle
-        alone (``s`` solves ``a s^2 - q s - b = 0``)."""
+        understeer was measured (hil/control/adaptation.py, ``hil identify``).
+        The steady state tells only ``K_us`` (at low speed every car turns at
+        ``V / l``), so the product ``cf cr`` is kept; any gradient is reached,
+        unlike by one axle alone (``s`` solves ``a s^2 - q s - b = 0``), as far
+        as the stiffnesses' bounds allow (:meth:`understeer_reach`)."""
         m, lf, lr = self.mass_kg, self.lf_m, self.lr_m
         a, b = lr / (2 * self.cf_n_per_rad), lf / (2 * self.cr_n_per_rad)
         q = gradient_rad_per_mps2 * self.wheelbase_m / m
         s = (q + math.sqrt(q * q + 4 * a * b)) / (2 * a)
         return replace(self, cf_n_per_rad=self.cf_n_per_rad / s, cr_n_per_rad=self.cr_n_per_rad * s)
+
+    def understeer_reach(self) -> tuple[float, float]:
+        """The gradients :meth:`with_understeer` can give within the
+        stiffnesses' bounds (``VEHICLE_BOUNDS``)."""
+        cf, cr = VEHICLE_BOUNDS["cf_n_per_rad"], VEHICLE_BOUNDS["cr_n_per_rad"]
+        margin = 1.0 + 1e-9  # inside the bounds, not on them
+        lo = max(self.cf_n_per_rad / cf.hi, cr.lo / self.cr_n_per_rad) * margin
+        hi = min(self.cf_n_per_rad / cf.lo, cr.hi / self.cr_n_per_rad) / margin
+        return self._gradient_at(lo), self._gradient_at(hi)
+
+    def _gradient_at(self, s: float) -> float:
+        """``K_us`` with the front stiffness over ``s`` and the rear times ``s``."""
+        return self.mass_kg / self.wheelbase_m * (self.lr_m * s / (2 * self.cf_n_per_rad)
+                                                  - self.lf_m / (2 * self.cr_n_per_rad * s))  # fmt: skip
 
     @property
     def wheelbase_m(self) -> float:

@@ -163,6 +163,7 @@ class Service:
         self._send(self.controller.status(elapsed // 1000, missed))
         self._send_outgoing()
         self.stats.cycles += 1
+        self.controller.idle()
         self._collector.slack()
 
     def _send(self, frame: tuple[int, bytes]) -> None:

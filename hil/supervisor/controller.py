@@ -359,8 +359,6 @@ class Controller:
                 imu.yaw_rate_rps,
                 speed.speed_mps,
                 eps.steer_angle_rad if eps is not None else 0.0,
-                # Valid, whoever steers: the driver, or the EPS not yet ready.
-                eps is not None and reason in (0, REASON_EPS_NOT_READY, REASON_DRIVER_OVERRIDE),
             )
         )
         if self.adaptation.latencies != self.estimator.latencies:
@@ -387,16 +385,22 @@ class Controller:
 
     def _follow_understeer(self, speed_mps: float) -> None:
         """The schedule's model follows the understeer gradient the online
-        estimate has taken: one point a period (about 2 ms each), the speed
-        driven now first and then outward, so no cycle pays for more than one.
-        Until a point is rebuilt, the old model serves there."""
+        estimate has taken: one point a period (about 2 ms each, in
+        :meth:`idle`), the speed driven now first and then outward. Until a
+        point is rebuilt, the old model serves there."""
         target = self.adaptation.understeer
         if target != self._model_understeer:
             log.info("the car's model: understeer gradient %.5f rad s^2/m (online estimate)", target)
             self._model_understeer = target
             vehicle = self.config.vehicle
-            configured = target == vehicle.understeer_gradient_rad_per_mps2
-            self._model_vehicle = vehicle if configured else vehicle.with_understeer(target)
+            try:
+                self._model_vehicle = (
+                    vehicle if target == vehicle.understeer_gradient_rad_per_mps2 else vehicle.with_understeer(target)
+                )
+            except ValueError as err:  # bounded so it cannot, but a cycle must not fault on it: keep the model
+                log.warning("no model for understeer %.5f (%s); keeping the one in use", target, err)
+                self._rebuild = []
+                return
             here, n = self.schedule.index(speed_mps), len(self.schedule.points)
             self._rebuild = sorted(range(n), key=lambda i: abs(i - here), reverse=True)  # popped nearest first
         if self._rebuild:
@@ -467,17 +471,24 @@ class Controller:
         self.estimator.commanded(command.angle_rad + self.offset_rad)
         speed = self.inputs.latest("VEH_SPEED")
         self.adaptation.commanded(command.angle_rad, speed.speed_mps if speed is not None else 0.0)
-        if self.config.adaptation.enabled:
-            self._follow_understeer(speed.speed_mps if speed is not None else math.nan)
         if self.stats.ticks % self._adapt_periods == 0:
             e, enabled = self.adaptation.estimates, self.config.adaptation.enabled
             # The latest only: a shell that never asks for outgoing() holds one frame.
             frame = AdaptationFrame(
                 e.camera_steps, e.actuator_steps, e.camera_confident, e.actuator_confident,
-                e.yaw_gain, e.steer_offset_rad, e.yaw_confident, enabled, self._model_understeer,
+                e.yaw_gain, e.steer_offset_rad, e.yaw_confident, enabled,
+                self._model_vehicle.understeer_gradient_rad_per_mps2,
             )  # fmt: skip
             self._adapt_frame = self.codec.encode(frame)
         return TickResult(self.codec.encode(command), command, self.state, self.reason, solved)
+
+    def idle(self) -> None:
+        """Work that waits until the cycle's frames are out (the shell calls
+        it then, in the period's slack): a point of the schedule rebuilt for
+        a learnt understeer (about 2 ms), so that no command waits for it."""
+        if self.config.adaptation.enabled:
+            speed = self.inputs.latest("VEH_SPEED")
+            self._follow_understeer(speed.speed_mps if speed is not None else math.nan)
 
     def fallback(self, t_ns: int) -> Callable[[], tuple[SteerCommand, tuple[int, bytes]]]:
         """The command to send if the cycle of ``t_ns`` misses its deadline, as

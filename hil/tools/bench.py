@@ -267,7 +267,8 @@ def _run_bench(cycles, config, model, clock_ns, cpu_ns, progress, log, work: Pat
                 iterations[k] = controller.stats.iterations
                 probe.keep_next = (k + 1) % PIQP_SAMPLE == 0
                 stream.answer(command_frame, status, *controller.outgoing())
-                collector.slack()  # untimed, as in the service: after the command is out
+                controller.idle()  # untimed, as in the service: after the command is out
+                collector.slack()
                 if progress is not None and k % 1000 == 999:
                     progress(k + 1, total)
     finally:
