@@ -606,3 +606,49 @@ def test_with_the_truth_hidden_the_understeer_is_found_on_the_drives_bends_and_a
     assert not controller._rebuild and all(m is SEDAN for m in controller.schedule.models)
     frames = adapt_frames(log)
     assert all(r.understeer_rad_per_mps2 == pytest.approx(configured, abs=5e-6) for _, r in frames)
+
+
+@pytest.mark.parametrize("period_s", [0.01, 0.045, 0.05, 0.1])
+def test_every_fit_takes_its_samples_whatever_the_camera_period(period_s):
+    """Seven work slots, each in a period of its own, at any period: at 50 ms
+    they once all fell on one slot and no fit ever took a sample."""
+    a = Adaptation(AdaptationConfig(), SEDAN, period_s, 0, 0)
+    assert len(a._work) == 7 and a.judge_periods >= 7
+    for k in range(40 * a.judge_periods):
+        sample, command = steady_drive(k)
+        a.observe(sample)
+        a.commanded(command, sample.speed_mps)
+    assert all(len(p) <= a.judge_periods for p in a._pending.values())
+    assert a._camera.w.max() > 0 and a._eps.w.max() > 0 and a._yaw.w.max() > 0
+
+
+def test_no_gradient_in_the_bounds_is_one_the_stiffness_bounds_cannot_reach():
+    """Cars across VEHICLE_BOUNDS, far from the presets: the bounds are
+    within what with_understeer can build, so no cycle faults on it."""
+    from hil.control.adaptation import understeer_bounds
+    from hil.control.vehicle import VehicleParams
+
+    rng = np.random.default_rng(0)
+    for _ in range(2000):
+        logs = rng.uniform(np.log([100, 10, 0.1, 0.1, 1e3, 1e3]), np.log([5e4, 1e6, 10, 10, 1e7, 1e7]))
+        car = VehicleParams(*np.exp(logs).tolist())
+        lo, hi = understeer_bounds(car)
+        assert lo <= car.understeer_gradient_rad_per_mps2 <= hi
+        for k in (lo, hi):
+            assert car.with_understeer(k).understeer_gradient_rad_per_mps2 == pytest.approx(k, rel=1e-6, abs=1e-12)
+
+
+@pytest.mark.parametrize("value", [True, "0.004", None, [0.001]])
+def test_a_kept_understeer_that_is_not_a_number_is_refused(value):
+    state = fresh().state()
+    why = fresh().restore({**state, "understeer_rad_per_mps2": value})
+    assert why, value
+
+
+def test_an_absurd_speed_does_not_poison_the_steady_fit():
+    a = fresh()
+    for _ in range(100):  # a steady moment at a finite speed far beyond any car's
+        a.observe(Sample(True, True, 0.0, 0.0, 0.01, 1e300, 0.0))
+        a.commanded(0.0, 20.0)
+    drive_car(a, SEDAN.scaled(1.3, 0.7), 20.0, 6000)
+    assert a.understeer_confident
