@@ -255,6 +255,6 @@ def test_with_its_understeer_learnt_the_oversteering_car_the_latencies_alone_can
     assert closed_loop(truth, own).spectral_radius > 1.0
     learnt = learnt_nominal(config, car, 35.0)
     assert closed_loop(truth, learnt._replace(camera_steps=15, actuator_steps=10)).spectral_radius < 1.0
-    assert adapted_rho(config, nominal, car, 35.0) <= RHO_MAX
+    assert adapted_rho(config, car, 35.0) <= RHO_MAX
     off = replace(config, adaptation=replace(config.adaptation, enabled=False))
-    assert adapted_rho(off, nominal, car, 35.0) is None
+    assert adapted_rho(off, car, 35.0) is None

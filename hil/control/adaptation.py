@@ -43,7 +43,14 @@ from typing import NamedTuple
 
 import numpy as np
 
-from hil.control.delay_fit import SAMPLES_PER_STEADY, DelayEstimate, DelayFit, SteadyMoments, YawModel
+from hil.control.delay_fit import (
+    MIN_STEADY_SAMPLES,
+    SAMPLES_PER_STEADY,
+    DelayEstimate,
+    DelayFit,
+    SteadyMoments,
+    YawModel,
+)
 from hil.control.envelope import UNCERTAINTY, understeer_range
 from hil.control.estimator import MAX_LATENCY_STEPS
 from hil.control.vehicle import PRESETS, VehicleParams
@@ -71,9 +78,8 @@ YAW_GAIN_BOUNDS = (0.5, 2.0)  #: beyond them it is another car, or a broken sens
 OFFSET_BOUND_RAD = math.radians(1.0)  #: twice the set's largest offset
 MIN_SPEED_MPS = 5.0
 #: The steady fit (its moments: delay_fit.SteadyMoments) is confident with
-#: this much steady driving behind it (weighed), this spread of lateral
+#: MIN_STEADY_SAMPLES behind it (weighed), this spread of lateral
 #: acceleration, and its 95 % interval this narrow.
-MIN_STEADY_SAMPLES = 200
 MIN_LAT_ACCEL_STD_MPS2 = 0.5
 MAX_UNDERSTEER_CI = 5e-4
 #: ... and only while EPS_STATUS's angle follows the commands (the actuator
@@ -133,7 +139,7 @@ class Estimates(NamedTuple):
     yaw_confident: bool
     #: The understeer gradient the controller's model is to have (the
     #: configured vehicle's until the steady fit says otherwise), rad s^2/m.
-    understeer_rad_per_mps2: float = 0.0
+    understeer_rad_per_mps2: float
 
 
 class Adaptation:
@@ -350,10 +356,9 @@ class Adaptation:
         k = fit[0]
         target = learnt_understeer(k, self.understeer_range)
         self.rejected += target != round(k / UNDERSTEER_STEP) * UNDERSTEER_STEP
-        # Hysteresis: an estimate near the middle between two grid points does not flip the model.
-        if abs(target - self.understeer) < 0.5 * UNDERSTEER_STEP or abs(k - self.understeer) < HYSTERESIS_STEPS * (
-            UNDERSTEER_STEP
-        ):
+        same = abs(target - self.understeer) < 0.5 * UNDERSTEER_STEP
+        near = abs(k - self.understeer) < HYSTERESIS_STEPS * UNDERSTEER_STEP  # no flipping about a midpoint
+        if same or near:
             self._understeer_pending = None
         elif self._understeer_pending is not None and abs(target - self._understeer_pending) < 1.5 * UNDERSTEER_STEP:
             self.understeer, self._understeer_pending = target, None

@@ -20,6 +20,9 @@ by a forgetting factor online, all samples alike offline). Two such fits:
   Windows rather than single steps: the camera's heading noise, divided by
   one period, would swamp the yaw rate.
 
+The understeer gradient comes from the drive's quasi-steady moments
+(:class:`SteadyMoments`), for both as well.
+
 Pure numerics: samples in, estimates out, no clock.
 """
 
@@ -248,6 +251,8 @@ STEADY_MIN_SPEED_MPS = 10.0
 STEADY_MAX_SPEED_MPS = 100.0  #: beyond, no road car: a finite but absurd speed must not poison the sums
 #: Steady samples are one moment per half a second: counted as that many.
 SAMPLES_PER_STEADY = 50
+#: A steady fit needs at least this many of them (hil identify's and the online one's).
+MIN_STEADY_SAMPLES = 200
 
 
 class SteadyMoments:

@@ -46,6 +46,8 @@ class VehicleParams:
         ``V / l``), so the product ``cf cr`` is kept; any gradient is reached,
         unlike by one axle alone (``s`` solves ``a s^2 - q s - b = 0``), as far
         as the stiffnesses' bounds allow (:meth:`understeer_reach`)."""
+        if gradient_rad_per_mps2 == self.understeer_gradient_rad_per_mps2:
+            return self  # exactly this car, not one rounded off it
         m, lf, lr = self.mass_kg, self.lf_m, self.lr_m
         a, b = lr / (2 * self.cf_n_per_rad), lf / (2 * self.cr_n_per_rad)
         q = gradient_rad_per_mps2 * self.wheelbase_m / m

@@ -392,11 +392,8 @@ class Controller:
         if target != self._model_understeer:
             log.info("the car's model: understeer gradient %.5f rad s^2/m (online estimate)", target)
             self._model_understeer = target
-            vehicle = self.config.vehicle
             try:
-                self._model_vehicle = (
-                    vehicle if target == vehicle.understeer_gradient_rad_per_mps2 else vehicle.with_understeer(target)
-                )
+                self._model_vehicle = self.config.vehicle.with_understeer(target)
             except ValueError as err:  # bounded so it cannot, but a cycle must not fault on it: keep the model
                 log.warning("no model for understeer %.5f (%s); keeping the one in use", target, err)
                 self._rebuild = []

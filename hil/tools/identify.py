@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from hil.control.delay_fit import (
+    MIN_STEADY_SAMPLES,
     SAMPLES_PER_INDEPENDENT,
     SAMPLES_PER_STEADY,
     DelayEstimate,
@@ -46,7 +47,6 @@ MIN_YAW_STD_RPS = 0.01
 MIN_HEADING_STD_RAD = 0.002
 MIN_SECONDS = 10.0
 MIN_R2 = 0.5  #: a fit explaining less of its response is no fit
-MIN_STEADY_SAMPLES = 200  #: of delay_fit.SteadyMoments' quasi-steady moments
 MIN_LAT_ACCEL_SPAN = 1.0  #: m/s^2 of lateral acceleration the steady moments must span
 
 

@@ -169,7 +169,7 @@ def check_car(config: ControllerConfig, nominal: Nominal, car: CarSample, speed_
     loop = closed_loop(truth_for(car, speed_mps, L, dt), nominal)
     rho = loop.spectral_radius
     if rho > RHO_MAX:
-        return CarResult(car, rho, math.inf, math.inf, adapted_rho(config, nominal, car, speed_mps))
+        return CarResult(car, rho, math.inf, math.inf, adapted_rho(config, car, speed_mps))
     # Bias and offset at each pair of signs (they partly cancel or add, by speed).
     worst = max(
         closed_loop(
@@ -183,14 +183,14 @@ def check_car(config: ControllerConfig, nominal: Nominal, car: CarSample, speed_
     bend = closed_loop(
         truth_for(car, speed_mps, L, dt, psi_dot_d_rps=speed_mps * tightest_curvature(speed_mps)), nominal
     ).steady_lateral_error_m()
-    return CarResult(car, rho, worst, bend, adapted_rho(config, nominal, car, speed_mps))
+    return CarResult(car, rho, worst, bend, adapted_rho(config, car, speed_mps))
 
 
 #: The latencies the online estimates may settle at, about the car's own: theirs, and a period either way.
 ADAPTED_OFFSETS = ((0, 0), (1, 1), (-1, -1), (1, -1), (-1, 1))
 
 
-def adapted_rho(config: ControllerConfig, nominal: Nominal, car: CarSample, speed_mps: float) -> float | None:
+def adapted_rho(config: ControllerConfig, car: CarSample, speed_mps: float) -> float | None:
     """The worst spectral radius with the controller compensating what its
     online estimates converge to (None: adaptation is off): the latencies
     (the law and the filter gain do not depend on them: only the
@@ -218,10 +218,7 @@ def learnt_nominal(config: ControllerConfig, car: CarSample, speed_mps: float) -
 
 @lru_cache(maxsize=1024)
 def _learnt_nominal(config: ControllerConfig, speed_mps: float, gradient: float) -> Nominal:
-    vehicle = config.vehicle
-    if gradient != vehicle.understeer_gradient_rad_per_mps2:
-        vehicle = vehicle.with_understeer(gradient)
-    return nominal_at(config, speed_mps, vehicle)
+    return nominal_at(config, speed_mps, config.vehicle.with_understeer(gradient))
 
 
 def check_speed(config: ControllerConfig, speed_mps: float, samples: list[CarSample]) -> RobustSpeed:
