@@ -71,7 +71,7 @@ def test_a_lost_lane_is_reason_10(make_rig):
 def test_an_implausible_imu_is_reason_25(make_rig):
     rig = make_rig()
     steer_until_saturated(rig, 30)
-    rig.imu = F.Imu(0.12, 0.0)  # 30 m/s * 0.12 rad/s = 3.6 m/s^2 expected, 0 measured
+    rig.imu = F.Imu(0.2, 0.0)  # 30 m/s * 0.2 rad/s = 6 m/s^2 expected, 0 measured (5.4 tolerated at 30 m/s)
     cycle = rig.step()
     assert cycle.state is S.DEGRADED and cycle.status.reason == 16 * 1 + Reason.IMPLAUSIBLE
 
@@ -529,7 +529,7 @@ def test_an_estimate_the_imu_contradicts_blames_the_imu(make_rig):
     rig = make_rig(gate=None)
     rig.lane = rig.lane._replace(lat_offset_m=0.0)
     assert rig.run(15)[-1].state is S.ACTIVE
-    rig.imu = F.Imu(0.05, 1.5)  # a yaw rate the camera and the model do not show (a_y agrees)
+    rig.imu = F.Imu(0.08, 2.4)  # a yaw rate the camera and the model do not show (a_y agrees): twice the gate
     first = rig.run_until(S.DEGRADED, limit=5)[-1]
     assert first.status.reason == 16 * 1 + Reason.IMPLAUSIBLE
     assert ("IMU", Reason.IMPLAUSIBLE) in rig.ctl.inputs.verdict(rig.t).reasons

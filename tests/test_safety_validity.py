@@ -93,6 +93,7 @@ def test_default_thresholds_are_the_documented_ones():
     assert c.max_delta_counter == 3  # two lost frames in a row
     assert c.recover_frames == 3
     assert c.yaw_accel_tolerance_mps2 == 3.0
+    assert c.sideslip_rate_rps == 0.18  # times the speed, where that is more
     assert c.plausibility_min_speed_mps == 5.0
     assert c.stuck_frames == 10
     assert c.turning_rps == 0.02
@@ -152,6 +153,8 @@ def test_validity_configuration_at_its_bounds_is_accepted(key, edge):
         (dict(recover_frames=3.0), "recover_frames"),
         (dict(yaw_accel_tolerance_mps2=0.0), "yaw_accel_tolerance"),
         (dict(yaw_accel_tolerance_mps2=math.inf), "yaw_accel_tolerance"),
+        (dict(sideslip_rate_rps=-0.1), "sideslip_rate"),
+        (dict(sideslip_rate_rps=math.nan), "sideslip_rate"),
         (dict(plausibility_min_speed_mps=-0.01), "plausibility_min_speed"),
         (dict(plausibility_min_speed_mps=math.inf), "plausibility_min_speed"),
         (dict(stuck_frames=1), "stuck_frames"),
@@ -171,8 +174,8 @@ def test_validity_configuration_beyond_its_bounds_is_rejected(kwargs, match):
 @pytest.mark.parametrize("order", [("imu", "speed", "eps", "cam"), ("speed", "imu", "eps", "cam")])
 def test_an_implausible_imu_is_caught_in_either_frame_order(senders, order):
     s = senders()
-    assert s.cycle(yaw=0.1, accel=3.0, order=order).valid
-    verdict = s.cycle(yaw=0.1, accel=-0.2, order=order)  # 3 m/s^2 expected at 30 m/s
+    assert s.cycle(yaw=0.2, accel=6.0, order=order).valid
+    verdict = s.cycle(yaw=0.2, accel=0.4, order=order)  # 6 m/s^2 expected at 30 m/s, 5.4 tolerated
     assert verdict.first == ("IMU", Reason.IMPLAUSIBLE)
 
 
@@ -187,6 +190,13 @@ def test_a_speed_frame_can_make_the_latest_imu_implausible(senders):
 def test_yaw_accel_tolerance_is_3_mps2_either_side(senders, accel, plausible):
     s = senders()
     assert s.cycle(yaw=0.1, speed=10.0, accel=accel).valid is plausible  # 1 m/s^2 expected
+
+
+@pytest.mark.parametrize(("accel", "plausible"), [(8.39, True), (8.41, False), (-2.39, True), (-2.41, False)])
+def test_at_speed_the_tolerance_is_the_sideslip_rate_times_the_speed(senders, accel, plausible):
+    # dv_y/dt = Vx dbeta/dt: at 30 m/s, 0.18 rad/s of sideslip rate is 5.4 m/s^2.
+    s = senders()
+    assert s.cycle(yaw=0.1, speed=30.0, accel=accel).valid is plausible  # 3 m/s^2 expected
 
 
 @pytest.mark.parametrize("accel", [3.0, -3.0])

@@ -168,7 +168,7 @@ def test_verdict_names_the_timed_out_message(matrix):
 
 def test_yaw_rate_implausible_against_speed_and_lateral_acceleration(matrix):
     codec = Codec(matrix)
-    inputs = InputMonitor(matrix, ValidityConfig(yaw_accel_tolerance_mps2=2.0))
+    inputs = InputMonitor(matrix, ValidityConfig(yaw_accel_tolerance_mps2=2.0, sideslip_rate_rps=0.0))
     # 30 m/s * 0.1 rad/s = 3 m/s^2 expected, 0.2 measured.
     feed_all(inputs, codec, 0, imu=frames.Imu(0.1, 0.2))
     assert inputs.verdict(0).first == ("IMU", Reason.IMPLAUSIBLE)

@@ -49,6 +49,17 @@ FIGURES: dict[str, Figure] = {
     "identified_camera_steps": Figure("float", "periods", "camera latency identified (told = identified)"),
     "identified_actuator_steps": Figure("float", "periods", "actuator latency identified (told = identified)"),
     "identified_yaw_gain": Figure("float", "", "yaw gain identified, over the configured car's (told = identified)"),
+    # what the controller compensates at the end of the run: its online estimates, or what it was told
+    "learnt_camera_steps": Figure("int", "periods", "camera latency compensated at the end"),
+    "learnt_actuator_steps": Figure("int", "periods", "actuator latency (dead time plus lag) compensated at the end"),
+    "learnt_understeer": Figure("float", "rad s^2/m", "understeer gradient of the controller's model at the end"),
+    "learnt_offset_rad": Figure("float", "rad", "steering-angle offset compensated at the end"),
+    "learnt_at_s": Figure("float", "s", "when the latencies compensated or the model's understeer last changed"),
+    # what a sound car shows the plausibility checks: the room their thresholds must leave
+    "peak_innovation_eyl_m": Figure("float", "m", "largest lateral-offset innovation of the Kalman filter"),
+    "peak_innovation_epsi_rad": Figure("float", "rad", "largest heading innovation of the Kalman filter"),
+    "peak_innovation_yaw_rps": Figure("float", "rad/s", "largest yaw-rate innovation of the Kalman filter"),
+    "peak_yaw_accel_residual_mps2": Figure("float", "m/s^2", "largest |a_y - Vx r| the IMU check compared"),
     "deadline_misses": Figure("int", "", "cycles over the deadline (lock-step: counted, not enforced)", False),
     "cycle_us_p50": Figure("float", "us", "median cycle time the controller reported", False),
     "cycle_us_p99": Figure("float", "us", "99th percentile cycle time", False),
@@ -102,3 +113,22 @@ def _slowest(reports: list[dict], key: str) -> float | None:
     if not reports:
         return None
     return max(math.inf if r[key] is None else r[key] for r in reports)
+
+
+def controller_figures(controller) -> dict:
+    """The figures of a run from the controller at its end (a
+    :class:`hil.supervisor.controller.Controller`)."""
+    camera, actuator = controller.estimator.latencies
+    eyl, epsi, yaw = controller.estimator.peak_innovation
+    at = controller.learnt_at_ns
+    return {
+        "learnt_camera_steps": camera,
+        "learnt_actuator_steps": actuator,
+        "learnt_understeer": controller.adaptation.understeer,
+        "learnt_offset_rad": controller.offset_rad,
+        "learnt_at_s": None if at is None else at * 1e-9,
+        "peak_innovation_eyl_m": eyl,
+        "peak_innovation_epsi_rad": epsi,
+        "peak_innovation_yaw_rps": yaw,
+        "peak_yaw_accel_residual_mps2": controller.inputs.peak_yaw_accel_residual_mps2,
+    }

@@ -12,7 +12,7 @@ import tomllib
 import traceback
 import uuid
 
-from hil.campaign.figures import figures_of
+from hil.campaign.figures import controller_figures, figures_of
 from hil.campaign.spec import RunSpec
 from hil.config.settings import config_from_dict
 from hil.tools.pairing import run_pair
@@ -46,7 +46,7 @@ def _closed_loop(spec: RunSpec) -> tuple[str, str, dict]:
     try:
         # A channel of its own: python-can's virtual channels are shared by the whole process.
         channel = f"sweep-{spec.key}-{uuid.uuid4().hex[:8]}"
-        summary, emulator, _ = run_pair(
+        summary, emulator, service = run_pair(
             scenario,
             channel,
             keep_series=False,
@@ -55,7 +55,7 @@ def _closed_loop(spec: RunSpec) -> tuple[str, str, dict]:
         )
     finally:
         timer.cancel()
-    figures = {**figures_of(summary, emulator.record, emulator.k), **identified}
+    figures = figures_of(summary, emulator.record, emulator.k) | controller_figures(service.controller) | identified
     if stop.is_set() and not emulator.done:
         done = f"{emulator.k} of {emulator.n_steps} steps"
         return TIMEOUT, f"passed its time limit of {spec.time_limit_s:g} s after {done}", figures

@@ -38,9 +38,15 @@ class EstimatorConfig:
     measurement_std: tuple[float, float, float] = (5e-3, 1e-3, 1e-3)
     #: A measurement this far from the filter's prediction (e_yL m, e_psi rad,
     #: psi_dot rad/s) is not used; several in a row make the sensor implausible.
-    #: About 10 measurement standard deviations: a stuck or drifting sensor
-    #: crosses it within a few periods once the car moves, noise never does.
-    innovation_gate: tuple[float, float, float] = (0.05, 0.01, 0.02)
+    #: What a fault-free sensor can show is the model's error, not its noise:
+    #: on cars the controller was not told about (campaigns/robust.toml with
+    #: every gate open, 96 runs) the innovations reached 0.060 m, 0.0059 rad and
+    #: 0.025 rad/s, in the tightest bend at 15 m/s with a camera 150 ms late.
+    #: The gates are those with half again as margin, or more (the heading's:
+    #: 0.01 is 10 of its noise's standard deviations). The former 0.05 m and
+    #: 0.02 rad/s blamed sound sensors for a model error there, let go of the
+    #: car and lost it in 8 of those runs (tools/gate_sweep.py).
+    innovation_gate: tuple[float, float, float] = (0.1, 0.01, 0.04)
     #: Consecutive out-of-gate measurements that make the sensor implausible.
     gate_frames: int = 3
     #: After this many, the filter starts over from the measurement.
@@ -124,6 +130,9 @@ class LateralEstimator:
         self.rejected_in_a_row = 0
         #: Which measurement left the gate last: 0 camera (e_yL, e_psi), 1 IMU (psi_dot), or None.
         self.suspect: int | None = None
+        #: The largest |innovation| seen at the camera's time (e_yL, e_psi, psi_dot), gated or not:
+        #: what the gates must leave room for on a sound car (campaign figures).
+        self.peak_innovation = (0.0, 0.0, 0.0)
 
     @property
     def latencies(self) -> tuple[int, int]:
@@ -188,6 +197,8 @@ class LateralEstimator:
             if self.initialised:
                 innovation = y - model.C @ x
                 i_yl, i_psi, i_yaw = innovation.tolist()  # three floats: cheaper than numpy here
+                p_yl, p_psi, p_yaw = self.peak_innovation
+                self.peak_innovation = (max(p_yl, abs(i_yl)), max(p_psi, abs(i_psi)), max(p_yaw, abs(i_yaw)))
                 g_yl, g_psi, g_yaw = self._gate
                 camera_out = abs(i_yl) > g_yl or abs(i_psi) > g_psi
                 if not (camera_out or abs(i_yaw) > g_yaw):

@@ -42,12 +42,22 @@ class ValidityConfig:
     max_delta_counter: int = 3
     #: Consecutive good frames needed to clear a fault.
     recover_frames: int = 3
-    #: |a_y - Vx * yaw_rate| allowed before the IMU is implausible, m/s^2. The
+    #: |a_y - Vx * yaw_rate| allowed before the IMU is implausible, m/s^2:
+    #: this, or ``sideslip_rate_rps`` times the speed if more. The
     #: steady-state relation a_y = Vx r ignores dv_y/dt: below 1 m/s^2 in a
     #: lane change, but 2.24 m/s^2 measured when the controller turns round a
     #: car heading 0.05 rad off the lane at 40 m/s (campaigns/envelope_start.toml;
-    #: 2.0 let it go there). A yaw rate wrong by 3/Vx rad/s is still caught.
+    #: 2.0 let it go there).
     yaw_accel_tolerance_mps2: float = 3.0
+    #: dv_y/dt is Vx times the rate the sideslip angle changes, so it grows
+    #: with speed: on a car the controller was not told about, the fault-free
+    #: runs of campaigns/robust.toml show |a_y - Vx r| up to 1.05 m/s^2 at
+    #: 15 m/s and 4.05 at 35 (tyres x0.7, loaded, a camera 150 ms late: the
+    #: sideslip changing at 0.116 rad/s), which a fixed 3 took for a wrong
+    #: yaw rate and let go of the car. 0.18 is that with half again as margin.
+    #: A yaw rate wrong by more than 0.18 rad/s (3/Vx below 17 m/s) is still
+    #: caught here; the estimator's innovation gate catches far less.
+    sideslip_rate_rps: float = 0.18
     #: Below this speed a_y and Vx r are too small to compare, m/s.
     plausibility_min_speed_mps: float = 5.0
     #: A stuck sensor: over this many camera frames the heading error must move
@@ -71,6 +81,7 @@ VALIDITY_BOUNDS = {
     "max_delta_counter": Bound(1, 7, "half the 4-bit counter: beyond, an old frame's counter looks new", integer=True),
     "recover_frames": Bound(1, 100, "good frames in a row to clear a fault", integer=True),
     "yaw_accel_tolerance_mps2": Bound(0.1, 5.0, "m/s^2; beyond, the check no longer sees a wrong sensor"),
+    "sideslip_rate_rps": Bound(0.0, 0.5, "rad/s; beyond, the check no longer sees a wrong sensor at speed"),
     "plausibility_min_speed_mps": Bound(0.0, 10.0, "m/s"),
     "stuck_frames": Bound(2, 100, "camera frames in the stuck-sensor window", integer=True),
     "turning_rps": Bound(1e-4, 0.2, "rad/s"),
@@ -104,11 +115,12 @@ class InputMonitor:
             for n in names
         }
         self._required = tuple(n for n in REQUIRED if n in self.monitors)
-        # (camera heading, IMU yaw rate, yaw rate relative to the road) at the last camera frames
         # (camera heading, IMU yaw rate, yaw rate relative to the road, t_ns) at the last camera frames
         self._window: deque[tuple[float, float, float, int]] = deque(maxlen=config.stuck_frames + 1)
         self._turned = 0.0  #: the heading change the IMU says over the window: sum of relative rate * dt, rad
         self._last_speed: tuple[float, int] | None = None  #: (speed, t_ns) of the last VEH_SPEED frame
+        #: The largest |a_y - Vx r| compared, m/s^2: what the tolerance must leave room for (campaign figures).
+        self.peak_yaw_accel_residual_mps2 = 0.0
 
     def on_frame(self, decoded: Decoded, t_ns: int) -> Reason | None:
         """Route one decoded frame; ``None`` if it is not an input of ours."""
@@ -161,7 +173,10 @@ class InputMonitor:
         speed = self.monitors["VEH_SPEED"].latest if "VEH_SPEED" in self.monitors else None
         if imu is None or speed is None or speed.speed_mps < self.config.plausibility_min_speed_mps:
             return
-        if abs(imu.lat_accel_mps2 - speed.speed_mps * imu.yaw_rate_rps) > self.config.yaw_accel_tolerance_mps2:
+        v = speed.speed_mps
+        residual = abs(imu.lat_accel_mps2 - v * imu.yaw_rate_rps)
+        self.peak_yaw_accel_residual_mps2 = max(self.peak_yaw_accel_residual_mps2, residual)
+        if residual > max(self.config.yaw_accel_tolerance_mps2, self.config.sideslip_rate_rps * v):
             self.monitors["IMU"].mark_implausible()
 
     def _check_stuck(self, lane, t_ns: int) -> None:

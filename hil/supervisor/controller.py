@@ -141,6 +141,9 @@ class Controller:
         self._model_understeer = config.vehicle.understeer_gradient_rad_per_mps2
         self._model_vehicle = config.vehicle
         self._rebuild: list[int] = []
+        #: When what the online estimates have the controller compensate (the
+        #: latencies, the model's understeer) last changed: None, never.
+        self.learnt_at_ns: int | None = None
         self._adapt_frame: tuple[int, bytes] | None = None  #: CTRL_ADAPT, sent with the cycle's status
         #: CTRL_ADAPT goes out every this many cycles (its cycle time in the DBC).
         self._adapt_periods = max(1, int(round(self.matrix["CTRL_ADAPT"].cycle_ns / (timing.period_ms * 1e6))))
@@ -297,7 +300,7 @@ class Controller:
         u_req = self.output.last.angle_rad + self.offset_rad  # the wheels', as the MPC's u
         if cam is not None and imu is not None and speed is not None:
             if self.config.adaptation.enabled:
-                self._adapt(reason, eps, cam, imu, speed)
+                self._adapt(reason, eps, cam, imu, speed, t_ns)
             op = self.schedule.at(speed.speed_mps)
             self._angle_limit(op.u_max_rad)
             psi_dot_d = op.speed_mps * cam.curvature_1pm
@@ -341,7 +344,7 @@ class Controller:
         )
         return self._send(self._command_for(mode, u_req, eps), solved, t_ns)
 
-    def _adapt(self, reason: int, eps, cam, imu, speed) -> None:
+    def _adapt(self, reason: int, eps, cam, imu, speed, t_ns: int) -> None:
         """This period for the online estimates; the latencies they back, from now on."""
         steering = (
             reason == 0
@@ -364,6 +367,9 @@ class Controller:
         if self.adaptation.latencies != self.estimator.latencies:
             log.info("compensating camera %d and actuator %d periods (online estimate)", *self.adaptation.latencies)
             self.estimator.set_latencies(*self.adaptation.latencies)
+            self.learnt_at_ns = t_ns
+        if self.adaptation.understeer != self._model_understeer:  # built in idle(), from the next period on
+            self.learnt_at_ns = t_ns
 
     def _ramp_end(self) -> float:
         """Where a ramp-out ends before the release: the EPS's zero, or, where
