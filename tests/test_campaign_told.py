@@ -71,3 +71,44 @@ def test_an_identified_run_drives_the_identification_first_and_steers_with_what_
     assert figures["identified_camera_steps"] == 12
     assert abs(figures["identified_actuator_steps"] - 7) <= 1
     assert figures["identified_yaw_gain"] > 0 and figures["max_eyL_error_m"] < 1.0
+
+
+#: campaigns/robust.toml's base: the BMW loaded, a wheel 0.5 deg off, the IMU's largest bias.
+ROBUST = {
+    "base": "lane_change",
+    "vehicle": "bmw_320i",
+    "duration_s": 8,
+    "requests": [],
+    "eps": {"rate_limit_rps": 0.5, "angle_offset_rad": 0.0087},
+    "camera": {"lat_offset_noise_m": 0.005, "heading_noise_rad": 0.0005},
+    "imu": {"yaw_rate_noise_rps": 0.001, "yaw_rate_bias_rps": 0.005, "lat_accel_noise_mps2": 0.05},
+}
+
+
+def tightest_bend(v: float, tyres: float, **plant) -> dict:
+    """ROBUST in the envelope's tightest bend at ``v``, 3 s into the drive, on tyres scaled by ``tyres``."""
+    road = [{"length_m": 3 * v, "curvature_1pm": 0.0}, {"length_m": 8 * v, "curvature_1pm": min(3.0 / v**2, 0.05)}]
+    scale = {"mass": 1.2, "inertia": 1.2, "cf": tyres, "cr": tyres}
+    return {**ROBUST, "speed": [{"t_s": 0.0, "speed_mps": v}], "road": road, "vehicle_scale": scale, **plant}
+
+
+@pytest.mark.parametrize(
+    ("v", "tyres", "camera_steps", "eps"),
+    [
+        # the model's yaw rate 0.025 rad/s off (the gate was 0.02), and |a_y - Vx r| 3.7 m/s^2 (3 was tolerated)
+        (35, 0.7, 0, {"dead_time_steps": 10}),
+        # the model's e_yL 0.06 m off (the gate was 0.05): the camera was blamed, four times, and the car lost
+        (15, 1.3, 15, {}),
+    ],
+)
+def test_on_a_car_it_was_not_told_about_no_sound_sensor_is_blamed_and_it_never_lets_go(v, tyres, camera_steps, eps):
+    scenario = tightest_bend(v, tyres, camera={**ROBUST["camera"], "latency_steps": camera_steps})
+    scenario["eps"] = {**ROBUST["eps"], **eps}
+    c = campaign_from_dict({"scenario": scenario, "told": "online", "time_limit_s": 300})
+    result = run_one(c.runs()[0])
+    assert result["status"] == "ok", result["error"]
+    figures = result["figures"]
+    assert figures["dropouts"] == 0 and figures["active_fraction"] > 0.9
+    assert not figures["diverged"] and figures["max_eyL_error_m"] < 1.0
+    # What the thresholds leave room for on this car (campaigns/gates.toml measures the set).
+    assert 0.0 < figures["peak_innovation_yaw_rps"] < 0.04 and 0.0 < figures["peak_innovation_eyl_m"] < 0.1

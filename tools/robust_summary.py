@@ -1,6 +1,7 @@
 """The README's table of ``campaigns/robust.toml``: per ``told``, the runs that
-passed, diverged, and went more than 0.5 m off without saying Limited, with
-the median and largest such error, split by speed.
+passed, diverged, let go (left ACTIVE at least once), and went more than
+0.5 m off without saying Limited, with the median and largest such error,
+split by speed.
 
     python tools/robust_summary.py DIR      # DIR: the campaign's results (hil sweep --out)
 """
@@ -37,8 +38,9 @@ def main(argv=None) -> int:
     groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
     for r in rows:
         groups[(r["axis.told"], r.get("axis.v", ""))].append(r)
-    print("| told | speed m/s | runs | passed | diverged | off > 0.5 m unflagged | median / largest unflagged, m |")
-    print("|---|---|---|---|---|---|---|")
+    columns = ("told", "speed m/s", "runs", "passed", "diverged", "let go", "off > 0.5 m unflagged")
+    print("| " + " | ".join(columns) + " | median / largest unflagged, m |")
+    print("|---" * (len(columns) + 1) + "|")
     order = {"truth": 0, "nothing": 1, "online": 2, "identified": 3}
     for (told, v), rs in sorted(groups.items(), key=lambda kv: (order.get(kv[0][0], 9), _number(kv[0][1]))):
         ok = [r for r in rs if r["status"] == "ok"]
@@ -46,10 +48,11 @@ def main(argv=None) -> int:
         off = [x for x in off if math.isfinite(x)]
         print(
             f"| {told} | {v} | {len(rs)} | {sum(_flag(r['passed']) for r in rs)} | "
-            f"{sum(_flag(r['diverged']) for r in ok)} | {sum(x > 0.5 for x in off)} | "
+            f"{sum(_flag(r['diverged']) for r in ok)} | {sum(_number(r['dropouts']) > 0 for r in ok)} | "
+            f"{sum(x > 0.5 for x in off)} | "
             f"{statistics.median(off):.2f} / {max(off):.2f} |"
             if off
-            else f"| {told} | {v} | {len(rs)} | 0 | - | - | - |"
+            else f"| {told} | {v} | {len(rs)} | 0 | - | - | - | - |"
         )
     return 0
 
