@@ -164,6 +164,23 @@ def test_a_start_1_5_m_off_the_lane_converges_without_leaving_it(model, speed, h
     assert record.final_error_m <= 0.05
 
 
+@pytest.mark.parametrize(("speed", "offset", "heading"), [(15.0, 1.5, 0.10), (30.0, 1.0, -0.10), (40.0, 1.5, 0.10)])
+def test_a_start_past_the_envelopes_heading_is_engaged_and_brought_back(speed, offset, heading):
+    # Beyond the envelope's 0.05 rad the car may leave its lane before it is
+    # turned round, but it must be steered: with innovation gates tight for
+    # the model's error, the filter blamed its sound sensors and the
+    # controller stayed INIT (30 and 42 m off at the end at 30 and 40 m/s; issue 22).
+    scenario = replace(
+        _road(f"past-{speed:g}", duration_s=10.0, speed=((0.0, speed),)),
+        initial_offset_m=offset,
+        initial_heading_rad=heading,
+    )
+    summary, record, _ = _run(scenario, f"env-past-{speed:g}")
+    assert record.dropouts == 0 and record.limit_violations == 0
+    assert record.active_status_frames / summary["controller"]["status_frames"] > 0.9
+    assert record.final_error_m <= 0.05
+
+
 @pytest.mark.parametrize(
     ("start", "end", "kappa", "requests"),
     [
