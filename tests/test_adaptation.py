@@ -104,6 +104,10 @@ def test_with_the_truth_hidden_the_latencies_are_found_within_30_s_and_compensat
     first = next(i for i, (t, _) in enumerate(frames) if t == within[0])
     assert all(abs(r.camera_latency_steps - truth[0]) <= 2 for _, r in frames[first:])
     assert frames[-1][1].enabled and frames[0][1].camera_latency_steps == 7  # it starts from the configuration
+    # The campaign figure learnt_at_s: when the latencies compensated last changed (CTRL_ADAPT every 100 ms).
+    steps = [(r.camera_latency_steps, r.actuator_latency_steps) for _, r in frames]
+    last = max(i for i in range(1, len(steps)) if steps[i] != steps[i - 1])
+    assert frames[last - 1][0] - 0.02 <= controller.learnt_at_ns * 1e-9 <= frames[last][0] + 0.02
 
 
 def test_with_the_truth_hidden_the_yaw_gain_is_found_within_10_percent(hidden_run):
@@ -586,6 +590,8 @@ def test_the_controller_rebuilds_its_schedule_for_a_learnt_understeer_one_point_
     off = Controller(replace(ControllerConfig(), adaptation=AdaptationConfig(enabled=False)))
     assert off.restore_adaptation(controller.adaptation.state()) == ""
     assert all(m is SEDAN for m in off.schedule.models)  # adaptation off: the configured car, whatever was kept
+    assert off.model_understeer == SEDAN.understeer_gradient_rad_per_mps2 and off.learnt_at_ns is None
+    assert kept.model_understeer == pytest.approx(-0.002)
 
 
 def test_with_the_truth_hidden_the_understeer_is_found_on_the_drives_bends_and_a_close_one_not_rebuilt(hidden_run):

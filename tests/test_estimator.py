@@ -190,3 +190,29 @@ def test_a_yaw_rate_out_of_the_gate_does_not_move_the_prediction_and_without_lat
     _, zero = _run_on(fine_model, fine_model, 0, gain, steps=300)
     np.testing.assert_array_equal(zero, none)
     assert np.abs(none - truth)[50:].max() < 1e-3
+
+
+def test_the_default_gates_are_the_measured_ones_and_each_refuses_just_beyond_itself(fine_model):
+    # campaigns/gates.toml: fault-free peaks 0.060 m, 0.0059 rad, 0.025 rad/s, with half again as margin.
+    assert EstimatorConfig().innovation_gate == (0.1, 0.01, 0.04)
+    config = EstimatorConfig(camera_latency_steps=0, actuator_latency_steps=0)
+    K = steady_state_gain(fine_model, config)
+    for i, gate in enumerate(config.innovation_gate):
+        for step, refused in ((0.98 * gate, False), (1.02 * gate, True)):
+            est = LateralEstimator(config)
+            for _ in range(5):  # at rest, on the measurement
+                est.update(fine_model, K, (0.0, 0.0), 0.0, 0.0)
+                est.commanded(0.0)
+            y = [0.0, 0.0, 0.0]
+            y[i] = step  # one output jumps; the prediction of a car at rest stays at 0
+            est.update(fine_model, K, (y[0], y[1]), y[2], 0.0)
+            assert (est.rejected_in_a_row == 1) is refused, (i, step)
+            assert est.suspect == (None if not refused else (0 if i < 2 else 1))
+            # The peak is the innovation, refused or not.
+            assert est.peak_innovation[i] == pytest.approx(step, rel=1e-9)
+
+
+def test_the_peak_innovation_does_not_count_the_measurement_that_starts_the_filter(fine_model):
+    est = LateralEstimator(NONE)
+    est.update(fine_model, steady_state_gain(fine_model, NONE), (1.5, 0.05), 0.1, 0.0)  # the first: the start
+    assert est.peak_innovation == (0.0, 0.0, 0.0)

@@ -192,6 +192,15 @@ def test_yaw_accel_tolerance_is_3_mps2_either_side(senders, accel, plausible):
     assert s.cycle(yaw=0.1, speed=10.0, accel=accel).valid is plausible  # 1 m/s^2 expected
 
 
+def test_the_largest_yaw_accel_residual_is_kept_as_is_and_over_the_tolerance_at_its_speed(senders):
+    town, highway = senders(), senders()
+    assert town.cycle(yaw=0.1, speed=10.0, accel=3.0).valid  # 2 m/s^2 off at 10 m/s: 2/3 of its 3
+    town.cycle(yaw=0.1, speed=10.0, accel=1.5)
+    assert highway.cycle(yaw=0.1, speed=30.0, accel=5.7).valid  # 2.7 off at 30 m/s: half of its 5.4
+    for s, peaks in ((town, (2.0, 2 / 3)), (highway, (2.7, 0.5))):
+        assert (s.inputs.peak_yaw_accel_residual_mps2, s.inputs.peak_yaw_accel_share) == pytest.approx(peaks)
+
+
 @pytest.mark.parametrize(("accel", "plausible"), [(8.39, True), (8.41, False), (-2.39, True), (-2.41, False)])
 def test_at_speed_the_tolerance_is_the_sideslip_rate_times_the_speed(senders, accel, plausible):
     # dv_y/dt = Vx dbeta/dt: at 30 m/s, 0.18 rad/s of sideslip rate is 5.4 m/s^2.

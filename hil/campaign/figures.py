@@ -60,6 +60,7 @@ FIGURES: dict[str, Figure] = {
     "peak_innovation_epsi_rad": Figure("float", "rad", "largest heading innovation of the Kalman filter"),
     "peak_innovation_yaw_rps": Figure("float", "rad/s", "largest yaw-rate innovation of the Kalman filter"),
     "peak_yaw_accel_residual_mps2": Figure("float", "m/s^2", "largest |a_y - Vx r| the IMU check compared"),
+    "peak_yaw_accel_share": Figure("float", "", "largest |a_y - Vx r| over the IMU check's tolerance at that speed"),
     "deadline_misses": Figure("int", "", "cycles over the deadline (lock-step: counted, not enforced)", False),
     "cycle_us_p50": Figure("float", "us", "median cycle time the controller reported", False),
     "cycle_us_p99": Figure("float", "us", "99th percentile cycle time", False),
@@ -124,11 +125,12 @@ def controller_figures(controller) -> dict:
     return {
         "learnt_camera_steps": camera,
         "learnt_actuator_steps": actuator,
-        "learnt_understeer": controller.adaptation.understeer,
+        "learnt_understeer": controller.model_understeer,
         "learnt_offset_rad": controller.offset_rad,
         "learnt_at_s": None if at is None else at * 1e-9,
         "peak_innovation_eyl_m": eyl,
         "peak_innovation_epsi_rad": epsi,
         "peak_innovation_yaw_rps": yaw,
         "peak_yaw_accel_residual_mps2": controller.inputs.peak_yaw_accel_residual_mps2,
+        "peak_yaw_accel_share": controller.inputs.peak_yaw_accel_share,
     }

@@ -43,9 +43,11 @@ class EstimatorConfig:
     #: every gate open, 96 runs) the innovations reached 0.060 m, 0.0059 rad and
     #: 0.025 rad/s, in the tightest bend at 15 m/s with a camera 150 ms late.
     #: The gates are those with half again as margin, or more (the heading's:
-    #: 0.01 is 10 of its noise's standard deviations). The former 0.05 m and
-    #: 0.02 rad/s blamed sound sensors for a model error there, let go of the
-    #: car and lost it in 8 of those runs (tools/gate_sweep.py).
+    #: 0.01 is 10 of its noise's standard deviations); campaigns/gates.toml
+    #: measures it. The former 0.05 m and 0.02 rad/s blamed sound sensors for
+    #: a model error there: the controller let go of the car in 29 of those
+    #: runs and lost it in 8. The price: a camera jump up to 0.1 m and a
+    #: yaw-rate step or bias up to 0.04 rad/s are no longer refused here.
     innovation_gate: tuple[float, float, float] = (0.1, 0.01, 0.04)
     #: Consecutive out-of-gate measurements that make the sensor implausible.
     gate_frames: int = 3

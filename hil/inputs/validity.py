@@ -56,7 +56,9 @@ class ValidityConfig:
     #: sideslip changing at 0.116 rad/s), which a fixed 3 took for a wrong
     #: yaw rate and let go of the car. 0.18 is that with half again as margin.
     #: A yaw rate wrong by more than 0.18 rad/s (3/Vx below 17 m/s) is still
-    #: caught here; the estimator's innovation gate catches far less.
+    #: caught here, where 3/Vx alone caught 0.086 rad/s at 35 m/s. A sudden
+    #: error of 0.04 rad/s is the estimator's innovation gate's; a bias or a
+    #: slow drift between the two, which the filter absorbs, neither sees.
     sideslip_rate_rps: float = 0.18
     #: Below this speed a_y and Vx r are too small to compare, m/s.
     plausibility_min_speed_mps: float = 5.0
@@ -80,8 +82,8 @@ VALIDITY_BOUNDS = {
     "timeout_cycles": Bound(1.5, 5.0, "cycle times; 5 is four missed periods of data steered on"),
     "max_delta_counter": Bound(1, 7, "half the 4-bit counter: beyond, an old frame's counter looks new", integer=True),
     "recover_frames": Bound(1, 100, "good frames in a row to clear a fault", integer=True),
-    "yaw_accel_tolerance_mps2": Bound(0.1, 5.0, "m/s^2; beyond, the check no longer sees a wrong sensor"),
-    "sideslip_rate_rps": Bound(0.0, 0.5, "rad/s; beyond, the check no longer sees a wrong sensor at speed"),
+    "yaw_accel_tolerance_mps2": Bound(0.1, 5.0, "m/s^2; beyond, the check no longer sees a wrong sensor in town"),
+    "sideslip_rate_rps": Bound(0.0, 0.3, "rad/s; beyond, a yaw rate 0.3 rad/s wrong passes at any speed"),
     "plausibility_min_speed_mps": Bound(0.0, 10.0, "m/s"),
     "stuck_frames": Bound(2, 100, "camera frames in the stuck-sensor window", integer=True),
     "turning_rps": Bound(1e-4, 0.2, "rad/s"),
@@ -119,8 +121,10 @@ class InputMonitor:
         self._window: deque[tuple[float, float, float, int]] = deque(maxlen=config.stuck_frames + 1)
         self._turned = 0.0  #: the heading change the IMU says over the window: sum of relative rate * dt, rad
         self._last_speed: tuple[float, int] | None = None  #: (speed, t_ns) of the last VEH_SPEED frame
-        #: The largest |a_y - Vx r| compared, m/s^2: what the tolerance must leave room for (campaign figures).
+        #: The largest |a_y - Vx r| compared, m/s^2, and over the tolerance at
+        #: its speed: what the tolerance must leave room for (campaign figures).
         self.peak_yaw_accel_residual_mps2 = 0.0
+        self.peak_yaw_accel_share = 0.0
 
     def on_frame(self, decoded: Decoded, t_ns: int) -> Reason | None:
         """Route one decoded frame; ``None`` if it is not an input of ours."""
@@ -175,8 +179,10 @@ class InputMonitor:
             return
         v = speed.speed_mps
         residual = abs(imu.lat_accel_mps2 - v * imu.yaw_rate_rps)
+        tolerance = max(self.config.yaw_accel_tolerance_mps2, self.config.sideslip_rate_rps * v)
         self.peak_yaw_accel_residual_mps2 = max(self.peak_yaw_accel_residual_mps2, residual)
-        if residual > max(self.config.yaw_accel_tolerance_mps2, self.config.sideslip_rate_rps * v):
+        self.peak_yaw_accel_share = max(self.peak_yaw_accel_share, residual / tolerance)
+        if residual > tolerance:
             self.monitors["IMU"].mark_implausible()
 
     def _check_stuck(self, lane, t_ns: int) -> None:

@@ -409,6 +409,11 @@ class Controller:
         if self._rebuild:
             self.schedule.rebuild(self._rebuild.pop(), self._model_vehicle)
 
+    @property
+    def model_understeer(self) -> float:
+        """The understeer gradient of the model being built (CTRL_ADAPT's)."""
+        return self._model_vehicle.understeer_gradient_rad_per_mps2
+
     def restore_adaptation(self, state: dict) -> str:
         """Start from estimates kept across a restart; returns why they were not used ("" if they were).
         A learnt understeer is built into the whole schedule now, before the first cycle."""
@@ -480,7 +485,7 @@ class Controller:
             frame = AdaptationFrame(
                 e.camera_steps, e.actuator_steps, e.camera_confident, e.actuator_confident,
                 e.yaw_gain, e.steer_offset_rad, e.yaw_confident, enabled,
-                self._model_vehicle.understeer_gradient_rad_per_mps2,
+                self.model_understeer,
             )  # fmt: skip
             self._adapt_frame = self.codec.encode(frame)
         return TickResult(self.codec.encode(command), command, self.state, self.reason, solved)
