@@ -112,3 +112,13 @@ def test_on_a_car_it_was_not_told_about_no_sound_sensor_is_blamed_and_it_never_l
     assert not figures["diverged"] and figures["max_eyL_error_m"] < 1.0
     # What the thresholds leave room for on this car (campaigns/gates.toml measures the set).
     assert 0.0 < figures["peak_innovation_yaw_rps"] < 0.04 and 0.0 < figures["peak_innovation_eyl_m"] < 0.1
+
+
+def test_the_gates_campaign_drives_the_robust_campaigns_cars_and_manoeuvres():
+    # campaigns/gates.toml measures what robust.toml's runs show the checks: the two must not drift apart.
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "campaigns"
+    robust, gates = (tomllib.loads((root / f"{n}.toml").read_text()) for n in ("robust", "gates"))
+    assert gates["scenario"] == robust["scenario"] and gates["derived"] == robust["derived"]
+    assert gates["axes"] == {k: v for k, v in robust["axes"].items() if k != "told"} and gates["told"] == "online"

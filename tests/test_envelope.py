@@ -1,7 +1,9 @@
 """The default preset where the car may drive (issue "Stable wherever it may
 drive"): steer limits in physical units, scheduled over speed; and, through the
 whole controller in lock-step, a bend at 3 m/s^2 on the nonlinear plant, a start
-1.5 m off the lane, and speed ramps across the whole schedule."""
+1.5 m off the lane, and speed ramps across the whole schedule. Those runs give
+the controller the plant's truth (its vehicle and latencies: the easy case);
+campaigns/robust.toml and tests/test_campaign_told.py hide it."""
 
 import math
 from dataclasses import replace
@@ -114,6 +116,7 @@ IMU = ImuParams(yaw_rate_noise_rps=0.001, yaw_rate_bias_rps=0.0005, lat_accel_no
 
 
 def _run(scenario: Scenario, channel: str):
+    """The scenario with the controller told the plant's truth (controller_config_for)."""
     config = controller_config_for(scenario)
     assert config.mpc == ROAD
     summary, emulator, _ = run_pair(scenario, channel, keep_series=False, config=config)
@@ -165,11 +168,12 @@ def test_a_start_1_5_m_off_the_lane_converges_without_leaving_it(model, speed, h
 
 
 @pytest.mark.parametrize(("speed", "offset", "heading"), [(15.0, 1.5, 0.10), (30.0, 1.0, -0.10), (40.0, 1.5, 0.10)])
-def test_a_start_past_the_envelopes_heading_is_engaged_and_brought_back(speed, offset, heading):
+def test_told_the_truth_a_start_past_the_envelopes_heading_is_engaged_and_brought_back(speed, offset, heading):
     # Beyond the envelope's 0.05 rad the car may leave its lane before it is
     # turned round, but it must be steered: with innovation gates tight for
     # the model's error, the filter blamed its sound sensors and the
-    # controller stayed INIT (30 and 42 m off at the end at 30 and 40 m/s; issue 22).
+    # controller stayed INIT (issue 22; at 30 and 40 m/s here, and on the
+    # linear plant it ended 30 and 42 m off).
     scenario = replace(
         _road(f"past-{speed:g}", duration_s=10.0, speed=((0.0, speed),)),
         initial_offset_m=offset,

@@ -199,11 +199,13 @@ class LateralEstimator:
             if self.initialised:
                 innovation = y - model.C @ x
                 i_yl, i_psi, i_yaw = innovation.tolist()  # three floats: cheaper than numpy here
+                a_yl, a_psi, a_yaw = abs(i_yl), abs(i_psi), abs(i_yaw)
                 p_yl, p_psi, p_yaw = self.peak_innovation
-                self.peak_innovation = (max(p_yl, abs(i_yl)), max(p_psi, abs(i_psi)), max(p_yaw, abs(i_yaw)))
+                if a_yl > p_yl or a_psi > p_psi or a_yaw > p_yaw:  # rare once settled: no tuple a period
+                    self.peak_innovation = (max(p_yl, a_yl), max(p_psi, a_psi), max(p_yaw, a_yaw))
                 g_yl, g_psi, g_yaw = self._gate
-                camera_out = abs(i_yl) > g_yl or abs(i_psi) > g_psi
-                if not (camera_out or abs(i_yaw) > g_yaw):
+                camera_out = a_yl > g_yl or a_psi > g_psi
+                if not (camera_out or a_yaw > g_yaw):
                     x = x + gain @ innovation
                     self.rejected_in_a_row = 0
                     self.suspect = None
