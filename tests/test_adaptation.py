@@ -496,6 +496,36 @@ def test_a_car_that_understeers_otherwise_gets_its_gradient_into_the_model():
         assert a.estimates.understeer_rad_per_mps2 == a.understeer
 
 
+def test_a_drifting_yaw_rate_teaches_no_yaw_gain_offset_or_understeer_but_the_actuator_still_learns():
+    """While the inputs say the IMU drifts off the camera's heading, its bias
+    would be the yaw fit's intercept (read as a steering offset) and move the
+    understeer: those fits skip it. The drive that teaches the oversteering
+    car's gradient (the test above) teaches none of it; EPS_STATUS's angle
+    against the commands is still fitted."""
+    a = fresh()
+    drive_car(a, SEDAN.scaled(1.3, 0.7), 20.0, 6000, yaw_trusted=False)
+    assert not (a.understeer_confident or a.yaw_confident)
+    assert a.understeer == SEDAN.understeer_gradient_rad_per_mps2
+    assert (a.yaw_gain, a.steer_offset_rad) == (1.0, 0.0)
+    assert a.actuator_confident
+
+
+def test_the_controller_tells_the_estimates_when_the_imu_drifts_and_logs_it_once(make_rig, caplog):
+    rig = make_rig()
+    seen = []
+    observe = rig.ctl.adaptation.observe
+    rig.ctl.adaptation.observe = lambda sample: (seen.append(sample.yaw_trusted), observe(sample))
+    rig.run(3)
+    rig.ctl.inputs.drifting = True  # what the inputs' drift check found (tests/test_safety_validity.py)
+    with caplog.at_level("INFO", logger="hil"):
+        rig.run(3)
+        rig.ctl.inputs.drifting = False
+        rig.run(2)
+    assert seen == [True] * 3 + [False] * 3 + [True] * 2
+    said = [r.getMessage() for r in caplog.records if "heading" in r.getMessage()]
+    assert len(said) == 2 and "drifts off" in said[0] and "agrees" in said[1]
+
+
 def test_the_understeer_is_not_learnt_from_the_drivers_steering_slow_driving_or_a_straight_road():
     """Only while the controller steers (the fit reads EPS_STATUS's angle,
     which only the controller's commands can vouch for)."""

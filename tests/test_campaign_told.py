@@ -4,11 +4,12 @@ defaults, online estimation off), the defaults as they are (online), or what
 hil identify finds on the same car's identification drive."""
 
 import tomllib
+from pathlib import Path
 
 import pytest
 
 from hil.campaign.run import run_one
-from hil.campaign.spec import campaign_from_dict
+from hil.campaign.spec import campaign_from_dict, load_campaign
 from hil.config.settings import ControllerConfig, config_from_dict
 from hil.tables import ConfigError
 
@@ -116,9 +117,38 @@ def test_on_a_car_it_was_not_told_about_no_sound_sensor_is_blamed_and_it_never_l
 
 def test_the_gates_campaign_drives_the_robust_campaigns_cars_and_manoeuvres():
     # campaigns/gates.toml measures what robust.toml's runs show the checks: the two must not drift apart.
-    from pathlib import Path
-
     root = Path(__file__).resolve().parents[1] / "campaigns"
     robust, gates = (tomllib.loads((root / f"{n}.toml").read_text()) for n in ("robust", "gates"))
     assert gates["scenario"] == robust["scenario"] and gates["derived"] == robust["derived"]
     assert gates["axes"] == {k: v for k, v in robust["axes"].items() if k != "told"} and gates["told"] == "online"
+
+
+def test_the_imu_bias_campaign_drives_the_gates_campaigns_cars_with_only_the_imu_biased():
+    root = Path(__file__).resolve().parents[1] / "campaigns"
+    gates, bias = (tomllib.loads((root / f"{n}.toml").read_text()) for n in ("gates", "imu_bias"))
+    assert bias["derived"] == gates["derived"]
+    assert {**bias["scenario"], "imu": gates["scenario"]["imu"]} == gates["scenario"]
+    assert {k: v for k, v in bias["scenario"]["imu"].items() if k != "yaw_rate_bias_rps"} == {
+        k: v for k, v in gates["scenario"]["imu"].items() if k != "yaw_rate_bias_rps"
+    }
+
+
+def test_a_biased_imu_is_found_and_teaches_the_model_no_understeer():
+    """campaigns/imu_bias.toml's run where, before the drift check, the bias
+    was learnt as understeer (the model's gradient went from 0.0018 to 0):
+    the tightest bend at 15 m/s, an IMU 0.02 rad/s off, tyres x0.7."""
+    c = load_campaign(Path(__file__).resolve().parents[1] / "campaigns" / "imu_bias.toml")
+    want = {
+        "v": 15,
+        "bend": 1.0,
+        "scenario.camera.latency_steps": 0,
+        "tyres": 0.7,
+        "scenario.imu.yaw_rate_bias_rps": 0.02,
+    }
+    [run] = [r for r in c.runs() if all(r.axes[k] == v for k, v in want.items())]
+    result = run_one(run)
+    assert result["status"] == "ok", result["error"]
+    figures = result["figures"]
+    assert figures["peak_heading_drift_share"] > 1.0  # found
+    assert figures["dropouts"] == 0 and not figures["diverged"]  # and steered through
+    assert figures["learnt_understeer"] == pytest.approx(ControllerConfig().vehicle.understeer_gradient_rad_per_mps2)

@@ -97,6 +97,9 @@ def test_default_thresholds_are_the_documented_ones():
     assert c.plausibility_min_speed_mps == 5.0
     assert c.stuck_frames == 10
     assert c.turning_rps == 0.02
+    assert c.drift_frames == 100  # 1 s of camera frames
+    assert c.drift_rps == 0.014  # campaigns/gates.toml's peaks with half again as margin
+    assert c.heading_lag_s == 0.25
 
 
 def test_default_timeout_is_two_and_a_half_periods():
@@ -160,6 +163,12 @@ def test_validity_configuration_at_its_bounds_is_accepted(key, edge):
         (dict(stuck_frames=1), "stuck_frames"),
         (dict(stuck_frames=10.0), "stuck_frames"),
         (dict(turning_rps=0.0), "turning_rps"),
+        (dict(drift_frames=9), "drift_frames"),
+        (dict(drift_frames=100.0), "drift_frames"),
+        (dict(drift_rps=0.005), "drift_rps"),  # the envelope's own bias would be a fault
+        (dict(drift_rps=math.nan), "drift_rps"),
+        (dict(heading_lag_s=-0.01), "heading_lag_s"),
+        (dict(heading_lag_s=0.51), "heading_lag_s"),
         (dict(turning_rps=math.inf), "turning_rps"),
     ],
 )
@@ -369,6 +378,127 @@ def test_the_stuck_check_waits_for_imu_and_speed(senders):
     assert "CAM_LANE" not in dict(s.inputs.verdict(s.t - CYCLE).reasons)
     verdicts = run_cycles(s, [dict(heading=0.01, yaw=0.0)] * 12)
     assert all(v.valid for v in verdicts)  # frozen, but nothing says it should move
+
+
+# -- the yaw-rate drift check -----------------------------------------------------------
+
+
+def turning(frames, true_rate=0.05, bias=0.0, lag_frames=0, curvature=0.0, speed=30.0, wobble=0.001):
+    """Rows of a car turning at ``true_rate`` relative to the road (a rate
+    that alternates by ``wobble``, so that neither signal is ever constant),
+    as a camera ``lag_frames`` late sees its heading and an IMU with ``bias``
+    measures its yaw rate."""
+    rates = [true_rate + wobble * (k % 2) for k in range(frames)]
+    headings = [0.0]
+    for rate in rates[:-1]:
+        headings.append(headings[-1] - rate * DT)
+    return [
+        dict(
+            heading=round(headings[max(k - lag_frames, 0)], 5),
+            yaw=rates[k] + speed * curvature + bias,
+            curvature=curvature,
+            speed=speed,
+        )
+        for k in range(frames)
+    ]
+
+
+def drifting_after(s, rows):
+    """The drift flag after each of ``rows``; the verdicts stay valid (a drift is not a fault)."""
+    flags = []
+    for row in rows:
+        assert s.cycle(**row).valid
+        flags.append(s.inputs.drifting)
+    return flags
+
+
+def test_a_yaw_rate_bias_the_camera_does_not_see_is_found_when_the_window_is_full(senders):
+    s = senders()
+    flags = drifting_after(s, turning(102, bias=0.02))
+    # The window is drift_frames + 1 = 101 camera frames: judged at the 101st.
+    assert not any(flags[:100]) and flags[100]
+
+
+@pytest.mark.parametrize(("bias", "found"), [(0.0135, False), (0.0145, True), (-0.0135, False), (-0.0145, True)])
+def test_the_drift_threshold_is_0_014_rad_per_s(senders, bias, found):
+    s = senders()
+    # A constant rate (the heading turns, so neither is stuck): nothing
+    # beyond the drift itself is allowed for.
+    assert drifting_after(s, turning(101, bias=bias, wobble=0.0))[-1] is found
+
+
+def test_the_envelopes_bias_is_never_a_drift_in_a_bend(senders):
+    s = senders()
+    assert not any(drifting_after(s, turning(400, true_rate=0.0, bias=0.005, curvature=0.002)))
+    # 5 mrad over the 14 of drift and 0.75 allowed for the wobble (0.25 s
+    # times 1 mrad/s, and half of it over each frame)
+    assert s.inputs.peak_heading_drift_share == pytest.approx(5 / 14.75, rel=1e-3)
+
+
+def test_a_bias_is_found_in_a_bend_the_car_follows(senders):
+    s = senders()
+    assert drifting_after(s, turning(101, true_rate=0.0, bias=-0.02, curvature=0.002))[-1]
+
+
+def test_a_camera_150_ms_late_is_not_a_drifting_yaw_rate(senders):
+    # The car starts to turn at 0.1 rad/s: the camera's heading follows 15
+    # frames later, 15 mrad behind the IMU's sum, more than the 12 of drift
+    # alone. The window slides over the start of the turn, and past it while
+    # the camera's heading at the window's start is still before the turn.
+    rows = turning(50, true_rate=0.0) + turning(250, true_rate=0.1)
+    start = rows[50]["heading"]
+    for row in rows[50:]:
+        row["heading"] = round(row["heading"] + start, 5)
+    late = [dict(r, heading=rows[max(k - 15, 0)]["heading"]) for k, r in enumerate(rows)]
+    s = senders()
+    assert not any(drifting_after(s, late))
+    # 15 mrad over 14 + 0.25 s * 0.1 rad/s and the wobble's
+    assert 0.35 < s.inputs.peak_heading_drift_share < 0.45
+    # The same without the lag allowed for: a drift.
+    s = senders(config=ValidityConfig(heading_lag_s=0.0))
+    assert any(drifting_after(s, late))
+
+
+def test_a_drift_found_holds_until_the_window_shows_less_than_half_the_tolerance(senders):
+    s = senders()
+    # Found at 0.02 rad/s; then 0.009: over half of 14 mrad, and of 16.75
+    # while the step to it is in the window's yaw rates: still drifting.
+    assert drifting_after(s, turning(101, bias=0.02))[-1]  # (the wobble: a constant yaw rate 0.02 off looks stuck)
+    assert all(drifting_after(s, turning(300, bias=0.009, wobble=0.0)))
+    # At 0.005 (under half), it clears once the window holds only that.
+    flags = drifting_after(s, turning(300, bias=0.005, wobble=0.0))
+    assert flags[0] and not any(flags[flags.index(False) :])
+    assert 90 <= flags.index(False) <= 101
+
+
+def test_a_drift_found_holds_over_a_camera_gap_until_a_full_window_judges(senders):
+    s = senders()
+    drifting_after(s, turning(101, bias=0.03))
+    for _ in range(5):  # the camera gone: the window starts afresh
+        s.cycle(yaw=0.05, order=("imu", "speed", "eps"))
+    flags = []
+    for row in turning(120, bias=0.0, wobble=0.0):
+        s.cycle(**row)
+        flags.append(s.inputs.drifting)
+    assert all(flags[:100]) and not flags[-1]
+
+
+def test_a_camera_gap_longer_than_its_timeout_starts_the_window_afresh(senders):
+    # The car turns hard while the camera is gone for 10 frames: the IMU's
+    # rate at the gap's two ends (0) says nothing of the 0.03 rad it turned.
+    s = senders()
+    rows = turning(60, true_rate=0.0) + turning(10, true_rate=0.3) + turning(150, true_rate=0.0)
+    heading = 0.0
+    for row in rows:
+        row["heading"] = round(heading, 5)
+        heading -= (row["yaw"]) * DT
+    verdicts = []
+    for k, row in enumerate(rows):
+        gone = 60 <= k < 70
+        verdict = s.cycle(**row, order=("imu", "speed", "eps") if gone else ("imu", "speed", "eps", "cam"))
+        if not gone and k > 75:  # the camera's recovery frames passed
+            verdicts.append(verdict)
+    assert all(v.valid for v in verdicts)
 
 
 # -- the verdict ------------------------------------------------------------------------

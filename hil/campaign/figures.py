@@ -61,6 +61,9 @@ FIGURES: dict[str, Figure] = {
     "peak_innovation_yaw_rps": Figure("float", "rad/s", "largest yaw-rate innovation of the Kalman filter"),
     "peak_yaw_accel_residual_mps2": Figure("float", "m/s^2", "largest |a_y - Vx r| the IMU check compared"),
     "peak_yaw_accel_share": Figure("float", "", "largest |a_y - Vx r| over the IMU check's tolerance at that speed"),
+    "peak_heading_drift_share": Figure(
+        "float", "", "largest gap between the IMU's turn and the camera's heading over the drift check's tolerance"
+    ),
     "deadline_misses": Figure("int", "", "cycles over the deadline (lock-step: counted, not enforced)", False),
     "cycle_us_p50": Figure("float", "us", "median cycle time the controller reported", False),
     "cycle_us_p99": Figure("float", "us", "99th percentile cycle time", False),
@@ -133,4 +136,5 @@ def controller_figures(controller) -> dict:
         "peak_innovation_yaw_rps": yaw,
         "peak_yaw_accel_residual_mps2": controller.inputs.peak_yaw_accel_residual_mps2,
         "peak_yaw_accel_share": controller.inputs.peak_yaw_accel_share,
+        "peak_heading_drift_share": controller.inputs.peak_heading_drift_share,
     }

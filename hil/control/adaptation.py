@@ -23,7 +23,9 @@ Bounded and gated:
 - every estimate is clamped to the uncertainty set's range
   (hil/control/envelope.py), which ``hil check --robust`` checks the loop over;
 - a period is used only while the inputs are valid and the controller steers
-  (and the EPS follows); otherwise nothing changes (frozen);
+  (and the EPS follows); otherwise nothing changes (frozen); the yaw gain,
+  offset and understeer also not while the IMU's yaw rate drifts off the
+  camera's heading;
 - an estimate is *confident* only with enough samples, enough excitation, a
   fit that explains the response and a narrow interval;
 - the latencies compensated move one period at a time toward a confident
@@ -127,6 +129,11 @@ class Sample(NamedTuple):
     yaw_rps: float  #: IMU's
     speed_mps: float
     eps_angle_rad: float  #: EPS_STATUS's
+    #: False while the IMU's yaw rate drifts off the camera's heading
+    #: (hil/inputs/validity.py): its bias would be read as a steering offset
+    #: (the yaw fit's intercept) and as understeer, so those two fits skip it.
+    #: The latency fits still learn: a constant bias does not move a delay.
+    yaw_trusted: bool = True
 
 
 class Estimates(NamedTuple):
@@ -230,8 +237,8 @@ class Adaptation:
         pending["eps"].append((len(hist["eps"]), s.eps_angle_rad if finite else 0.0, ready))
         # Yaw: the configured car's yaw rate under the commands so far, against the measured one.
         hist["yaw"].append((self._model.yaw_rate,))
-        pending["yaw"].append((len(hist["yaw"]), s.yaw_rps if finite else 0.0, ready))
-        self._observe_steady(s, usable)
+        pending["yaw"].append((len(hist["yaw"]), s.yaw_rps if finite else 0.0, ready and s.yaw_trusted))
+        self._observe_steady(s, usable and s.yaw_trusted)
         self._observe_camera(s, usable and s.camera_new)
 
     def _observe_steady(self, s: Sample, valid: bool) -> None:

@@ -1,14 +1,14 @@
 """The controller's input checks: a receive monitor per message
 (:mod:`hil.wire.receive`), the checks across messages that physics allows
 (yaw rate against lateral acceleration, a speed that cannot jump, a stuck
-sensor), and the verdict that gates steering.
+sensor, a yaw rate that drifts off the camera's heading), and the verdict that gates steering.
 
 Time comes in as ``t_ns``; nothing here reads a clock.
 """
 
 from __future__ import annotations
 
-import itertools
+import math
 from collections import deque
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -69,6 +69,18 @@ class ValidityConfig:
     #: camera with 0.5 mrad of noise shows over 100 ms.
     stuck_frames: int = 10
     turning_rps: float = 0.02
+    #: A yaw rate drifting off: over this many camera frames (1 s) the heading
+    #: error must move as the IMU's yaw rate says within ``drift_rps`` times
+    #: the span, once ``heading_lag_s`` times the change of the yaw rate in
+    #: the window is allowed for (the camera's heading lags the IMU's rate by
+    #: its latency). Measured on a sound car the controller was not told
+    #: about (campaigns/gates.toml: the envelope's bias of 0.005 rad/s, a
+    #: camera up to 150 ms late, the tightest bends): the mismatch reaches
+    #: 0.7 of 12 mrad/s and 0.2 s; these are that with half again as margin.
+    #: A bias of 0.02 rad/s is found within a second of steady driving.
+    drift_frames: int = 100
+    drift_rps: float = 0.014
+    heading_lag_s: float = 0.25
 
     #: A speed that changes faster than this between two frames is implausible:
     #: full braking on dry asphalt is about 10 m/s^2.
@@ -87,8 +99,76 @@ VALIDITY_BOUNDS = {
     "plausibility_min_speed_mps": Bound(0.0, 10.0, "m/s"),
     "stuck_frames": Bound(2, 100, "camera frames in the stuck-sensor window", integer=True),
     "turning_rps": Bound(1e-4, 0.2, "rad/s"),
+    "drift_frames": Bound(10, 500, "camera frames in the yaw-rate drift window", integer=True),
+    "drift_rps": Bound(0.006, 0.1, "rad/s; at most the envelope's IMU bias of 0.005 rad/s is the car's, not a fault"),
+    "heading_lag_s": Bound(0.0, 0.5, "s; a camera later than half a second is broken, not slow"),
     "max_accel_mps2": Bound(5.0, 30.0, "m/s^2; a car brakes at about 10"),
 }
+
+
+class TurnWindow:
+    """The last ``frames`` intervals between camera frames: the heading the
+    camera saw and how far the IMU says the car turned relative to the road
+    meanwhile, a running sum. The frames' own times count, not the nominal
+    period: a lost frame (a tolerated counter step) must not make a car that
+    turns look stuck. A gap longer than ``longest_gap_ns`` starts it afresh."""
+
+    def __init__(self, frames: int, longest_gap_ns: int | None = None, before: int = 0) -> None:
+        #: (camera heading, IMU yaw rate, yaw rate relative to the road, t_ns)
+        self.rows: deque[tuple[float, float, float, int]] = deque(maxlen=frames + 1)
+        self.turned = 0.0  #: sum of relative rate * dt over the window, rad
+        self._unknown = 0.0  #: sum of half the change of the relative rate * dt, rad (see unknown)
+        self.longest_gap_ns = longest_gap_ns
+        #: The IMU's yaw rates of the window and of ``before`` frames before it.
+        self.yaw_rates: deque[float] = deque(maxlen=frames + 1 + before)
+
+    def append(self, heading: float, yaw: float, relative: float, t_ns: int) -> None:
+        rows = self.rows
+        if rows and self.longest_gap_ns is not None and t_ns - rows[-1][3] > self.longest_gap_ns:
+            rows.clear()
+            self.yaw_rates.clear()
+            self.turned = self._unknown = 0.0
+        # Each interval's turn by the trapezoid of its two frames' rates: with
+        # the rate of one end only, a step in curvature between two frames (a
+        # bend entered without a transition curve) left Vx dkappa Tc unexplained,
+        # 3 mrad at 6 m/s into R = 20 m, more than the tolerance.
+        if len(rows) == rows.maxlen:  # the interval between rows[0] and rows[1] leaves the sums
+            (_, _, a, ta), (_, _, b, tb) = rows[0], rows[1]
+            self.turned -= 0.5 * (a + b) * (tb - ta) * 1e-9
+            self._unknown -= 0.5 * abs(b - a) * (tb - ta) * 1e-9
+        if rows:
+            (_, _, a, ta) = rows[-1]
+            self.turned += 0.5 * (a + relative) * (t_ns - ta) * 1e-9
+            self._unknown += 0.5 * abs(relative - a) * (t_ns - ta) * 1e-9
+        rows.append((heading, yaw, relative, t_ns))
+        self.yaw_rates.append(yaw)
+
+    @property
+    def full(self) -> bool:
+        return len(self.rows) == self.rows.maxlen and self.span_s > 0.0
+
+    @property
+    def span_s(self) -> float:
+        return (self.rows[-1][3] - self.rows[0][3]) * 1e-9
+
+    def unexplained(self) -> float:
+        """|camera heading change + the IMU's turn|: 0 if both agree, rad."""
+        return abs(self.rows[-1][0] - self.rows[0][0] + self.turned)
+
+    def unknown(self) -> float:
+        """What the trapezoid cannot know: where inside an interval its rate
+        changed (half the change, over the interval), rad. A step into R = 20 m
+        at 7.5 m/s on the nonlinear plant left 2 mrad after the trapezoid; a
+        stuck sensor's rate does not change, so it adds nothing there."""
+        return max(self._unknown, 0.0)  # (a running sum: never below 0 by rounding)
+
+    def constant(self, column: int) -> bool:
+        first = self.rows[0][column]
+        return all(row[column] == first for row in self.rows)
+
+    def yaw_rate_range(self) -> float:
+        """How much the IMU's yaw rate changed over the window and the frames before it, rad/s."""
+        return max(self.yaw_rates) - min(self.yaw_rates)
 
 
 class Verdict(NamedTuple):
@@ -117,14 +197,22 @@ class InputMonitor:
             for n in names
         }
         self._required = tuple(n for n in REQUIRED if n in self.monitors)
-        # (camera heading, IMU yaw rate, yaw rate relative to the road, t_ns) at the last camera frames
-        self._window: deque[tuple[float, float, float, int]] = deque(maxlen=config.stuck_frames + 1)
-        self._turned = 0.0  #: the heading change the IMU says over the window: sum of relative rate * dt, rad
+        self._stuck = TurnWindow(config.stuck_frames)
+        camera_timeout_ns = int(config.timeout_cycles * matrix["CAM_LANE"].cycle_ns)
+        # The camera's heading at the window's start is of a moment up to
+        # heading_lag_s earlier: the yaw rate's range must include it.
+        lag_frames = math.ceil(config.heading_lag_s * 1e9 / matrix["CAM_LANE"].cycle_ns)
+        self._drift = TurnWindow(config.drift_frames, longest_gap_ns=camera_timeout_ns, before=lag_frames)
         self._last_speed: tuple[float, int] | None = None  #: (speed, t_ns) of the last VEH_SPEED frame
         #: The largest |a_y - Vx r| compared, m/s^2, and over the tolerance at
         #: its speed: what the tolerance must leave room for (campaign figures).
         self.peak_yaw_accel_residual_mps2 = 0.0
         self.peak_yaw_accel_share = 0.0
+        #: The largest heading mismatch over the long window, over its tolerance.
+        self.peak_heading_drift_share = 0.0
+        #: The IMU's yaw rate drifted off the camera's heading and has not come
+        #: back: not to be learnt from (see _check_drift).
+        self.drifting = False
 
     def on_frame(self, decoded: Decoded, t_ns: int) -> Reason | None:
         """Route one decoded frame; ``None`` if it is not an input of ours."""
@@ -138,7 +226,7 @@ class InputMonitor:
             if decoded.name in ("IMU", "VEH_SPEED"):
                 self._check_yaw_against_accel()
             if decoded.name == "CAM_LANE" and "IMU" in self.monitors and "VEH_SPEED" in self.monitors:
-                self._check_stuck(decoded.record, t_ns)
+                self._check_heading(decoded.record, t_ns)
         return reason
 
     @property
@@ -185,44 +273,58 @@ class InputMonitor:
         if residual > tolerance:
             self.monitors["IMU"].mark_implausible()
 
-    def _check_stuck(self, lane, t_ns: int) -> None:
+    def _check_heading(self, lane, t_ns: int) -> None:
         """The camera's heading error must change as the IMU says the car turns
         relative to the road: d(e_psi)/dt = -(r - Vx kappa) (eq. 1, row 3).
-        Over ``stuck_frames`` camera frames, if it does not, and one of the two
-        did not change at all (bit for bit), that one is stuck. The frames'
-        own times count, not the nominal period: a lost frame (a tolerated
-        counter step) must not make a car that turns look stuck."""
+        Two windows judge it: a short one for a sensor that stopped, a long one
+        for a yaw rate that drifted off (a bias the filter would absorb)."""
         imu, speed = self.monitors["IMU"].latest, self.monitors["VEH_SPEED"].latest
         if imu is None or speed is None:
             return
-        window = self._window
         relative = imu.yaw_rate_rps - speed.speed_mps * lane.curvature_1pm
-        # Each interval's turn by the trapezoid of its two frames' rates: with
-        # the rate of one end only, a step in curvature between two frames (a
-        # bend entered without a transition curve) left Vx dkappa Tc unexplained,
-        # 3 mrad at 6 m/s into R = 20 m, more than the tolerance.
-        if len(window) == window.maxlen:  # the turn between window[0] and window[1] leaves the sum
-            self._turned -= 0.5 * (window[0][2] + window[1][2]) * (window[1][3] - window[0][3]) * 1e-9
-        if window:  # (the window never empties: _turned starts at 0 once)
-            self._turned += 0.5 * (window[-1][2] + relative) * (t_ns - window[-1][3]) * 1e-9
-        window.append((lane.heading_err_rad, imu.yaw_rate_rps, relative, t_ns))
-        if len(window) < window.maxlen:
+        self._stuck.append(lane.heading_err_rad, imu.yaw_rate_rps, relative, t_ns)
+        self._drift.append(lane.heading_err_rad, imu.yaw_rate_rps, relative, t_ns)
+        self._check_stuck()
+        self._check_drift()
+
+    def _check_stuck(self) -> None:
+        """Over ``stuck_frames`` camera frames, if the heading does not turn as
+        the IMU says, and one of the two did not change at all (bit for bit),
+        that one is stuck."""
+        window = self._stuck
+        if not window.full or window.unexplained() <= self.config.turning_rps * window.span_s + window.unknown():
             return
-        span_s = (window[-1][3] - window[0][3]) * 1e-9
-        unexplained = abs(window[-1][0] - window[0][0] + self._turned)
-        if span_s <= 0.0 or unexplained <= self.config.turning_rps * span_s:
-            return
-        # What the trapezoid cannot know: where inside an interval its rate
-        # changed (half the change, over the interval). A step into R = 20 m
-        # at 7.5 m/s on the nonlinear plant left 2 mrad after the trapezoid;
-        # a stuck sensor's rate does not change, so it adds nothing there.
-        unknown = sum(abs(b[2] - a[2]) * (b[3] - a[3]) for a, b in itertools.pairwise(window)) * 0.5e-9
-        if unexplained <= self.config.turning_rps * span_s + unknown:
-            return
-        if all(w[0] == window[0][0] for w in window):
+        if window.constant(0):
             self.monitors["CAM_LANE"].mark_implausible()
-        elif all(w[1] == window[0][1] for w in window):
+        elif window.constant(1):
             self.monitors["IMU"].mark_implausible()
+
+    def _check_drift(self) -> None:
+        """Over ``drift_frames`` camera frames, the heading the IMU says the car
+        turned and the heading the camera saw differ by at most ``drift_rps``
+        times the span, plus what neither can know: the camera's lag behind
+        the IMU times how much the yaw rate changed. A camera's heading is
+        geometry (the lane's own direction) and cannot drift; a yaw-rate gyro
+        can. Its bias grows with the window, the rest does not, which a
+        filter's innovation or |a_y - Vx r| cannot tell.
+
+        A drift does not make the IMU invalid: the filter steers on the
+        camera's heading and absorbs it (measured: a bias of 0.06 rad/s from
+        the start, or one drifting to 0.15 over 12 s, held as well as none),
+        and handing the car back would be the worse choice. What it must not
+        do is teach the online estimates (an understeer learnt from a biased
+        yaw rate): ``drifting`` keeps the IMU out of them. Once found, it
+        holds until the window shows less than half the tolerance, so that a
+        bias near the threshold, which the allowance for a turn hides now and
+        then, is not believed again at each turn."""
+        window = self._drift
+        if not window.full:  # (after a camera gap) a drift found holds until a full window judges again
+            return
+        lag = self.config.heading_lag_s * window.yaw_rate_range()
+        tolerance = self.config.drift_rps * window.span_s + window.unknown() + lag
+        share = window.unexplained() / tolerance
+        self.peak_heading_drift_share = max(self.peak_heading_drift_share, share)
+        self.drifting = share > 1.0 or (self.drifting and share >= 0.5)
 
     def verdict(self, t_ns: int) -> Verdict:
         bad = []

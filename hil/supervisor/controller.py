@@ -144,6 +144,7 @@ class Controller:
         #: When what the online estimates have the controller compensate (the
         #: latencies, the model's understeer) last changed: None, never.
         self.learnt_at_ns: int | None = None
+        self._imu_drifting = False  #: the inputs' drift flag as last logged
         self._adapt_frame: tuple[int, bytes] | None = None  #: CTRL_ADAPT, sent with the cycle's status
         #: CTRL_ADAPT goes out every this many cycles (its cycle time in the DBC).
         self._adapt_periods = max(1, int(round(self.matrix["CTRL_ADAPT"].cycle_ns / (timing.period_ms * 1e6))))
@@ -346,6 +347,12 @@ class Controller:
 
     def _adapt(self, reason: int, eps, cam, imu, speed, t_ns: int) -> None:
         """This period for the online estimates; the latencies they back, from now on."""
+        if self.inputs.drifting != self._imu_drifting:
+            self._imu_drifting = self.inputs.drifting
+            if self._imu_drifting:
+                log.warning("the IMU's yaw rate drifts off the camera's heading: not learning the yaw gain from it")
+            else:
+                log.info("the IMU's yaw rate agrees with the camera's heading again")
         steering = (
             reason == 0
             and self.supervisor.state is ControllerState.ACTIVE
@@ -362,6 +369,7 @@ class Controller:
                 imu.yaw_rate_rps,
                 speed.speed_mps,
                 eps.steer_angle_rad if eps is not None else 0.0,
+                not self._imu_drifting,
             )
         )
         if self.adaptation.latencies != self.estimator.latencies:
