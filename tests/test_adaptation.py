@@ -139,9 +139,9 @@ def test_compensating_what_it_found_brings_the_error_near_the_told_the_truth_run
 def test_a_steering_offset_found_online_is_compensated_and_the_car_kept_in_lane():
     """The identification drive with the wheels 0.5 deg off (the set's
     largest) and the IMU biased: the controller told the plant's latencies
-    and vehicle but not the offset, and the defaults with adaptation off,
-    drift to 1.2 m off; online, the offset is found, compensated (within the
-    output's window, at its rate) and the car stays within 0.3 m."""
+    and vehicle but not the offset (adaptation off) drifts to 1.2 m off;
+    online, the offset is found, compensated (within the output's window, at
+    its rate) and the car stays within 0.3 m."""
     from hil.supervisor.controller import OFFSET_RATE_RPS
     from hil.supervisor.output import MAX_CENTRE_RAD
     from hil.tools.pairing import controller_config_for
@@ -150,7 +150,10 @@ def test_a_steering_offset_found_online_is_compensated_and_the_car_kept_in_lane(
     scenario = BUILTIN["identification"]
     scenario = replace(scenario, eps=replace(scenario.eps, angle_offset_rad=offset))
     online, _, service = run_pair(scenario, "offset-online", keep_series=False, config=ControllerConfig())
-    told, _, _ = run_pair(scenario, "offset-told", keep_series=False, config=controller_config_for(scenario))
+    truth = controller_config_for(scenario)
+    unknown = replace(truth, estimator=replace(truth.estimator, steer_offset_rad=0.0))
+    told, _, _ = run_pair(scenario, "offset-told", keep_series=False, config=unknown)
+    truth_run, _, _ = run_pair(scenario, "offset-truth", keep_series=False, config=truth)
     controller = service.controller
     assert controller.adaptation.steer_offset_rad == pytest.approx(offset, rel=0.1)
     assert abs(controller.offset_rad) <= MAX_CENTRE_RAD
@@ -158,7 +161,29 @@ def test_a_steering_offset_found_online_is_compensated_and_the_car_kept_in_lane(
     assert OFFSET_RATE_RPS * scenario.duration_s > MAX_CENTRE_RAD  # it has the time to get there
     assert told["max_eyL_error_m"] > 1.0  # what the offset does to a controller that does not learn it
     assert online["max_eyL_error_m"] < 0.35
+    assert truth_run["max_eyL_error_m"] < 0.35  # told the offset too (configured: compensated from the start)
     assert online["rms_eyL_error_m"] < 0.5 * told["rms_eyL_error_m"]
+
+
+def test_a_configured_steering_offset_is_compensated_from_the_first_command():
+    """What hil identify measured, configured (``[estimator] steer_offset_rad``):
+    the straight-ahead command is the wheels' offset from the start, with
+    adaptation off, and the online estimate starts from it (the closed loop:
+    the test above, told the truth)."""
+    from hil.supervisor.controller import Controller
+    from hil.tools.pairing import controller_config_for
+
+    offset = 0.0087
+    scenario = BUILTIN["identification"]
+    config = controller_config_for(replace(scenario, eps=replace(scenario.eps, angle_offset_rad=offset)))
+    assert config.estimator.steer_offset_rad == offset and not config.adaptation.enabled
+    controller = Controller(config)
+    assert controller.offset_rad == offset and controller.output.centre == -offset
+    online = Adaptation(AdaptationConfig(), SEDAN, DT, 7, 7, offset)
+    assert online.steer_offset_rad == offset and online.estimates.steer_offset_rad == offset
+    # a plant's offset beyond what is compensated is told as far as it goes
+    far = controller_config_for(replace(scenario, eps=replace(scenario.eps, angle_offset_rad=-0.02)))
+    assert far.estimator.steer_offset_rad == -math.radians(0.5)
 
 
 def test_the_offset_compensated_moves_at_its_rate_and_never_beyond_the_window():

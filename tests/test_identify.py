@@ -66,6 +66,9 @@ def test_hil_identify_writes_json_and_a_snippet_the_controller_loads(drive_log, 
     config = load_config(out)
     assert config.estimator.camera_latency_steps == 10
     assert abs(config.estimator.actuator_latency_steps - 8) <= 1
+    # the wheel's 0.005 rad, with the IMU bias's share (the test above), compensated from the start
+    bias_share = 0.002 * SEDAN.wheelbase_m / scenario.speed[0][1]
+    assert config.estimator.steer_offset_rad == pytest.approx(0.005 + bias_share, abs=0.0005)
     # The configured car at the gradient measured, as the online estimate builds it into the model.
     measured = json.loads(js.read_text())["steady_state"]["understeer_rad_s2_per_m"]
     assert config.vehicle.understeer_gradient_rad_per_mps2 == pytest.approx(measured, abs=1e-6)
@@ -189,6 +192,10 @@ def test_an_eps_slower_than_the_controller_compensates_is_written_at_the_bound()
     assert result.actuator_latency_steps == 29
     text = toml_snippet(result, SEDAN)
     assert "actuator_latency_steps = 20  # measured 29" in text
+    assert "steer_offset_rad = 0.000000" in text  # the yaw fit's (no steady fit)
     import tomllib
 
     assert config_from_dict(tomllib.loads(text)).estimator.actuator_latency_steps == 20
+    far = toml_snippet(replace(result, offset_rad=0.02), SEDAN)
+    assert "steer_offset_rad = 0.008726  # measured 0.020000: beyond what is compensated" in far
+    assert config_from_dict(tomllib.loads(far)).estimator.steer_offset_rad == pytest.approx(math.radians(0.5), abs=1e-5)

@@ -157,6 +157,7 @@ class Adaptation:
         dt_s: float,
         camera_steps: int,
         actuator_steps: int,
+        steer_offset_rad: float = 0.0,
     ) -> None:
         self.config, self.dt = config, float(dt_s)
         #: The configured vehicle, as the state file names it: estimates of another car are not used.
@@ -207,7 +208,9 @@ class Adaptation:
         self._observed = False  #: observe() came this period
         step = self.judge_periods // len(work)
         self._work = {i * step: w for i, w in enumerate(work)}
-        self.yaw_gain, self.steer_offset_rad, self.yaw_confident = 1.0, 0.0, False
+        #: The offset configured (what hil identify measured): the estimate until a confident one.
+        self.configured_offset_rad = steer_offset_rad
+        self.yaw_gain, self.steer_offset_rad, self.yaw_confident = 1.0, steer_offset_rad, False
         self.understeer = configured  #: of the model in use
         self._understeer_pending: float | None = None  #: a new gradient judged once, to be confirmed
         self.understeer_confident = False
@@ -410,7 +413,11 @@ class Adaptation:
         """What to keep across a restart (the shell writes it)."""
         return {
             "version": STATE_VERSION,
-            "nominal": {"camera_latency_steps": self.nominal[0], "actuator_latency_steps": self.nominal[1]},
+            "nominal": {
+                "camera_latency_steps": self.nominal[0],
+                "actuator_latency_steps": self.nominal[1],
+                "steer_offset_rad": self.configured_offset_rad,
+            },
             "period_s": self.dt,
             "vehicle": self.vehicle_key,
             "camera_latency_steps": self.camera_steps,
@@ -425,14 +432,16 @@ class Adaptation:
 
     def restore(self, state: dict) -> str:
         """Start from a kept state; returns why it was not used ("" when it was).
-        Only a state of the same nominal latencies is used (a changed
-        configuration starts over), and only within the bounds."""
+        Only a state of the same nominal latencies and steering offset is
+        used (a changed configuration starts over), and only within the bounds."""
         try:
             if state.get("version") not in (2, STATE_VERSION):  # 2: before the understeer was learnt
                 return f"version {state.get('version')!r}, not {STATE_VERSION}"
             nominal = state["nominal"]
             if (nominal["camera_latency_steps"], nominal["actuator_latency_steps"]) != self.nominal:
                 return "made with other configured latencies"
+            if nominal.get("steer_offset_rad", 0.0) != self.configured_offset_rad:  # (none before it was configurable)
+                return "made with another configured steering offset"
             cam, act = state["camera_latency_steps"], state["actuator_latency_steps"]
             gain, offset = float(state["yaw_gain"]), float(state["steer_offset_rad"])
             understeer = state.get("understeer_rad_per_mps2", self.understeer)

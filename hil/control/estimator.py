@@ -13,6 +13,7 @@ the commands already in flight.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -31,6 +32,10 @@ class EstimatorConfig:
     camera_latency_steps: int = 7
     #: Periods between sending a steer request and the EPS applying it.
     actuator_latency_steps: int = 7
+    #: The wheels stand this far left of the angle EPS_STATUS reports, rad
+    #: (``hil identify`` measures it): compensated from the first command;
+    #: the online estimate, where on, starts from it. 0 if not known.
+    steer_offset_rad: float = 0.0
     #: Process noise standard deviations per state and period
     #: (e_yL m, de_y/dt m/s, e_psi rad, psi_dot rad/s).
     process_std: tuple[float, float, float, float] = (1e-3, 2e-2, 2e-4, 2e-3)
@@ -63,10 +68,19 @@ class EstimatorConfig:
 
 #: The most periods of latency the filter compensates (the configuration's bound).
 MAX_LATENCY_STEPS = 20
+#: The largest steering offset compensated: the uncertainty set's
+#: (hil/control/envelope.py), as far as the output lets the straight-ahead
+#: command go (hil/supervisor/output.py MAX_CENTRE_RAD).
+MAX_STEER_OFFSET_RAD = math.radians(0.5)
 
 ESTIMATOR_BOUNDS = {
     "camera_latency_steps": Bound(0, MAX_LATENCY_STEPS, "a camera 200 ms late cannot steer a car", integer=True),
     "actuator_latency_steps": Bound(0, MAX_LATENCY_STEPS, "an EPS 200 ms late cannot be steered through", integer=True),
+    "steer_offset_rad": Bound(
+        -MAX_STEER_OFFSET_RAD,
+        MAX_STEER_OFFSET_RAD,
+        "rad; the uncertainty set's largest, 0.5 deg, as far as compensated",
+    ),
     "process_std": Bound(1e-9, 10.0, "per period, in the states' units; beyond is no model at all"),
     "measurement_std": Bound(1e-9, 10.0, "in the outputs' units; beyond is no sensor at all"),
     "innovation_gate": Bound(1e-6, 100.0, "in the outputs' units"),

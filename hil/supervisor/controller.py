@@ -134,7 +134,12 @@ class Controller:
         est = config.estimator
         #: Online estimates of the latencies (used once confident), yaw gain and offset.
         self.adaptation = Adaptation(
-            config.adaptation, config.vehicle, period_s, est.camera_latency_steps, est.actuator_latency_steps
+            config.adaptation,
+            config.vehicle,
+            period_s,
+            est.camera_latency_steps,
+            est.actuator_latency_steps,
+            est.steer_offset_rad,
         )
         self.estimator.set_latencies(*self.adaptation.latencies)
         #: The understeer gradient the schedule is being built for, and the points still to rebuild.
@@ -168,8 +173,10 @@ class Controller:
         #: The steering offset compensated now: the wheels stand this far from
         #: the EPS's angle, by the online estimate. The MPC, the estimator and
         #: the request shaping work in the wheels' angle about straight ahead
-        #: (the EPS's plus this); the EPS is sent its own (the wheels' minus this).
-        self.offset_rad = 0.0
+        #: (the EPS's plus this); the EPS is sent its own (the wheels' minus
+        #: this). From the configured one on.
+        self.offset_rad = est.steer_offset_rad
+        self.output.centre = -self.offset_rad
         self._offset_step = OFFSET_RATE_RPS * period_s
         self.supervisor = Supervisor(timing.ready_cycles, timing.hold_cycles)
         self.receding = Receding(mpc.horizon)

@@ -30,7 +30,7 @@ from hil.control.delay_fit import (
     SteadyMoments,
     YawModel,
 )
-from hil.control.estimator import ESTIMATOR_BOUNDS
+from hil.control.estimator import ESTIMATOR_BOUNDS, MAX_STEER_OFFSET_RAD
 from hil.control.vehicle import VehicleParams
 from hil.errors import UserError, check_interrupted
 from hil.tables import ConfigError
@@ -403,6 +403,14 @@ def toml_snippet(result: Identified, vehicle: VehicleParams) -> str:
             else f"  # measured {result.actuator_latency_steps}: beyond the bound"
         )
         est.append(f"actuator_latency_steps = {steps}{note}")
+    # The steady fit's offset where there is one (it has an interval; the yaw
+    # fit's reads every transient through the model); either has the IMU's bias in it.
+    offset = result.steady.offset_rad if result.steady is not None else result.offset_rad
+    if offset is not None and math.isfinite(offset):
+        told = min(max(offset, -MAX_STEER_OFFSET_RAD), MAX_STEER_OFFSET_RAD)
+        note = "" if told == offset else f"  # measured {offset:.6f}: beyond what is compensated"
+        # to the microradian, toward zero: a bound's own value written rounded would be beyond it
+        est.append(f"steer_offset_rad = {math.copysign(math.floor(abs(told) * 1e6) / 1e6, told):.6f}{note}")
     if est:
         lines += ["[estimator]", *est]
     car = _vehicle_for(vehicle, result.steady.understeer) if result.steady is not None else None

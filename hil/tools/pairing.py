@@ -18,7 +18,7 @@ from pathlib import Path
 
 from hil.config.settings import ControllerConfig, SecocConfig, dump_config
 from hil.control.adaptation import AdaptationConfig
-from hil.control.estimator import EstimatorConfig
+from hil.control.estimator import MAX_STEER_OFFSET_RAD, EstimatorConfig
 from hil.control.vehicle import PRESETS
 from hil.errors import UserError
 from hil.runtime.service import Service
@@ -34,8 +34,9 @@ from plant.report import TOLERANCE_RAD as LIMIT_TOLERANCE_RAD
 
 def controller_config_for(scenario) -> ControllerConfig:
     """The controller's configuration for a scenario, told the plant's truth:
-    its vehicle (scaled as the scenario scales it), look-ahead, and latencies
-    (camera delay; EPS dead time plus its lag, rounded to periods), and so no
+    its vehicle (scaled as the scenario scales it), look-ahead, latencies
+    (camera delay; EPS dead time plus its lag, rounded to periods) and
+    steering offset, and so no
     online estimation (nothing to learn: the reference stays what it was).
     The easy case: no deployment knows these (``told = "nothing"`` in a
     campaign)."""
@@ -43,6 +44,8 @@ def controller_config_for(scenario) -> ControllerConfig:
     estimator = EstimatorConfig(
         camera_latency_steps=scenario.camera.latency_steps,
         actuator_latency_steps=scenario.eps.dead_time_steps + int(round(scenario.eps.tau_s / dt_s)),
+        # (a plant's offset beyond what the controller compensates, told as far as it goes)
+        steer_offset_rad=min(max(scenario.eps.angle_offset_rad, -MAX_STEER_OFFSET_RAD), MAX_STEER_OFFSET_RAD),
     )
     return replace(
         ControllerConfig(),
