@@ -72,6 +72,16 @@ def test_an_identified_run_drives_the_identification_first_and_steers_with_what_
     assert figures["identified_camera_steps"] == 12
     assert abs(figures["identified_actuator_steps"] - 7) <= 1
     assert figures["identified_yaw_gain"] > 0 and figures["max_eyL_error_m"] < 1.0
+    # the wheels' offset, as the snippet writes it: none here (the IMU's bias, 0, gives none either)
+    offset = figures["identified_offset_rad"]
+    assert abs(offset) < 0.001 and figures["learnt_offset_rad"] == offset  # compensated as configured
+
+
+def test_an_identified_run_is_told_the_wheels_offset_it_found():
+    scenario = {**LATE, "eps": {**LATE["eps"], "angle_offset_rad": 0.006}}
+    result = run_one(campaign_from_dict({"scenario": scenario, "told": "identified", "time_limit_s": 300}).runs()[0])
+    assert result["status"] == "ok", result["error"]
+    assert result["figures"]["identified_offset_rad"] == pytest.approx(0.006, abs=0.001)
 
 
 #: campaigns/robust.toml's base: the BMW loaded, a wheel 0.5 deg off, the IMU's largest bias.

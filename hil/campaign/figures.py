@@ -49,6 +49,7 @@ FIGURES: dict[str, Figure] = {
     "identified_camera_steps": Figure("float", "periods", "camera latency identified (told = identified)"),
     "identified_actuator_steps": Figure("float", "periods", "actuator latency identified (told = identified)"),
     "identified_yaw_gain": Figure("float", "", "yaw gain identified, over the configured car's (told = identified)"),
+    "identified_offset_rad": Figure("float", "rad", "steering offset identified, as configured (told = identified)"),
     # what the controller compensates at the end of the run: its online estimates, or what it was told
     "learnt_camera_steps": Figure("int", "periods", "camera latency compensated at the end"),
     "learnt_actuator_steps": Figure("int", "periods", "actuator latency (dead time plus lag) compensated at the end"),

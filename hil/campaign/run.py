@@ -63,15 +63,18 @@ def _closed_loop(spec: RunSpec) -> tuple[str, str, dict]:
 
 
 def identified_config(scenario, config, channel: str):
-    """``config`` with the latencies ``hil identify`` finds on a log of the
+    """``config`` with what ``hil identify`` finds on a log of the
     identification drive of ``scenario``'s car (its plant, vehicle, scale,
-    sensors and EPS), steered by ``config``; and the figures of that. Where
-    the drive cannot give a latency, ``config``'s stays."""
+    sensors and EPS), steered by ``config``, as its snippet writes it (the
+    latencies, the steering offset, the car at the understeer measured); and
+    the figures of that. What the drive cannot give, ``config``'s stays."""
     import tempfile
+    import tomllib
     from dataclasses import replace
     from pathlib import Path
 
-    from hil.tools.identify import identify, read_drive
+    from hil.config.settings import config_from_dict, dump_config
+    from hil.tools.identify import identify, read_drive, toml_snippet
     from hil.wire.matrix import CanMatrix
     from plant.scenario import BUILTIN
 
@@ -91,15 +94,17 @@ def identified_config(scenario, config, channel: str):
         log = Path(work) / "drive.log"
         run_pair(drive, channel, keep_series=False, log_path=log, config=config)
         result = identify(read_drive(log, CanMatrix(config.dbc)), config.vehicle, config.timing.period_ms / 1e3)
+    # What a user does with it: the snippet hil identify --out writes, over the configuration.
+    doc = tomllib.loads(dump_config(config))
+    for table, keys in tomllib.loads(toml_snippet(result, config.vehicle)).items():
+        doc.setdefault(table, {}).update(keys)
+    config = config_from_dict(doc)
     est = config.estimator
-    camera = result.camera.delay_steps if result.camera is not None else est.camera_latency_steps
-    actuator = result.actuator_latency_steps
-    actuator = actuator if actuator is not None else est.actuator_latency_steps
-    config = replace(config, estimator=replace(est, camera_latency_steps=camera, actuator_latency_steps=actuator))
     return config, {
-        "identified_camera_steps": float(camera),
-        "identified_actuator_steps": float(actuator),
+        "identified_camera_steps": float(est.camera_latency_steps),
+        "identified_actuator_steps": float(est.actuator_latency_steps),
         "identified_yaw_gain": float("nan") if result.yaw_gain is None else result.yaw_gain,
+        "identified_offset_rad": est.steer_offset_rad,
     }
 
 
