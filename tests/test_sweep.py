@@ -19,7 +19,7 @@ import pytest
 from hil.campaign.engine import cluster, distinct_runs, run_campaign
 from hil.campaign.figures import FIGURES
 from hil.campaign.spec import campaign_from_dict, load_campaign
-from hil.campaign.store import CSV_NAME, PARQUET_NAME, read_results, repair
+from hil.campaign.store import COLUMNS_NAME, CSV_NAME, PARQUET_NAME, read_results, repair
 from hil.errors import UserError
 from hil.tables import ConfigError
 
@@ -281,8 +281,24 @@ def test_resume_runs_only_what_is_missing(tmp_path):
     assert calls == [0, 1, 1, 3] and tally.skipped == 2 and tally.ran == 2
     assert sorted(read_results(tmp_path).column("axis.scenario.speed[0].speed_mps").to_pylist()) == [10, 15, 20, 25]
     other = {"run": "empty", "axes": {"scenario.seed": [1]}}
-    with pytest.raises(UserError, match="other axes or criteria"):
+    with pytest.raises(UserError, match="other axes or criteria") as err:
         run_campaign(campaign_from_dict(other), tmp_path, run=counting, resume=True, progress=False)
+    assert "only in the results: axis.scenario.speed[0].speed_mps; only in this campaign: axis.scenario.seed" in str(
+        err.value
+    )
+
+
+def test_results_of_another_version_with_other_figures_say_so_when_resumed(tmp_path):
+    campaign = campaign_from_dict({"run": "empty", "axes": {"scenario.seed": [1, 2]}})
+    run_campaign(campaign, tmp_path, progress=False)
+    columns = json.loads((tmp_path / COLUMNS_NAME).read_text())
+    older = [c for c in columns if c[0] != "peak_heading_drift_share"] + [["a_figure_since_dropped", "float"]]
+    (tmp_path / COLUMNS_NAME).write_text(json.dumps(older))
+    with pytest.raises(UserError, match="another version of hil, whose figures differ") as err:
+        run_campaign(campaign, tmp_path, resume=True, progress=False)
+    assert "only in the results: a_figure_since_dropped; only in this campaign: peak_heading_drift_share" in str(
+        err.value
+    )
 
 
 def test_a_row_cut_short_by_a_kill_is_dropped_and_parquet_catches_up_with_the_csv(tmp_path):

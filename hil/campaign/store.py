@@ -99,11 +99,8 @@ class Results:
             raise UserError(f"{self.out} already holds results: --resume to go on with them, or another --out")
         self.out.mkdir(parents=True, exist_ok=True)
         self._lock = _lock(self.out)
-        if have and _stored_columns(self.out) != self.columns:
-            raise UserError(
-                f"{self.out} holds the results of a campaign with other axes or criteria: resume only the same "
-                "campaign (axis values and criteria limits may change, axes and criterion names not), or another --out"
-            )
+        if have and (stored := _stored_columns(self.out)) != self.columns:
+            raise UserError(_other_columns(self.out, stored, self.columns))
         (self.out / COLUMNS_NAME).write_text(json.dumps(self.columns) + "\n")
         (self.out / CAMPAIGN_NAME).write_text(campaign.source)
         (self.out / ORIGIN_NAME).write_text(json.dumps({"base_dir": str(Path(campaign.base_dir).resolve())}) + "\n")
@@ -219,6 +216,30 @@ def _rejudge(out: Path, table: pa.Table, campaign: Campaign) -> pa.Table:
             writer.writerow([_csv_cell(row.get(n)) for n, _ in columns])
     os.replace(tmp, out / CSV_NAME)
     return pa.Table.from_pylist(rows, schema=table.schema)
+
+
+def _other_columns(out: Path, stored: list, columns: list) -> str:
+    """Why the results in ``out`` cannot be resumed: which columns differ, and
+    whether the campaign or the version of hil that made them does."""
+    there, here = [n for n, _ in stored], [n for n, _ in columns]
+    only_there, only_here = [n for n in there if n not in here], [n for n in here if n not in there]
+    what = (
+        "; ".join(
+            f"{side}: {', '.join(names[:6])}{' ...' if len(names) > 6 else ''}"
+            for side, names in (("only in the results", only_there), ("only in this campaign", only_here))
+            if names
+        )
+        or "the same columns in another order or of other types"
+    )
+    if all(not n.startswith(("axis.", "pass.")) for n in only_there + only_here):
+        return (
+            f"{out} holds results made by another version of hil, whose figures differ ({what}): "
+            "resume them with that version, or start this one in another --out"
+        )
+    return (
+        f"{out} holds the results of a campaign with other axes or criteria ({what}): resume only the same "
+        "campaign (axis values and criteria limits may change, axes and criterion names not), or another --out"
+    )
 
 
 def _stored_columns(out: Path) -> list[tuple[str, str]]:
