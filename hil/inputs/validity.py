@@ -119,14 +119,21 @@ class TurnWindow:
         self.turned = 0.0  #: sum of relative rate * dt over the window, rad
         self._unknown = 0.0  #: sum of half the change of the relative rate * dt, rad (see unknown)
         self.longest_gap_ns = longest_gap_ns
-        #: The IMU's yaw rates of the window and of ``before`` frames before it.
-        self.yaw_rates: deque[float] = deque(maxlen=frames + 1 + before)
+        #: The highest and lowest IMU yaw rates of the window and of ``before``
+        #: frames before it, as (frame number, rate), each falling (rising)
+        #: from its first: the first is the window's (a running max and min:
+        #: max() over the window each frame cost 11 us).
+        self._span = frames + 1 + before
+        self._frame = 0
+        self._highs: deque[tuple[int, float]] = deque()
+        self._lows: deque[tuple[int, float]] = deque()
 
     def append(self, heading: float, yaw: float, relative: float, t_ns: int) -> None:
         rows = self.rows
         if rows and self.longest_gap_ns is not None and t_ns - rows[-1][3] > self.longest_gap_ns:
             rows.clear()
-            self.yaw_rates.clear()
+            self._highs.clear()
+            self._lows.clear()
             self.turned = self._unknown = 0.0
         # Each interval's turn by the trapezoid of its two frames' rates: with
         # the rate of one end only, a step in curvature between two frames (a
@@ -141,7 +148,18 @@ class TurnWindow:
             self.turned += 0.5 * (a + relative) * (t_ns - ta) * 1e-9
             self._unknown += 0.5 * abs(relative - a) * (t_ns - ta) * 1e-9
         rows.append((heading, yaw, relative, t_ns))
-        self.yaw_rates.append(yaw)
+        self._frame += 1
+        highs, lows, frame = self._highs, self._lows, self._frame
+        while highs and highs[-1][1] <= yaw:
+            highs.pop()
+        highs.append((frame, yaw))
+        while lows and lows[-1][1] >= yaw:
+            lows.pop()
+        lows.append((frame, yaw))
+        if highs[0][0] <= frame - self._span:
+            highs.popleft()
+        if lows[0][0] <= frame - self._span:
+            lows.popleft()
 
     @property
     def full(self) -> bool:
@@ -168,7 +186,7 @@ class TurnWindow:
 
     def yaw_rate_range(self) -> float:
         """How much the IMU's yaw rate changed over the window and the frames before it, rad/s."""
-        return max(self.yaw_rates) - min(self.yaw_rates)
+        return self._highs[0][1] - self._lows[0][1]
 
 
 class Verdict(NamedTuple):
