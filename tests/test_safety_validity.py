@@ -6,9 +6,11 @@ Frames are made by the project's Codec, as a sender would."""
 import math
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hil.errors import UserError
-from hil.inputs.validity import REQUIRED, VALIDITY_BOUNDS, InputMonitor, Reason, ValidityConfig
+from hil.inputs.validity import REQUIRED, VALIDITY_BOUNDS, InputMonitor, Reason, TurnWindow, ValidityConfig
 from hil.wire import frames as F
 from hil.wire.codec import Codec, Decoded, DecodeStatus
 from hil.wire.receive import MessageMonitor
@@ -481,6 +483,20 @@ def test_a_drift_found_holds_over_a_camera_gap_until_a_full_window_judges(sender
         s.cycle(**row)
         flags.append(s.inputs.drifting)
     assert all(flags[:100]) and not flags[-1]
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from([1, 1, 1, 4]), st.floats(-1.3, 1.3)), min_size=1, max_size=300))
+def test_the_running_yaw_rate_range_is_that_of_the_window_and_the_frames_before_it(frames):
+    window = TurnWindow(10, longest_gap_ns=25 * MS, before=3)
+    kept, t = [], 0
+    for periods, yaw in frames:
+        t += periods * CYCLE
+        if periods > 2:  # longer than the gap: afresh
+            kept = []
+        window.append(0.0, yaw, 0.0, t)
+        kept = (kept + [yaw])[-14:]
+        assert window.yaw_rate_range() == max(kept) - min(kept)
 
 
 def test_a_camera_gap_longer_than_its_timeout_starts_the_window_afresh(senders):
