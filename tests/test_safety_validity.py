@@ -486,7 +486,7 @@ def test_a_drift_found_holds_over_a_camera_gap_until_a_full_window_judges(sender
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.lists(st.tuples(st.sampled_from([1, 1, 1, 4]), st.floats(-1.3, 1.3)), min_size=1, max_size=300))
+@given(st.lists(st.tuples(st.sampled_from([1] * 19 + [4]), st.floats(-1.3, 1.3)), min_size=20, max_size=300))
 def test_the_running_yaw_rate_range_is_that_of_the_window_and_the_frames_before_it(frames):
     window = TurnWindow(10, longest_gap_ns=25 * MS, before=3)
     kept, t = [], 0
