@@ -22,7 +22,11 @@ Kinds (``message`` picks the frame they act on, CAM_LANE by default):
 - ``eps_not_ready``, ``eps_fault``: the EPS reports that state and does not follow;
 - ``driver_torque``: the driver applies ``value`` Nm (default 5, within the DBC's range) at the wheel;
 - ``flood``: ``value`` random frames per period (default 200, at most 2000) on top: random
-  IDs, lengths and payloads, and our own IDs with wrong CRCs.
+  IDs, lengths and payloads, and our own IDs with wrong CRCs;
+- ``bias``: the message's first signal offset by ``value`` (required, in its unit: rad/s for
+  the IMU's yaw rate) from the fault's start, as a step: a sensor gone wrong (a gyro's bias
+  jumping with temperature, a camera knocked out of calibration), so the sender's own
+  counter, CRC and MAC stay right.
 
 Attacks, for the authenticated matrix (``dbc/hil_secoc.dbc``) and against the
 CRC-only one, where they succeed; each replaces the real sender's frames, as
@@ -35,7 +39,7 @@ an attacker who silenced it (a bus-off attack) would:
 - ``forge_flood``: ``value`` frames per period (default 20, at most 2000) on top, on the
   message's ID: random payloads with a right CRC, random freshness and MAC bits.
 
-Only these eight take a ``value``; every value is checked when the fault is made
+Only these nine take a ``value``; every value is checked when the fault is made
 (and against the CAN matrix when the plant starts), never found bad mid-run.
 """
 
@@ -55,11 +59,14 @@ from hil.wire.frames import EpsState
 KINDS = (
     "loss", "delay", "repeat", "reorder", "corrupt_crc", "counter_stuck", "counter_skip", "sensor_stuck",
     "out_of_range", "nan", "eps_not_ready", "eps_fault", "driver_torque", "flood", "spoof", "replay", "forge_flood",
+    "bias",
 )  # fmt: skip
-FRAME_KINDS = (*KINDS[:10], "spoof", "replay", "forge_flood")
+FRAME_KINDS = (*KINDS[:10], "spoof", "replay", "forge_flood", "bias")
 TARGETS = ("CAM_LANE", "IMU", "VEH_SPEED", "EPS_STATUS", "LAT_REQUEST")
 #: the kinds that take a value
-VALUE_KINDS = ("delay", "counter_skip", "out_of_range", "driver_torque", "flood", "spoof", "replay", "forge_flood")
+VALUE_KINDS = (
+    "delay", "counter_skip", "out_of_range", "driver_torque", "flood", "spoof", "replay", "forge_flood", "bias",
+)  # fmt: skip
 #: A replay from further back needs the plant to hold that much of the drive.
 MAX_REPLAY_S = 10.0
 #: A delay longer than a second is a lost message to any receiver (timeouts are
@@ -97,6 +104,8 @@ class Fault:
             raise UserError(f"fault {self.kind}: rate must be in (0, 1]")
         if self.value is not None:
             self._check_value(self.value)
+        elif self.kind == "bias":  # no offset that is right for every message's unit
+            raise UserError("fault bias: needs a value, the offset in the signal's unit (e.g. value=0.02 rad/s)")
 
     def _check_value(self, v: float) -> None:
         """What can be checked without the CAN matrix; :func:`check_against` does the rest."""
@@ -142,12 +151,12 @@ def check_against(fault: Fault, matrix) -> None:
             raise UserError(
                 f"fault driver_torque: value {fault.value:g} Nm is outside {entry.signals[i]}'s range [{lo:g}, {hi:g}]"
             )
-    elif fault.kind == "spoof":
+    elif fault.kind in ("spoof", "bias"):
         entry = matrix[fault.message]
         i = _first_number(entry)
         if abs(fault.value) > entry.maximum[i] - entry.minimum[i]:
             raise UserError(
-                f"fault spoof: an offset of {fault.value:g} is more than {entry.signals[i]}'s whole range "
+                f"fault {fault.kind}: an offset of {fault.value:g} is more than {entry.signals[i]}'s whole range "
                 f"[{entry.minimum[i]:g}, {entry.maximum[i]:g}]"
             )
     elif fault.kind == "out_of_range":
@@ -167,7 +176,7 @@ def check_against(fault: Fault, matrix) -> None:
 
 
 def _first_number(entry) -> int:
-    """The index of the message's first numeric signal: the one ``out_of_range`` and ``nan`` act on."""
+    """The index of the message's first numeric signal: the one ``out_of_range``, ``nan``, ``spoof`` and ``bias`` act on."""
     return next(i for i, field in enumerate(entry.spec.fields) if field.kind is float)
 
 
@@ -253,6 +262,8 @@ class FaultInjector:
             elif f.kind == "spoof":  # ramped in, as an attacker who stays under the plausibility checks would
                 share = min(1.0, (t_s - f.start_s) / f.duration_s)
                 record = self._spoofed(name, record, share * (1.0 if f.value is None else f.value))
+            elif f.kind == "bias":  # a step, from the sender itself: its frame stays genuine
+                record = self._spoofed(name, record, f.value)
         counter = None
         for i, f in faults:
             key = (i, name)

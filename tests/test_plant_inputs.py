@@ -134,6 +134,7 @@ def test_an_output_that_fails_after_the_run_keeps_the_others(tmp_path, capsys, m
         ("flood@1+1:value=0.5", "flood: value must be a whole number of frames"),
         ("loss@1+1:value=3", "loss takes no value"),
         ("nan@1+1:value=1", "nan takes no value"),
+        ("bias@1+1:message=IMU", "bias: needs a value, the offset in the signal's unit"),
         ("loss@1+1:rate=nan", "rate must be in"),
         ("loss@inf+1", "start must be"),
         ("loss@1+nan", "duration must be positive"),
@@ -157,6 +158,7 @@ def test_a_fault_value_that_would_crash_the_run_is_refused(spec, match):
         ("out_of_range@0+1:value=1e9", r"out_of_range: value 1e\+09 is beyond what CAM_LANE_LatOffsetLA can carry"),
         ("out_of_range@0+1:value=-5,message=VEH_SPEED", "beyond what VEH_SPEED_Speed can carry"),
         ("out_of_range@0+1:value=1", r"value 1 is inside CAM_LANE_LatOffsetLA's range \[-10, 10\]: not a fault"),
+        ("bias@0+1:value=3,message=IMU", r"bias: an offset of 3 is more than IMU_YawRate's whole range \[-1.3, 1.3\]"),
     ],
 )
 def test_a_fault_value_beyond_its_signal_is_refused_before_the_run(capsys, spec, match):

@@ -710,3 +710,27 @@ def test_plant_run_refuses_bad_keys_with_an_error(tmp_path, case):
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert "error:" in proc.stderr and "Traceback" not in proc.stderr
     assert keys.read_text().split('"')[1] not in proc.stderr
+
+
+def test_a_biased_sensor_is_its_own_sender_a_spoof_is_not(matrix, pair):
+    """The plant's ``bias`` fault is a sensor gone wrong: a step in its value,
+    sent with the sender's own key, so authentication must let it through (the
+    inputs' plausibility checks are what can find it). A ``spoof`` of the same
+    size, the attacker's, has no key."""
+    from plant.faults import Fault, FaultInjector
+
+    tx, rx = pair
+    imu = F.Imu(0.1, 1.0)
+    for kind in ("bias", "spoof"):
+        injector = FaultInjector((Fault(kind, 1.0, 2.0, "IMU", value=0.03),), tx, seed=0)
+        seen = []
+        for t_s in (0.5, 0.99, 1.0, 1.5, 2.99, 3.0):
+            (frame,) = injector.encode("IMU", imu, t_s)
+            result = rx.decode(*frame, t_ns=int(t_s * 1e9))
+            seen.append((result.status, None if result.record is None else round(result.record.yaw_rate_rps, 5)))
+        ok = DecodeStatus.OK
+        if kind == "bias":  # a step, at the fault's start, until its end
+            assert seen == [(ok, 0.1), (ok, 0.1), (ok, 0.13), (ok, 0.13), (ok, 0.13), (ok, 0.1)]
+        else:
+            assert seen[:2] == [(ok, 0.1)] * 2 and seen[2][0] is DecodeStatus.NOT_AUTHENTIC
+            assert all(status is not ok for status, _ in seen[2:5])  # then out of step: never believed
