@@ -176,7 +176,7 @@ def check_against(fault: Fault, matrix) -> None:
 
 
 def _first_number(entry) -> int:
-    """The index of the message's first numeric signal: the one ``out_of_range``, ``nan``, ``spoof`` and ``bias`` act on."""
+    """The index of the message's first numeric signal: what ``out_of_range``, ``nan``, ``spoof``, ``bias`` act on."""
     return next(i for i, field in enumerate(entry.spec.fields) if field.kind is float)
 
 
