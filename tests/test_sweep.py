@@ -473,6 +473,23 @@ def test_a_killed_campaign_resumes_to_the_results_of_an_uninterrupted_one(serial
     assert sorted(pq.read_table(out / PARQUET_NAME).column("key").to_pylist()) == sorted(r["key"] for r in serial)
 
 
+def test_a_second_local_cluster_takes_a_free_port_and_says_one_worker(tmp_path):
+    import socket
+
+    campaign = write_campaign(tmp_path / "c.toml", {"run": "empty", "axes": {"scenario.seed": [1]}})
+    with socket.socket() as held:  # another campaign's scheduler, on Dask's default port
+        held.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            held.bind(("127.0.0.1", 8787))
+            held.listen()
+        except OSError:
+            pass  # taken already: the same case
+        r = hil("sweep", str(campaign), "--out", str(tmp_path / "out"), "--workers", "1", timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "on a local cluster of 1 worker\n" in r.stdout
+    assert "already in use" not in r.stderr, r.stderr
+
+
 def test_the_command_line_runs_a_campaign_on_a_local_cluster(tmp_path):
     campaign = write_campaign(tmp_path / "c.toml", {"run": "empty", "axes": {"scenario.seed": [1, 2, 3]}})
     r = hil("sweep", str(campaign), "--out", str(tmp_path / "out"), "--workers", "2", timeout=300)

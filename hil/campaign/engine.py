@@ -313,8 +313,14 @@ def cluster(workers: int | None, scheduler: str | None):
         return
     n = workers or os.cpu_count() or 1
     with _spawned_deaf_to_ctrl_c():
+        # The scheduler serves HTTP even without a dashboard, on 8787 unless told: a
+        # free port on loopback, so that a second campaign does not warn of a clash.
         local = LocalCluster(
-            n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=logging.ERROR
+            n_workers=n,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address="127.0.0.1:0",
+            silence_logs=logging.ERROR,
         )
     with local, Client(local) as client:
         client.register_plugin(_quiet_plugin(), name="hil-quiet-runs")

@@ -85,7 +85,8 @@ def run(args: argparse.Namespace) -> int:
         _quiet_dask()
         with cluster(args.workers, args.scheduler) as client:
             _quiet_dask()
-            where = args.scheduler or f"a local cluster of {len(client.nthreads())} workers"
+            n = len(client.nthreads())
+            where = args.scheduler or f"a local cluster of {n} worker{'s' if n != 1 else ''}"
             print(f"on {where}")
             tally = run_campaign(campaign, args.out, client=client, resume=args.resume, progress=not args.no_progress)
     print(tally.line)
