@@ -335,6 +335,14 @@ def test_the_state_is_kept_and_used_only_for_the_same_configured_latencies(tmp_p
     ):
         c = fresh()
         assert why in c.restore(bad) and c.latencies == (7, 7)
+    # A state made before the offset was configured is one of offset 0.
+    before = {**state, "nominal": {k: v for k, v in state["nominal"].items() if k != "steer_offset_rad"}}
+    assert fresh().restore(before) == ""
+    for configured in (0.001, -1e-10):
+        aligned = Adaptation(AdaptationConfig(), SEDAN, DT, 7, 7, steer_offset_rad=configured)
+        assert "another configured steering offset" in aligned.restore(state)
+        assert "another configured steering offset" in aligned.restore(before)
+        assert (aligned.yaw_gain, aligned.steer_offset_rad) == (1.0, configured)
     wild = fresh()
     assert wild.restore({**state, "camera_latency_steps": 99, "yaw_gain": 50.0}) == ""
     assert wild.camera_steps == 15 and wild.yaw_gain == 2.0  # within the bounds, whatever the file says
@@ -540,13 +548,16 @@ def test_the_controller_tells_the_estimates_when_the_imu_drifts_and_logs_it_once
     seen = []
     observe = rig.ctl.adaptation.observe
     rig.ctl.adaptation.observe = lambda sample: (seen.append(sample.yaw_trusted), observe(sample))
+    inputs = rig.ctl.inputs
+    rig.run(2)  # nothing judged yet: not trusted
+    inputs.yaw_trusted = True  # what the inputs' drift check says (tests/test_safety_validity.py)
     rig.run(3)
-    rig.ctl.inputs.drifting = True  # what the inputs' drift check found (tests/test_safety_validity.py)
+    inputs.drifting, inputs.yaw_trusted = True, False
     with caplog.at_level("INFO", logger="hil"):
         rig.run(3)
-        rig.ctl.inputs.drifting = False
+        inputs.drifting, inputs.yaw_trusted = False, True
         rig.run(2)
-    assert seen == [True] * 3 + [False] * 3 + [True] * 2
+    assert seen == [False] * 2 + [True] * 3 + [False] * 3 + [True] * 2
     said = [r.getMessage() for r in caplog.records if "heading" in r.getMessage()]
     assert len(said) == 2 and "drifts off" in said[0] and "agrees" in said[1]
 

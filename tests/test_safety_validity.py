@@ -515,6 +515,51 @@ def test_a_camera_gap_longer_than_its_timeout_starts_the_window_afresh(senders):
         if not gone and k > 75:  # the camera's recovery frames passed
             verdicts.append(verdict)
     assert all(v.valid for v in verdicts)
+    assert not s.inputs.drifting  # the 0.03 rad the IMU turned unseen is no drift
+
+
+def drive(s, rates, bias):
+    """(drifting, yaw_trusted) after each of ``rates`` (rad/s, relative to a
+    straight road, with turning's wobble), the camera on time and its heading going on from where
+    the last drive left it, the IMU ``bias`` off."""
+    flags, heading, last = [], getattr(s, "heading", 0.0), getattr(s, "rate", None)
+    for k, rate in enumerate(rates):
+        rate += 0.001 * (k % 2)  # never constant: a constant yaw rate looks stuck (turning, above)
+        if last is not None:
+            heading -= 0.5 * (last + rate) * DT
+        last = rate
+        assert s.cycle(heading=round(heading, 5), yaw=rate + bias).valid
+        flags.append((s.inputs.drifting, s.inputs.yaw_trusted))
+    s.heading, s.rate = heading, last
+    return flags
+
+
+def weaving(frames, amplitude=0.1, period_frames=200):
+    """Lane changes, reverse curves: a yaw rate that is a sine of ``amplitude``."""
+    return [amplitude * math.sin(2 * math.pi * k / period_frames) for k in range(frames)]
+
+
+def test_a_turn_finds_a_drift_but_never_clears_one(senders):
+    s = senders()
+    assert drive(s, [0.05] * 101, 0.03)[-1] == (True, False)
+    # Weaving at +-0.1 rad/s: the allowance for the camera's lag (0.25 s
+    # times the 0.2 rad/s range) is 50 mrad against 14 of drift. With the
+    # bias still there the share falls under a half, and without it too:
+    # neither clears the flag, nor trusts the yaw rate.
+    for bias in (0.03, 0.0):
+        assert set(drive(s, weaving(400), bias)) == {(True, False)}, bias
+    # A quiet window (a straight road) that shows the bias gone clears it.
+    assert drive(s, [0.0] * 150, 0.0)[-1] == (False, True)
+
+
+def test_the_yaw_rate_is_trusted_only_once_a_quiet_window_judged_it_sound(senders):
+    s = senders()
+    # Weaving from the start, sound: nothing quiet enough to judge by.
+    assert set(drive(s, weaving(400), 0.0)) == {(False, False)}
+    assert drive(s, [0.0] * 150, 0.0)[-1] == (False, True)
+    # A bias of 0.01 rad/s: under the drift threshold, but 0.7 of it: not trusted.
+    flags = drive(s, [0.0] * 150, 0.01)
+    assert flags[-1] == (False, False) and 0.6 < s.inputs.peak_heading_drift_share < 0.8
 
 
 # -- the verdict ------------------------------------------------------------------------

@@ -231,6 +231,10 @@ class InputMonitor:
         #: The IMU's yaw rate drifted off the camera's heading and has not come
         #: back: not to be learnt from (see _check_drift).
         self.drifting = False
+        #: The drift check has judged the yaw rate sound, on a window quiet
+        #: enough to tell, and nothing since casts doubt: it may be learnt from.
+        self.yaw_trusted = False
+        self._judged_sound = False
 
     def on_frame(self, decoded: Decoded, t_ns: int) -> Reason | None:
         """Route one decoded frame; ``None`` if it is not an input of ours."""
@@ -331,18 +335,30 @@ class InputMonitor:
         the start, or one drifting to 0.15 over 12 s, held as well as none),
         and handing the car back would be the worse choice. What it must not
         do is teach the online estimates (an understeer learnt from a biased
-        yaw rate): ``drifting`` keeps the IMU out of them. Once found, it
-        holds until the window shows less than half the tolerance, so that a
-        bias near the threshold, which the allowance for a turn hides now and
-        then, is not believed again at each turn."""
+        yaw rate): ``yaw_trusted`` keeps the IMU out of them.
+
+        A turn widens the tolerance by its allowance for the camera's lag: a
+        lane change at 20 m/s hides a bias of 0.03 rad/s. So a window with
+        more allowance than drift (not quiet) may find a drift, never clear
+        one: once found, it holds until a quiet window shows less than half
+        the tolerance. And the yaw rate is trusted only once a quiet window
+        has judged it sound, and not while a window shows half its tolerance
+        or more, quiet or not (an adversarial review: the flag cleared in
+        every lane change, and the offset fit learnt the bias there)."""
         window = self._drift
         if not window.full:  # (after a camera gap) a drift found holds until a full window judges again
             return
+        drift = self.config.drift_rps * window.span_s
         lag = self.config.heading_lag_s * window.yaw_rate_range()
-        tolerance = self.config.drift_rps * window.span_s + window.unknown() + lag
-        share = window.unexplained() / tolerance
+        share = window.unexplained() / (drift + window.unknown() + lag)
         self.peak_heading_drift_share = max(self.peak_heading_drift_share, share)
-        self.drifting = share > 1.0 or (self.drifting and share >= 0.5)
+        quiet = lag <= drift
+        if share > 1.0:
+            self.drifting = True
+        elif quiet and share < 0.5:
+            self.drifting = False
+        self._judged_sound = self._judged_sound or (quiet and not self.drifting)
+        self.yaw_trusted = self._judged_sound and not self.drifting and share < 0.5
 
     def verdict(self, t_ns: int) -> Verdict:
         bad = []

@@ -376,7 +376,7 @@ class Controller:
                 imu.yaw_rate_rps,
                 speed.speed_mps,
                 eps.steer_angle_rad if eps is not None else 0.0,
-                not self._imu_drifting,
+                self.inputs.yaw_trusted,
             )
         )
         if self.adaptation.latencies != self.estimator.latencies:
