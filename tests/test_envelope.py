@@ -31,6 +31,7 @@ def test_the_angle_limit_follows_the_lateral_acceleration_limit_over_speed():
         # In steady state that angle gives exactly a_lat_max (Rajamani eq. 3.15).
         assert u_max / SEDAN.steer_per_accel(v) == pytest.approx(ROAD.a_lat_max_mps2)
     assert ROAD.angle_limit_at(SEDAN, 5.0) == ROAD.u_max_rad  # slow: the angle limit itself
+    assert ROAD.angle_limit_at(SEDAN, 0.0) == ROAD.u_max_rad  # a standstill (a VEH_SPEED of 0): no division by it
     speeds = [5.0 + i for i in range(36)]
     limits = [ROAD.angle_limit_at(SEDAN, v) for v in speeds]
     assert all(a >= b for a, b in zip(limits, limits[1:]))  # never looser as speed grows

@@ -297,3 +297,18 @@ def test_an_option_of_the_wrong_type_is_refused_by_the_parser(capsys, argv):
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert "plant run: error: argument" in err and "Traceback" not in err
+
+
+def test_a_speed_biased_to_a_standstill_mid_run_is_judged_not_a_crash(tmp_path, capsys):
+    # VEH_SPEED stepped down to 0 (clamped to its range) while a command is
+    # active: the plant judges that command's angle limit at a speed of 0.
+    from hil.cli.main import main as hil_main
+
+    path = scenario_file(tmp_path, "duration_s = 2\n")
+    out = tmp_path / "s.json"
+    fault = "bias@0.5+1:message=VEH_SPEED,value=-30"
+    assert hil_main(["demo", "--in-process", "--scenario", str(path), "--fault", fault, "--json", str(out)]) == 0
+    import json
+
+    (report,) = json.loads(out.read_text())["faults"]
+    assert report["kind"] == "bias" and report["detected"] and report["limit_violations"] == []

@@ -110,7 +110,7 @@ class MpcConfig:
         where that angle would ask more than ``a_lat_max_mps2`` in steady state.
         (Not positive beyond an oversteering car's critical speed, where no
         angle keeps to a lateral acceleration: :class:`SpeedSchedule` refuses it.)"""
-        if math.isinf(self.a_lat_max_mps2):
+        if math.isinf(self.a_lat_max_mps2) or speed_mps <= 0.0:  # at a standstill no angle turns the car
             return self.u_max_rad
         return min(self.u_max_rad, self.a_lat_max_mps2 * vehicle.steer_per_accel(speed_mps))
 
