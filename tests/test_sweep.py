@@ -288,6 +288,17 @@ def test_resume_runs_only_what_is_missing(tmp_path):
     )
 
 
+def test_an_axis_whose_values_changed_type_is_the_campaigns_doing_when_resumed(tmp_path):
+    run_campaign(campaign_from_dict({"run": "empty", "axes": {"scenario.seed": [1, 2]}}), tmp_path, progress=False)
+    columns = json.loads((tmp_path / COLUMNS_NAME).read_text())
+    as_float = [[n, "float" if n == "axis.scenario.seed" else t] for n, t in columns]
+    (tmp_path / COLUMNS_NAME).write_text(json.dumps(as_float))
+    again = campaign_from_dict({"run": "empty", "axes": {"scenario.seed": [1, 2]}})
+    with pytest.raises(UserError, match="other axes or criteria") as err:
+        run_campaign(again, tmp_path, run=lambda *a, **k: {}, resume=True, progress=False)
+    assert "of another type: axis.scenario.seed (float there, int here)" in str(err.value)
+
+
 def test_results_of_another_version_with_other_figures_say_so_when_resumed(tmp_path):
     campaign = campaign_from_dict({"run": "empty", "axes": {"scenario.seed": [1, 2]}})
     run_campaign(campaign, tmp_path, progress=False)

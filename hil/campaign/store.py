@@ -221,17 +221,24 @@ def _rejudge(out: Path, table: pa.Table, campaign: Campaign) -> pa.Table:
 def _other_columns(out: Path, stored: list, columns: list) -> str:
     """Why the results in ``out`` cannot be resumed: which columns differ, and
     whether the campaign or the version of hil that made them does."""
-    there, here = [n for n, _ in stored], [n for n, _ in columns]
+    there, here = dict(stored), dict(columns)
     only_there, only_here = [n for n in there if n not in here], [n for n in here if n not in there]
+    retyped = [f"{n} ({there[n]} there, {here[n]} here)" for n in there if n in here and there[n] != here[n]]
     what = (
         "; ".join(
             f"{side}: {', '.join(names[:6])}{' ...' if len(names) > 6 else ''}"
-            for side, names in (("only in the results", only_there), ("only in this campaign", only_here))
+            for side, names in (
+                ("only in the results", only_there),
+                ("only in this campaign", only_here),
+                ("of another type", retyped),
+            )
             if names
         )
-        or "the same columns in another order or of other types"
+        or "the same columns in another order"
     )
-    if all(not n.startswith(("axis.", "pass.")) for n in only_there + only_here):
+    # An axis's values of another type (20 there, 20.5 here) is the campaign's doing, not hil's.
+    changed = only_there + only_here + [n for n in there if n in here and there[n] != here[n]]
+    if all(not n.startswith(("axis.", "pass.")) for n in changed):
         return (
             f"{out} holds results made by another version of hil, whose figures differ ({what}): "
             "resume them with that version, or start this one in another --out"
