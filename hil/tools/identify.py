@@ -391,7 +391,7 @@ def identify(drive: Drive, vehicle: VehicleParams, dt_s: float) -> Identified:
 
 def toml_snippet(result: Identified, vehicle: VehicleParams) -> str:
     """``[estimator]`` (and ``[vehicle]``, when the steady fit allows) for the configuration file."""
-    lines = ["# hil identify: the car's latencies and understeer, from a log (docs: README, Identification)"]
+    lines = ["# hil identify: the car's latencies, steering offset and understeer, from a log (docs: README)"]
     est = []
     if result.camera is not None:
         est.append(f"camera_latency_steps = {result.camera.delay_steps}")
@@ -408,7 +408,14 @@ def toml_snippet(result: Identified, vehicle: VehicleParams) -> str:
     offset = result.steady.offset_rad if result.steady is not None else result.offset_rad
     if offset is not None and math.isfinite(offset):
         told = min(max(offset, -MAX_STEER_OFFSET_RAD), MAX_STEER_OFFSET_RAD)
-        note = "" if told == offset else f"  # measured {offset:.6f}: beyond what is compensated"
+        # The fits' intercept: an IMU's yaw-rate bias b reads as an offset of
+        # b (l/V + K V) at the drive's speed (an adversarial review: 0.012 rad/s,
+        # under the drift check's threshold, gave 0.00203 rad with the wheels straight).
+        note = (
+            "  # with the IMU's yaw-rate bias in it (b (l/V + K V)): check it where the bias is known"
+            if told == offset
+            else f"  # measured {offset:.6f}: beyond what is compensated"
+        )
         # to the microradian, toward zero: a bound's own value written rounded would be beyond it
         est.append(f"steer_offset_rad = {math.copysign(math.floor(abs(told) * 1e6) / 1e6, told):.6f}{note}")
     if est:
