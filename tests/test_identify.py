@@ -50,10 +50,11 @@ def test_the_drive_gives_the_plants_latencies_and_yaw_gain(drive_log):
     speed = scenario.speed[0][1]
     true_gain = YawModel(SCALE.apply(SEDAN), 0.01).steady_gain(speed) / YawModel(SEDAN, 0.01).steady_gain(speed)
     assert result.yaw_gain == pytest.approx(true_gain, rel=0.10)
-    # The offset, with the IMU's bias (0.002 rad/s) in it: l r / V = 0.00027 rad at 20 m/s.
-    bias_share = 0.002 * SEDAN.wheelbase_m / speed
-    assert result.steady.offset_rad == pytest.approx(0.005 + bias_share, abs=0.0005)
-    assert result.offset_rad == pytest.approx(0.005 + bias_share, abs=0.001)
+    # The IMU's bias (0.002 rad/s) from the camera's heading, and taken out:
+    # in the offset it would be l r / V = 0.00027 rad at 20 m/s.
+    assert result.imu_bias_rps == pytest.approx(scenario.imu.yaw_rate_bias_rps, abs=1e-4)
+    assert result.steady.offset_rad == pytest.approx(0.005, abs=0.0001)
+    assert result.offset_rad == pytest.approx(0.005, abs=0.0002)
     assert result.steady.understeer == pytest.approx(SCALE.apply(SEDAN).understeer_gradient_rad_per_mps2, abs=3e-4)
 
 
@@ -66,9 +67,9 @@ def test_hil_identify_writes_json_and_a_snippet_the_controller_loads(drive_log, 
     config = load_config(out)
     assert config.estimator.camera_latency_steps == 10
     assert abs(config.estimator.actuator_latency_steps - 8) <= 1
-    # the wheel's 0.005 rad, with the IMU bias's share (the test above), compensated from the start
-    bias_share = 0.002 * SEDAN.wheelbase_m / scenario.speed[0][1]
-    assert config.estimator.steer_offset_rad == pytest.approx(0.005 + bias_share, abs=0.0005)
+    # the wheel's 0.005 rad, the IMU's bias taken out (the test above), compensated from the start
+    assert config.estimator.steer_offset_rad == pytest.approx(0.005, abs=0.0001)
+    assert "the IMU's yaw-rate bias (+0.0020 rad/s) taken out" in out.read_text()
     # The configured car at the gradient measured, as the online estimate builds it into the model.
     measured = json.loads(js.read_text())["steady_state"]["understeer_rad_s2_per_m"]
     assert config.vehicle.understeer_gradient_rad_per_mps2 == pytest.approx(measured, abs=1e-6)
@@ -199,3 +200,30 @@ def test_an_eps_slower_than_the_controller_compensates_is_written_at_the_bound()
     far = toml_snippet(replace(result, offset_rad=0.02), SEDAN)
     assert "steer_offset_rad = 0.008726  # measured 0.020000: beyond what is compensated" in far
     assert config_from_dict(tomllib.loads(far)).estimator.steer_offset_rad == pytest.approx(math.radians(0.5), abs=1e-5)
+
+
+def test_the_imus_bias_is_its_turn_against_the_cameras_heading():
+    """Made by hand: a car weaving on a road that bends, the camera 12
+    periods late, the IMU 0.012 rad/s off (under the drift check's
+    threshold, and as an offset 0.002 rad at 20 m/s: an adversarial review)."""
+    from hil.tools.identify import Drive, imu_bias
+
+    n, late, dt, v = 6000, 12, 0.01, 20.0
+    t = np.arange(n + late) * dt
+    curvature = 0.002 * np.sin(0.1 * t)
+    relative = 0.05 * np.sin(1.3 * t)  # the car's yaw rate relative to the road
+    heading = -np.concatenate([[0.0], np.cumsum(0.5 * (relative[1:] + relative[:-1]) * dt)])
+    yaw = relative + v * curvature + 0.012
+    k = np.arange(n) + late  # row k: the IMU now, the camera of `late` periods ago
+    nothing = np.zeros(n)
+    drive = Drive(t[k], nothing, nothing > 0, nothing, yaw[k], np.full(n, v), heading[k - late], curvature[k - late])
+    assert imu_bias(drive, dt, late) == pytest.approx(0.012, abs=2e-6)
+
+
+def test_a_biased_imu_with_the_wheels_straight_gives_no_steering_offset(tmp_path):
+    scenario = replace(BUILTIN["identification"], imu=replace(BUILTIN["identification"].imu, yaw_rate_bias_rps=0.012))
+    log = tmp_path / "drive.log"
+    run_pair(scenario, "identify-bias", log_path=log, keep_series=False, config=ControllerConfig())
+    result = identify(read_drive(log, CanMatrix()), SEDAN, 0.01)
+    assert result.imu_bias_rps == pytest.approx(0.012, abs=2e-4)
+    assert abs(result.steady.offset_rad) < 1e-4 and abs(result.offset_rad) < 2e-4  # was 0.00203 with the bias in it

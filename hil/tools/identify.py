@@ -16,7 +16,7 @@ half a second): ``delta - l r / V = K_us a_y - offset`` with ``a_y = V r``
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -199,6 +199,23 @@ def camera_fit(drive: Drive, dt_s: float, forgetting: float = 1.0) -> DelayFit:
     return fit
 
 
+def imu_bias(drive: Drive, dt_s: float, camera_steps: int) -> float:
+    """The IMU's yaw-rate bias over the drive, rad/s: what it says the car
+    turned relative to the road, less what the camera's heading says (which
+    is geometry and cannot drift), over the time between. The camera's
+    heading is ``camera_steps`` late: its last frame is of the IMU's that
+    many periods before. Gaps in the camera count as periods (as in
+    :func:`camera_fit`)."""
+    n = len(drive) - camera_steps
+    # the road's turn as the camera saw it, at the IMU's (and the speed's) time
+    relative = drive.yaw_rps[:n] - drive.speed_mps[:n] * drive.curvature_1pm[camera_steps:]
+    turned = float(np.sum(0.5 * (relative[1:] + relative[:-1]))) * dt_s
+    seen = float(
+        drive.heading_rad[camera_steps] - drive.heading_rad[-1]
+    )  # e_psi falls as the car turns left of the road
+    return (turned - seen) / ((n - 1) * dt_s)
+
+
 @dataclass(frozen=True)
 class SteadyFit:
     understeer: float  #: K_us, rad s^2/m
@@ -253,6 +270,9 @@ class Identified:
     problems: tuple[str, ...]  #: why a figure could not be had
     notes: tuple[str, ...] = ()  #: what the user should know of a figure that was had
     dt_s: float = 0.01
+    #: The IMU's yaw-rate bias, from the camera's heading over the drive (None:
+    #: no camera fit), taken out of the yaw rate before the yaw and steady fits.
+    imu_bias_rps: float | None = None
 
     def _steps(self, fit: DelayEstimate | None, lag_s: float) -> int | None:
         return _total_steps(fit, lag_s, self.dt_s)
@@ -297,6 +317,7 @@ class Identified:
             "yaw_gain": self.yaw_gain,
             "yaw_gain_ci95": self.yaw_gain_ci,
             "steer_offset_rad": self.offset_rad,
+            "imu_yaw_rate_bias_rps": self.imu_bias_rps,
             "steady_state": None
             if self.steady is None
             else {
@@ -324,6 +345,12 @@ MIN_EPS_R2 = 0.95
 def identify(drive: Drive, vehicle: VehicleParams, dt_s: float) -> Identified:
     problems, notes = [], []
     steered_s = float(drive.active.sum()) * dt_s
+    cam, cam_problem = _camera(drive, dt_s)
+    # An IMU's bias would be the yaw fits' intercept, read as a steering offset
+    # (b (l/V + K V) at the drive's speed): the camera's heading measures it.
+    bias = imu_bias(drive, dt_s, cam.delay_steps) if cam is not None else None
+    if bias is not None and math.isfinite(bias):
+        drive = replace(drive, yaw_rps=drive.yaw_rps - bias)
     act_fit, act, lag_s = best_eps_fit(drive, dt_s)
     yaw_fit, yaw, yaw_lag_s = best_actuator_fit(drive, vehicle, dt_s)
     if steered_s < MIN_SECONDS:
@@ -347,22 +374,8 @@ def identify(drive: Drive, vehicle: VehicleParams, dt_s: float) -> Identified:
             "the yaw rate's, which counts the car's own dynamics against the configured vehicle's"
         )
         act = None
-    cam = camera_fit(drive, dt_s).estimate() if len(drive) > CAMERA_WINDOW + MAX_DELAY_STEPS + 2 else None
-    if cam is None or len(drive) * dt_s < MIN_SECONDS:
-        problems.append(f"the drive is {len(drive) * dt_s:.1f} s long: the camera's latency needs {MIN_SECONDS:g} s")
-        cam = None
-    elif cam.regressor_std < MIN_HEADING_STD_RAD:
-        problems.append(
-            f"the car's heading changed by {cam.regressor_std:.4f} rad over {CAMERA_WINDOW * dt_s:g} s windows (std; "
-            f"at least {MIN_HEADING_STD_RAD:g}): the camera's latency needs the car to turn"
-        )
-        cam = None
-    elif cam.r2 < MIN_R2:
-        problems.append(
-            f"the camera's heading followed the yaw rate by {100 * max(cam.r2, 0):.0f} % (at least "
-            f"{100 * MIN_R2:.0f}): a lane lost, a camera that does not see the road, or a drive off the lane"
-        )
-        cam = None
+    if cam_problem:
+        problems.append(cam_problem)
     speed = float(np.mean(drive.speed_mps[drive.active])) if drive.active.any() else float(np.mean(drive.speed_mps))
     yaw_gain = yaw_ci = offset = None
     if yaw is not None:
@@ -385,8 +398,26 @@ def identify(drive: Drive, vehicle: VehicleParams, dt_s: float) -> Identified:
         )
     return Identified(
         float(len(drive) * dt_s), steered_s, speed, act, lag_s, yaw, yaw_lag_s, cam, yaw_gain, yaw_ci, offset,
-        steady, tuple(problems), tuple(notes), dt_s,
+        steady, tuple(problems), tuple(notes), dt_s, bias,
     )  # fmt: skip
+
+
+def _camera(drive: Drive, dt_s: float) -> tuple[DelayEstimate | None, str]:
+    """The camera's latency, or why it could not be had."""
+    cam = camera_fit(drive, dt_s).estimate() if len(drive) > CAMERA_WINDOW + MAX_DELAY_STEPS + 2 else None
+    if cam is None or len(drive) * dt_s < MIN_SECONDS:
+        return None, f"the drive is {len(drive) * dt_s:.1f} s long: the camera's latency needs {MIN_SECONDS:g} s"
+    if cam.regressor_std < MIN_HEADING_STD_RAD:
+        return None, (
+            f"the car's heading changed by {cam.regressor_std:.4f} rad over {CAMERA_WINDOW * dt_s:g} s windows (std; "
+            f"at least {MIN_HEADING_STD_RAD:g}): the camera's latency needs the car to turn"
+        )
+    if cam.r2 < MIN_R2:
+        return None, (
+            f"the camera's heading followed the yaw rate by {100 * max(cam.r2, 0):.0f} % (at least "
+            f"{100 * MIN_R2:.0f}): a lane lost, a camera that does not see the road, or a drive off the lane"
+        )
+    return cam, ""
 
 
 def toml_snippet(result: Identified, vehicle: VehicleParams) -> str:
@@ -410,12 +441,14 @@ def toml_snippet(result: Identified, vehicle: VehicleParams) -> str:
         told = min(max(offset, -MAX_STEER_OFFSET_RAD), MAX_STEER_OFFSET_RAD)
         # The fits' intercept: an IMU's yaw-rate bias b reads as an offset of
         # b (l/V + K V) at the drive's speed (an adversarial review: 0.012 rad/s,
-        # under the drift check's threshold, gave 0.00203 rad with the wheels straight).
-        note = (
-            "  # with the IMU's yaw-rate bias in it (b (l/V + K V)): check it where the bias is known"
-            if told == offset
-            else f"  # measured {offset:.6f}: beyond what is compensated"
-        )
+        # under the drift check's threshold, gave 0.00203 rad with the wheels
+        # straight), unless the camera measured it (identify takes it out).
+        if told != offset:
+            note = f"  # measured {offset:.6f}: beyond what is compensated"
+        elif result.imu_bias_rps is None:
+            note = "  # with the IMU's yaw-rate bias in it (b (l/V + K V)): no camera fit to measure the bias by"
+        else:
+            note = f"  # the IMU's yaw-rate bias ({result.imu_bias_rps:+.4f} rad/s) taken out"
         # to the microradian, toward zero: a bound's own value written rounded would be beyond it
         est.append(f"steer_offset_rad = {math.copysign(math.floor(abs(told) * 1e6) / 1e6, told):.6f}{note}")
     if est:
@@ -484,7 +517,12 @@ def format_report(result: Identified, dt_s: float) -> str:
     if result.offset_rad is not None:
         lines.append(
             f"{'steering offset':<18} {math.degrees(result.offset_rad):+.3f} deg (from the yaw rate's offset; "
-            "an IMU bias adds to it)"
+            + ("an IMU bias adds to it)" if result.imu_bias_rps is None else "the IMU's bias taken out)")
+        )
+    if result.imu_bias_rps is not None:
+        lines.append(
+            f"{'IMU yaw-rate bias':<18} {result.imu_bias_rps:+.4f} rad/s (its turn against the camera's heading over "
+            "the drive; taken out of the yaw rate before the yaw and steady fits)"
         )
     if result.steady is not None:
         s = result.steady
