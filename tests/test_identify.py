@@ -70,12 +70,17 @@ def test_hil_identify_writes_json_and_a_snippet_the_controller_loads(drive_log, 
     # the wheel's 0.005 rad, the IMU's bias taken out (the test above), compensated from the start
     assert config.estimator.steer_offset_rad == pytest.approx(0.005, abs=0.0001)
     assert "the IMU's yaw-rate bias (+0.0020 rad/s) taken out" in out.read_text()
-    # The configured car at the gradient measured, as the online estimate builds it into the model.
+    # The configured car at the gradient measured, as the online estimate builds it
+    # into the model: written commented out (it diverged at 35 m/s, hil/tools/identify.py).
+    assert config.vehicle == ControllerConfig().vehicle
     measured = json.loads(js.read_text())["steady_state"]["understeer_rad_s2_per_m"]
-    assert config.vehicle.understeer_gradient_rad_per_mps2 == pytest.approx(measured, abs=1e-6)
-    assert config.vehicle.cf_n_per_rad * config.vehicle.cr_n_per_rad == pytest.approx(
-        SEDAN.cf_n_per_rad * SEDAN.cr_n_per_rad, rel=1e-4
-    )
+    lines = out.read_text().splitlines()
+    uncommented = "\n".join(x[2:] if x.startswith("# ") and ("=" in x or x == "# [vehicle]") else x for x in lines)
+    import tomllib
+
+    car = config_from_dict(tomllib.loads(uncommented)).vehicle
+    assert car.understeer_gradient_rad_per_mps2 == pytest.approx(measured, abs=1e-6)
+    assert car.cf_n_per_rad * car.cr_n_per_rad == pytest.approx(SEDAN.cf_n_per_rad * SEDAN.cr_n_per_rad, rel=1e-4)
     doc = json.loads(js.read_text())
     assert doc["camera_latency"]["steps"] == 10 and doc["problems"] == []
     assert doc["actuator_latency"]["steps"] == doc["actuator_latency_steps"]

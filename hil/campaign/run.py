@@ -66,7 +66,8 @@ def identified_config(scenario, config, channel: str):
     """``config`` with what ``hil identify`` finds on a log of the
     identification drive of ``scenario``'s car (its plant, vehicle, scale,
     sensors and EPS), steered by ``config``, as its snippet writes it (the
-    latencies, the steering offset, the car at the understeer measured); and
+    latencies and the steering offset; the car at the understeer measured
+    is written commented out, so not applied); and
     the figures of that. What the drive cannot give, ``config``'s stays."""
     import tempfile
     import tomllib

@@ -455,15 +455,24 @@ def toml_snippet(result: Identified, vehicle: VehicleParams) -> str:
         lines += ["[estimator]", *est]
     car = _vehicle_for(vehicle, result.steady.understeer) if result.steady is not None else None
     if car is not None:
+        # Commented out: the configured car at a near-neutral gradient measured
+        # on a soft-tyred BMW left the road at 35 m/s in the envelope's tightest
+        # bend (13 of 48 identified runs of campaigns/robust.toml diverged, none
+        # without this block): its angle limit halves, and the rest of the car
+        # (mass, inertia) stays the configured one's. The online estimate
+        # learns the gradient with its own checks; set it here only where
+        # `hil check --robust` and a campaign say it holds.
         lines += [
             "",
-            "[vehicle]  # the configured car at the understeer measured (as the online estimate takes it)",
-            f"mass_kg = {car.mass_kg:g}",
-            f"yaw_inertia_kgm2 = {car.yaw_inertia_kgm2:g}",
-            f"lf_m = {car.lf_m:g}",
-            f"lr_m = {car.lr_m:g}",
-            f"cf_n_per_rad = {car.cf_n_per_rad:.0f}",
-            f"cr_n_per_rad = {car.cr_n_per_rad:.0f}",
+            "# The configured car at the understeer measured, as the online estimate takes it.",
+            "# Not applied: check it first (hil check --robust, a campaign); README, Identification.",
+            "# [vehicle]",
+            f"# mass_kg = {car.mass_kg:g}",
+            f"# yaw_inertia_kgm2 = {car.yaw_inertia_kgm2:g}",
+            f"# lf_m = {car.lf_m:g}",
+            f"# lr_m = {car.lr_m:g}",
+            f"# cf_n_per_rad = {car.cf_n_per_rad:.0f}",
+            f"# cr_n_per_rad = {car.cr_n_per_rad:.0f}",
         ]
     return "\n".join(lines) + "\n"
 
