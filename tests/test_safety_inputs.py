@@ -15,6 +15,7 @@ from hil.config.settings import ControllerConfig
 from hil.inputs.validity import Reason
 from hil.runtime.service import BusLost, Service
 from hil.supervisor.controller import REASON_INTERNAL_FAULT, Controller
+from hil.supervisor.requests import HOLD_S
 from hil.wire import frames as F
 
 S = F.ControllerState
@@ -396,13 +397,14 @@ def test_a_shaped_request_is_flagged_while_its_manoeuvre_lasts():
     rig.run(30)
     rig.feed(F.LatRequest(3.5, 2.0))  # stretched to about 3.5 s at 30 m/s
     flags = []
-    for _ in range(400):
+    for _ in range(500):
         # the camera sees a car that follows its reference (else it is "off its reference", flagged too)
         follow = rig.ctl.requests.outputs(np.array([rig.t * 1e-9]), 30.0, rig.ctl.config.lookahead_m)[0, 0]
         rig.lane = F.CameraLane(follow, 0.0, 0.0, F.LaneQuality.HIGH)
         rig.step()
         flags.append(rig.codec.decode(*rig.ctl.status(100, False)).record.limited)
-    assert all(flags[:340]) and not any(flags[360:])
+    # The steer held at its limit near the end is a reason too: Limited holds HOLD_S after it.
+    assert all(flags[:340]) and not any(flags[360 + round(HOLD_S / 0.01) :])
 
 
 def test_a_car_that_does_not_follow_a_shaped_request_stays_flagged_after_it():

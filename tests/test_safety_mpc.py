@@ -158,3 +158,20 @@ def test_a_relaxed_tick_reports_the_iterations_of_both_qps(fine_model):
     np.testing.assert_allclose(sol.du, alone.du, atol=1e-9)  # the relaxation is the QP without the terminal rows
     assert sol.iterations == first + alone.iterations
     assert sol.solve_time_s > 0.0
+
+
+def test_the_foreseen_error_is_the_largest_lateral_error_of_the_plans_own_prediction(fine_model):
+    config = PAPER_CASES["A"]
+    mpc = mpc_for(fine_model, config)
+    x, u_prev, ref = tick_inputs(config.horizon, offset=0.3)
+    ref[:, 0] = 0.05  # a reference off the lane centre: the error is against it, not against 0
+    sol = mpc.solve(x, u_prev, ref, 0.02)
+    assert sol.ok
+    lifted = lift(fine_model, config.horizon)
+    y = lifted.predict(x, sol.du, u_prev, 0.02)
+    expected = np.max(np.abs(y[:, 0] - ref[:, 0]))
+    assert mpc.foreseen_error(x, u_prev, ref, sol.du, 0.02) == pytest.approx(expected, abs=1e-12)
+    assert expected > 0.2  # 0.3 m off at the start: the plan cannot close it at once
+    assert mpc.foreseen_error(x, u_prev, ref.ravel(), sol.du, 0.02) == pytest.approx(expected, abs=1e-12)
+    x[0] = math.nan
+    assert mpc.foreseen_error(x, u_prev, ref, sol.du, 0.02) == math.inf

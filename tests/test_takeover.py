@@ -5,7 +5,7 @@ import logging
 
 from hil.control.shaping import SteerLimits
 from hil.control.vehicle import SEDAN
-from hil.supervisor.requests import SATURATED_S, TRACKING_ERROR_M, LateralRequests
+from hil.supervisor.requests import HOLD_S, SATURATED_S, TRACKING_ERROR_M, LateralRequests
 from hil.tools.pairing import run_pair
 from plant.road import Segment
 from plant.scenario import BUILTIN, Scenario
@@ -31,10 +31,29 @@ def test_a_steer_at_its_limit_for_the_set_time_is_a_reason_and_a_shorter_one_is_
 
 
 def test_a_car_off_its_reference_or_a_plan_out_of_its_limits_is_a_reason():
+    assert TRACKING_ERROR_M <= 0.4  # the driver is warned before the car is 0.5 m off
     r = requests()
     assert r.following(0.0, 0.0, TRACKING_ERROR_M * 0.99, False) == ""
-    assert "1.00 m off its reference" in r.following(0.0, 0.0, -TRACKING_ERROR_M, False)
+    assert "0.40 m off its reference" in r.following(0.0, 0.0, -0.4, False)
     assert "output limits" in r.following(0.0, 0.0, 0.0, True)
+
+
+def test_a_plan_that_foresees_the_car_off_its_reference_is_a_reason_before_it_is():
+    r = requests()
+    assert r.following(0.0, 0.0, 0.1, False, TRACKING_ERROR_M * 0.99) == ""
+    assert r.following(0.0, 0.0, 0.1, False, 0.45) == "the plan foresees the car 0.45 m off its reference"
+    for no_plan in (float("inf"), float("nan")):
+        assert r.following(0.0, 0.0, 0.1, False, no_plan) == ""  # no plan judged: the error now decides
+
+
+def test_limited_stays_on_for_the_hold_after_its_reason_has_gone_and_a_new_reason_extends_it():
+    r = requests()
+    assert not r.report(0.0, "")
+    assert r.report(1.0, "the car is 0.41 m off its reference")
+    assert r.report(1.0 + HOLD_S - 0.01, "")  # 0.39 m, 0.41 m, ...: no flicker
+    assert r.report(1.5, "the plan foresees the car 0.42 m off its reference")
+    assert r.report(1.5 + HOLD_S - 0.01, "")
+    assert not r.report(1.5 + HOLD_S, "")
 
 
 def test_reported_once_per_episode(caplog):
@@ -42,7 +61,7 @@ def test_reported_once_per_episode(caplog):
     with caplog.at_level(logging.WARNING, logger="hil.supervisor.requests"):
         for k in range(10):
             assert r.report(k * 0.01, "the car is 1.20 m off its reference")
-        assert not r.report(0.1, "")
+        assert r.report(0.1, "")  # the reason gone a moment: Limited held, a new episode of it
         assert r.report(0.11, "the car is 1.30 m off its reference")
     said = [m for m in caplog.messages if m.startswith("cannot follow")]
     assert said == [f"cannot follow: the car is {e} m off its reference" for e in ("1.20", "1.30")]

@@ -391,6 +391,12 @@ class Mpc:
         self._lohi = np.vstack([qp.lo, qp.hi])
         self._h = np.empty((2, self._ng))
         self._h_l, self._h_u = self._h[0], self._h[1]
+        # The e_yL rows of the prediction, as one map of (x, u(k-1), psi_dot_d)
+        # and one of dU: what the plan foresees (:meth:`foreseen_error`).
+        lifted, e = qp.lifted, slice(0, None, N_OUTPUTS)
+        self._e_free = np.hstack([lifted.Psi[e], lifted.Gamma[e, None], lifted.Xi[e, None]])
+        self._e_du = lifted.Theta[e]
+        self._xup = np.empty(N_STATES + 2)
 
     @property
     def horizon(self) -> Horizon:
@@ -440,6 +446,20 @@ class Mpc:
             softened, slack = True, max(float(res.z[n]), 0.0)
         du = np.multiply(res.z[:n], self.qp.du_scale, out=res.z[:n])  # z is our copy: scale it in place
         return MpcSolution(status, du, float(u_prev + du[0]), iterations, run_time, relaxed, softened, slack)
+
+    def foreseen_error(
+        self, x: np.ndarray, u_prev: float, reference: np.ndarray, du: np.ndarray, psi_dot_d: float = 0.0
+    ) -> float:
+        """The largest lateral error at the look-ahead, ``|e_yL - reference|``
+        in m, that the plan ``du`` foresees at the predicted points: what the
+        limits let the car do, as the model sees it. A non-finite input gives inf."""
+        xup = self._xup
+        xup[:N_STATES] = x
+        xup[N_STATES] = u_prev
+        xup[N_STATES + 1] = psi_dot_d
+        e = self._e_free @ xup + self._e_du @ du - np.ravel(reference)[::N_OUTPUTS]
+        worst = float(np.max(np.abs(e)))
+        return worst if math.isfinite(worst) else math.inf
 
     def _solve_soft(self, c: np.ndarray, g: np.ndarray) -> QpResult:
         """The soft QP on this tick's vectors (off the common path: allocations are fine)."""

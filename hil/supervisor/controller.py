@@ -335,7 +335,8 @@ class Controller:
                 u_req = self.receding.input(sol, u_prev)
                 solved, qp_failed = sol.ok, not sol.ok
                 slack = sol.ok and sol.output_slack > SLACK_REPORTED
-                cannot_follow = self.requests.following(t_s, u_req, preview[0, 0] - x0[0], slack)
+                foreseen = op.mpc.foreseen_error(x0, u_prev, preview, sol.du, psi_dot_d) if sol.ok else math.inf
+                cannot_follow = self.requests.following(t_s, u_req, preview[0, 0] - x0[0], slack, foreseen)
                 self.stats.fallbacks += qp_failed
         if not solved:
             self.requests.not_steering()

@@ -22,9 +22,15 @@ log = logging.getLogger(__name__)
 #: more than the limits give. The paper's own lane change saturates for 1.5 s
 #: and is followed within 0.1 m (`hil paper`): that is no reason to call the driver.
 SATURATED_S = 2.0
-#: The car this far from its reference (the estimated e_yL against the next
-#: point of the preview): it is not following, whatever the reason.
-TRACKING_ERROR_M = 1.0
+#: The car this far from its reference, now (the estimated e_yL against the
+#: next point of the preview) or where the plan, within the limits, foresees
+#: it over the horizon: it is not following, whatever the reason. Below the
+#: 0.5 m a driver must be warned by, with room for what the camera's latency
+#: hides of the error now (`campaigns/robust.toml`).
+TRACKING_ERROR_M = 0.4
+#: Limited stays on this long after its last reason has gone, so that an
+#: error about the threshold does not flicker the take-over request.
+HOLD_S = 1.0
 SATURATION_SHARE = 0.999  #: |steer| at this share of the limit counts as at it
 
 
@@ -38,6 +44,7 @@ class LateralRequests:
         self._shaped_until_s = -math.inf
         self._refused = False
         self._cannot_follow = ""  #: why the plan cannot follow, while it cannot
+        self._held_until_s = -math.inf  #: Limited for a reason that has gone, until then
         self._saturated_since_s: float | None = None
         self.limited = False  #: CTRL_STATUS.Limited
 
@@ -69,10 +76,14 @@ class LateralRequests:
         """The output references at the times ``t_s`` (see :meth:`TargetFollower.outputs`)."""
         return self.target.outputs(t_s, speed_mps, lookahead_m)
 
-    def following(self, t_s: float, steer_rad: float, tracking_error_m: float, slack: bool) -> str:
+    def following(
+        self, t_s: float, steer_rad: float, tracking_error_m: float, slack: bool, foreseen_m: float = 0.0
+    ) -> str:
         """Why the car cannot follow at ``t_s`` ("" if it can): the plan leaves
         its output limits (``slack``), the steer has stayed at its limit for
-        ``SATURATED_S``, or the car is ``TRACKING_ERROR_M`` off its reference."""
+        ``SATURATED_S``, or the car is ``TRACKING_ERROR_M`` off its reference,
+        now (``tracking_error_m``) or in the plan (``foreseen_m``, the largest
+        error it foresees: non-finite is no plan to judge by)."""
         if abs(steer_rad) >= SATURATION_SHARE * self.limits.angle_rad:
             if self._saturated_since_s is None:
                 self._saturated_since_s = t_s
@@ -84,6 +95,8 @@ class LateralRequests:
             return f"the steer has been at its limit for {SATURATED_S:g} s"
         if abs(tracking_error_m) >= TRACKING_ERROR_M:
             return f"the car is {abs(tracking_error_m):.2f} m off its reference"
+        if math.isfinite(foreseen_m) and foreseen_m >= TRACKING_ERROR_M:
+            return f"the plan foresees the car {foreseen_m:.2f} m off its reference"
         return ""
 
     def not_steering(self) -> None:
@@ -93,8 +106,10 @@ class LateralRequests:
     def report(self, t_s: float, cannot_follow: str) -> bool:
         """``CTRL_STATUS.Limited`` at ``t_s``: a request refused or shaped (while
         its manoeuvre lasts), or the car cannot follow (``cannot_follow``, its
-        reason). Logged once per episode."""
-        limited = self._refused or t_s < self._shaped_until_s or bool(cannot_follow)
+        reason) or could not within the last ``HOLD_S``. Logged once per episode."""
+        if cannot_follow:
+            self._held_until_s = t_s + HOLD_S
+        limited = self._refused or t_s < self._shaped_until_s or t_s < self._held_until_s
         if cannot_follow and not self._cannot_follow:
             log.warning("cannot follow: %s", cannot_follow)
         self._cannot_follow = cannot_follow
