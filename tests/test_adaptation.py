@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 from hil.cli.main import main
 from hil.config.settings import ControllerConfig
 from hil.control.adaptation import (
+    OFFSET_BOUND_RAD,
     UNDERSTEER_STEP,
     Adaptation,
     AdaptationConfig,
@@ -232,14 +233,65 @@ def steady_drive(k, *, command=None, eps=None, yaw=None, heading=None, steering=
 def test_nothing_moves_while_not_steering_or_without_excitation():
     for make in (
         lambda k: steady_drive(k, steering=False),  # the driver steers: frozen
-        lambda k: steady_drive(k, command=lambda k: 0.002, eps=lambda k: 0.002, yaw=lambda k: 0.01,
-                               heading=lambda k: 0.0),  # a straight road held: nothing to learn from
         lambda k: steady_drive(k, speed=3.0),  # below the speeds it steers at
     ):  # fmt: skip
         a = fresh()
         feed(a, 6000, make)
         assert a.latencies == (7, 7) and not (a.camera_confident or a.actuator_confident or a.yaw_confident)
-        assert a.yaw_gain == 1.0 and a.steer_offset_rad == 0.0
+        assert a.yaw_gain == 1.0 and a.steer_offset_rad == 0.0 and a.offset_source == "configured"
+    # A straight road held: no latency or yaw gain to learn, only the offset
+    # (the wheels straight ahead; the IMU's 0.01 rad/s is a bias, not a turn).
+    a = fresh()
+    feed(a, 6000, lambda k: steady_drive(k, command=lambda k: 0.002, eps=lambda k: 0.002, yaw=lambda k: 0.01,
+                                         heading=lambda k: 0.0))  # fmt: skip
+    assert a.latencies == (7, 7) and not (a.camera_confident or a.actuator_confident or a.yaw_confident)
+    assert a.yaw_gain == 1.0 and a.steer_offset_rad == pytest.approx(-0.002) and a.offset_source == "straight"
+
+
+def straight(k, *, offset=0.004, curvature=0.0, heading=None, yaw=0.005, speed=15.0):
+    """A car held on a straight lane, its wheels straight ahead: the EPS at
+    minus the offset, the IMU biased by ``yaw``, the camera's heading noisy."""
+    noise = 0.0005 * math.sin(1.7 * k) * math.cos(0.31 * k)
+    h = (heading(k) if heading is not None else 0.01) + noise
+    return Sample(True, True, h, curvature, yaw, speed, -offset), -offset
+
+
+@pytest.mark.parametrize("speed", [5.0, 15.0, 40.0])
+def test_the_offset_is_learnt_on_a_straight_within_two_seconds_whatever_the_imu_says(speed):
+    a = fresh()
+    feed(a, 120, lambda k: straight(k, speed=speed))
+    assert a.steer_offset_rad == 0.0  # not yet: a window (0.5 s), then a second of samples
+    feed(a, 100, lambda k: straight(k, speed=speed))  # 1.5 s, and a judgement (every 0.3 s)
+    assert a.offset_source == "straight" and a.steer_offset_rad == pytest.approx(0.004, abs=2e-5)
+    assert not a.yaw_confident and a.yaw_gain == 1.0
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda k: straight(k, curvature=1e-3),  # a bend (R = 1 km): the wheels are not straight ahead
+        lambda k: straight(k, heading=lambda k: 0.02 * math.sin(0.05 * k)),  # weaving: the car turns
+        lambda k: (straight(k)[0]._replace(steering=False), -0.004),  # the driver steers
+        lambda k: (straight(k)[0]._replace(heading_rad=math.nan), -0.004),  # a forged frame: not finite
+        lambda k: (straight(k)[0]._replace(eps_angle_rad=0.004 * (-1) ** (k // 20)), -0.004),  # a steer that moves
+    ],
+    ids=["bend", "weaving", "not steering", "nan", "steer moving"],
+)
+def test_no_straight_offset_from_a_bend_a_turning_car_a_moving_steer_or_without_steering(make):
+    a = fresh()
+    feed(a, 3000, make)
+    assert a.steer_offset_rad == 0.0 and a.offset_source == "configured"
+
+
+def test_the_straight_offset_never_leaves_its_bound_and_the_yaw_fit_takes_over_once_confident():
+    a = fresh()
+    feed(a, 400, lambda k: straight(k, offset=0.05))  # an EPS at 0.05 rad on a straight: beyond any offset
+    assert a.steer_offset_rad == OFFSET_BOUND_RAD and a.rejected > 0
+    b = fresh()
+    feed(b, 400, lambda k: straight(k, offset=0.004))
+    assert b.offset_source == "straight"
+    feed(b, 6000, lambda k: steady_drive(k))  # the car turns: the yaw fit is confident, its offset is 0
+    assert b.yaw_confident and b.offset_source == "yaw" and abs(b.steer_offset_rad) < 5e-4
 
 
 def forged_eps(delay_steps: int):
@@ -364,11 +416,13 @@ def test_hil_adaptation_show_and_reset(tmp_path, capsys):
     assert main(["adaptation", "show", str(path)]) == 2
     assert "no estimates to show (none kept yet)" in capsys.readouterr().err
     a = fresh()
+    feed(a, 300, lambda k: straight(k, offset=0.004))
     a.camera_steps, a.camera_confident = 10, True
     Saver(path, a.state, interval_s=60).stop()
     assert main(["adaptation", "show", str(path)]) == 0
     out = capsys.readouterr().out
     assert "camera latency     10 periods = 100 ms  (confident)" in out and "begins from these" in out
+    assert "steering offset    +0.00400 rad  (learnt on a straight)" in out
     assert "understeer         +0.00176 rad s^2/m in the model (configured vehicle: +0.00176)" in out
     other = tmp_path / "other.toml"
     other.write_text("[estimator]\ncamera_latency_steps = 3\n")
@@ -386,7 +440,7 @@ def test_the_controller_restores_and_compensates_what_was_kept():
     a = fresh()
     a.camera_steps, a.actuator_steps = 12, 4
     assert controller.restore_adaptation(a.state()) == ""
-    assert controller.estimator.latencies == (12, 4)
+    assert controller.estimator.latencies == (12, 4) and controller.adaptation.offset_source == "kept"
 
 
 def test_periods_without_measurements_keep_the_history_in_step_and_bounded():
@@ -477,6 +531,7 @@ def test_with_an_offset_wider_than_the_angle_limit_the_ramp_out_ends_at_the_wind
     rig.ctl.adaptation.steer_offset_rad = MAX_CENTRE_RAD
 
     def step():
+        rig.ctl.adaptation.steer_offset_rad = MAX_CENTRE_RAD  # as learnt (the straight would learn it again)
         r = rig.step()
         rig.eps = F.EpsStatus(F.EpsState.ACTIVE if r.command.active else F.EpsState.READY, r.command.angle_rad, 0.0)
         return r

@@ -50,8 +50,10 @@ def run_show(args: argparse.Namespace) -> int:
     yaw_confident = "confident" if state.get("yaw_confident") else "not confident"
     print(f"{'yaw gain':<18} {state.get('yaw_gain')!r}  ({yaw_confident})")
     offset = state.get("steer_offset_rad")
+    learnt = {"straight": "  (learnt on a straight)", "yaw": "  (learnt from the yaw response)"}
+    source = learnt.get(state.get("steer_offset_from"), "")
     print(f"{'steering offset':<18} {offset!r} rad" if not isinstance(offset, float) else
-          f"{'steering offset':<18} {offset:+.5f} rad")  # fmt: skip
+          f"{'steering offset':<18} {offset:+.5f} rad{source}")  # fmt: skip
     configured = config.vehicle.understeer_gradient_rad_per_mps2
     if "understeer_rad_per_mps2" not in state:
         print(f"{'understeer':<18} not kept (the configured vehicle's, {configured:+.5f} rad s^2/m)")

@@ -48,6 +48,7 @@ import numpy as np
 from hil.control.delay_fit import (
     MIN_STEADY_SAMPLES,
     SAMPLES_PER_STEADY,
+    STEADY_MAX_SPEED_MPS,
     DelayEstimate,
     DelayFit,
     SteadyMoments,
@@ -79,6 +80,21 @@ AGREE_JUDGEMENTS = 2
 YAW_GAIN_BOUNDS = (0.5, 2.0)  #: beyond them it is another car, or a broken sensor
 OFFSET_BOUND_RAD = math.radians(1.0)  #: twice the set's largest offset
 MIN_SPEED_MPS = 5.0
+#: The straight-road offset (:class:`StraightOffset`): a lane this straight
+#: (R >= 5 km), the car's heading and the steer this steady over
+#: STRAIGHT_WINDOW_S (filtered over STRAIGHT_FILTER_S: the camera's noise),
+#: confident with STRAIGHT_MIN_S of such periods behind it (weighed) and a
+#: spread this small.
+STRAIGHT_CURVATURE_1PM = 2e-4
+STRAIGHT_WINDOW_S = 0.5
+STRAIGHT_FILTER_S = 0.1
+#: The car's turn over the window (its heading to the lane, on a straight)
+#: may ask for this much steer of the configured car (``(l / V + K_us V) r``):
+#: the error a sample may carry (2 mrad/s at 15 m/s, 7 at 35).
+STRAIGHT_TURN_STEER_RAD = 1e-3
+STRAIGHT_STEER_RAD = 5e-4  #: the steer's change over the window
+STRAIGHT_MIN_S = 1.0
+STRAIGHT_MAX_STD_RAD = 1e-3
 #: The steady fit (its moments: delay_fit.SteadyMoments) is confident with
 #: MIN_STEADY_SAMPLES behind it (weighed), this spread of lateral
 #: acceleration, and its 95 % interval this narrow.
@@ -149,6 +165,72 @@ class Estimates(NamedTuple):
     understeer_rad_per_mps2: float
 
 
+class StraightOffset:
+    """The steering offset from driving straight: on a straight lane, with
+    the car's heading to it and the steer both steady, the car does not
+    turn, so its wheels stand straight ahead whatever its tyres or load, and
+    EPS_STATUS's angle is minus the offset (less the little the configured
+    car needs for what curvature is left). The camera alone says so: an IMU's
+    bias does not enter. The yaw fit needs the car to turn (its regressor's
+    spread) and learns nothing on the straight a drive begins with; this
+    learns there, in about a second once the car holds its line. (openpilot's
+    paramsd learns its angle offset on the straight too.) Pure, one period
+    at a time."""
+
+    def __init__(self, vehicle: VehicleParams, dt_s: float, lam: float) -> None:
+        self.vehicle = vehicle
+        self.lam = lam
+        self.alpha = 1.0 - math.exp(-dt_s / STRAIGHT_FILTER_S)
+        self.window = max(int(round(STRAIGHT_WINDOW_S / dt_s)), 1)
+        self.window_s = self.window * dt_s
+        self.min_weight = STRAIGHT_MIN_S / dt_s
+        self.w = self.sx = self.sxx = 0.0
+        self.reset()
+
+    def reset(self) -> None:
+        """A gap: the filters start again (what was learnt is kept)."""
+        self._f: list[float] | None = None  #: (heading, steer) filtered
+        self._heading: list[float] = []  #: filtered, over the last window, oldest first
+        self._steer: list[float] = []
+
+    def push(self, heading_rad: float, curvature_1pm: float, angle_rad: float, speed_mps: float) -> None:
+        """One period of valid measurements, the controller steering."""
+        if not speed_mps <= STEADY_MAX_SPEED_MPS:  # a finite but absurd speed must not poison the sums
+            self.reset()
+            return
+        f = self._f
+        if f is None:
+            f = self._f = [heading_rad, angle_rad]
+        else:
+            f[0] += self.alpha * (heading_rad - f[0])
+            f[1] += self.alpha * (angle_rad - f[1])
+        heading, steer = self._heading, self._steer
+        heading.append(f[0])
+        steer.append(f[1])
+        if len(heading) <= self.window:
+            return
+        del heading[0], steer[0]
+        if abs(curvature_1pm) > STRAIGHT_CURVATURE_1PM:
+            return
+        # Steady over the whole window, not only at its ends (a weave's peaks are as far apart).
+        turn = (max(heading) - min(heading)) / self.window_s * self.vehicle.steer_per_accel(speed_mps) * speed_mps
+        if turn > STRAIGHT_TURN_STEER_RAD or max(steer) - min(steer) > STRAIGHT_STEER_RAD:
+            return
+        x = math.copysign(self.vehicle.road_angle(speed_mps, curvature_1pm), curvature_1pm) - f[1]
+        lam = self.lam
+        self.w = lam * self.w + 1.0
+        self.sx = lam * self.sx + x
+        self.sxx = lam * self.sxx + x * x
+
+    def estimate(self) -> float | None:
+        """The offset (rad), None until confident."""
+        if self.w < self.min_weight:
+            return None
+        mean = self.sx / self.w
+        var = max(self.sxx / self.w - mean * mean, 0.0)
+        return mean if math.sqrt(var) <= STRAIGHT_MAX_STD_RAD and math.isfinite(mean) else None
+
+
 class Adaptation:
     def __init__(
         self,
@@ -216,6 +298,9 @@ class Adaptation:
         self.understeer_confident = False
         self._steady = DelayFit(0, lam)  #: y = K_us a_y + c, no delay: steady
         self._moments = SteadyMoments(vehicle.wheelbase_m, dt_s)
+        self._straight = StraightOffset(vehicle, dt_s, lam)
+        #: What the offset is from: "configured", "kept" (a state file), "straight" or "yaw" (learnt).
+        self.offset_source = "configured"
         self._steady_new: list[tuple[float, float]] = []  #: (a_y, delta - l r / V) of the steady periods since
         self.camera_confident = self.actuator_confident = False
         self._eps_follows = False  #: the actuator fit says EPS_STATUS's angle is the commands', at their scale
@@ -243,6 +328,10 @@ class Adaptation:
         pending["yaw"].append((len(hist["yaw"]), s.yaw_rps if finite else 0.0, ready and s.yaw_trusted))
         self._observe_steady(s, usable and s.yaw_trusted)
         self._observe_camera(s, usable and s.camera_new)
+        if usable:
+            self._straight.push(s.heading_rad, s.curvature_1pm, s.eps_angle_rad, s.speed_mps)
+        else:
+            self._straight.reset()
 
     def _observe_steady(self, s: Sample, valid: bool) -> None:
         """A steady period for the understeer fit, if it is one: only while
@@ -299,6 +388,7 @@ class Adaptation:
 
     def _observe_nothing(self) -> None:
         self._moments.reset()
+        self._straight.reset()
         self._steered = self._filled = 0
         self._last = None
         self._cam_window.clear()
@@ -344,6 +434,13 @@ class Adaptation:
             offset = yaw.intercept / (yaw.gain * self._model.steady_gain(self._speed))
             self.steer_offset_rad = _clamp_float(offset, (-OFFSET_BOUND_RAD, OFFSET_BOUND_RAD))
             self.rejected += (self.yaw_gain != yaw.gain) + (self.steer_offset_rad != offset)
+            self.offset_source = "yaw"
+            return
+        straight = self._straight.estimate()
+        if straight is not None:  # until the yaw fit is confident: the car has not turned enough yet
+            self.steer_offset_rad = _clamp_float(straight, (-OFFSET_BOUND_RAD, OFFSET_BOUND_RAD))
+            self.rejected += self.steer_offset_rad != straight
+            self.offset_source = "straight"
 
     def _take_steady(self) -> None:
         """The steady periods since the last time into the steady fit."""
@@ -426,6 +523,7 @@ class Adaptation:
             "actuator_confident": self.actuator_confident,
             "yaw_gain": self.yaw_gain,
             "steer_offset_rad": self.steer_offset_rad,
+            "steer_offset_from": self.offset_source,
             "yaw_confident": self.yaw_confident,
             "understeer_rad_per_mps2": self.understeer,
         }
@@ -462,6 +560,7 @@ class Adaptation:
         self.actuator_steps = _clamp(act, self.actuator_range)
         self.yaw_gain = _clamp_float(gain, YAW_GAIN_BOUNDS)
         self.steer_offset_rad = _clamp_float(offset, (-OFFSET_BOUND_RAD, OFFSET_BOUND_RAD))
+        self.offset_source = "kept"
         self.understeer = _clamp_float(understeer, self.understeer_range)
         return ""
 

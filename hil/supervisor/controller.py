@@ -63,9 +63,12 @@ MIN_TICK_SHARE = 0.5
 #: the controller cannot follow (CTRL_STATUS.Limited).
 SLACK_REPORTED = 1e-3
 #: How fast the steering offset compensated follows its online estimate: 0.5
-#: deg in 4.4 s. A slow ramp is a disturbance the loop rides out; a new
-#: estimate is never a step in what the car does.
-OFFSET_RATE_RPS = 0.002
+#: deg in 0.87 s. A ramp is a disturbance the loop rides out; a new estimate
+#: is never a step in what the car does. (0.002 rad/s took 4.4 s: an offset
+#: learnt on the straight a drive begins with was still half uncompensated
+#: in the bend 3 s on, the wheels beyond the angle limit twice as often;
+#: `campaigns/robust.toml`, online, at 35 m/s no error grew by it.)
+OFFSET_RATE_RPS = 0.01
 
 
 @dataclass
