@@ -5,7 +5,7 @@ import logging
 
 from hil.control.shaping import SteerLimits
 from hil.control.vehicle import SEDAN
-from hil.supervisor.requests import HOLD_S, SATURATED_S, TRACKING_ERROR_M, LateralRequests
+from hil.supervisor.requests import FORESEEN_ERROR_M, HOLD_S, SATURATED_S, TRACKING_ERROR_M, LateralRequests
 from hil.tools.pairing import run_pair
 from plant.road import Segment
 from plant.scenario import BUILTIN, Scenario
@@ -40,8 +40,9 @@ def test_a_car_off_its_reference_or_a_plan_out_of_its_limits_is_a_reason():
 
 def test_a_plan_that_foresees_the_car_off_its_reference_is_a_reason_before_it_is():
     r = requests()
-    assert r.following(0.0, 0.0, 0.1, False, TRACKING_ERROR_M * 0.99) == ""
-    assert r.following(0.0, 0.0, 0.1, False, 0.45) == "the plan foresees the car 0.45 m off its reference"
+    assert FORESEEN_ERROR_M <= 0.5
+    assert r.following(0.0, 0.0, 0.1, False, FORESEEN_ERROR_M * 0.99) == ""
+    assert r.following(0.0, 0.0, 0.1, False, 0.5) == "the plan foresees the car 0.50 m off its reference"
     for no_plan in (float("inf"), float("nan")):
         assert r.following(0.0, 0.0, 0.1, False, no_plan) == ""  # no plan judged: the error now decides
 

@@ -22,12 +22,16 @@ log = logging.getLogger(__name__)
 #: more than the limits give. The paper's own lane change saturates for 1.5 s
 #: and is followed within 0.1 m (`hil paper`): that is no reason to call the driver.
 SATURATED_S = 2.0
-#: The car this far from its reference, now (the estimated e_yL against the
-#: next point of the preview) or where the plan, within the limits, foresees
-#: it over the horizon: it is not following, whatever the reason. Below the
-#: 0.5 m a driver must be warned by, with room for what the camera's latency
-#: hides of the error now (`campaigns/robust.toml`).
+#: The car this far from its reference now (the estimated e_yL against the
+#: next point of the preview): it is not following, whatever the reason.
+#: Below the 0.5 m a driver must be warned by, with room for what the
+#: camera's latency hides of the error (`campaigns/robust.toml`).
 TRACKING_ERROR_M = 0.4
+#: ... or where the plan, within the limits, foresees it over the horizon:
+#: the 0.5 m itself, as the warning comes a horizon ahead. (At 0.4 m a plan
+#: that foresaw it for a tick raised false alarms on runs that kept within
+#: 0.35 m: `campaigns/envelope.toml`.)
+FORESEEN_ERROR_M = 0.5
 #: Limited stays on this long after its last reason has gone, so that an
 #: error about the threshold does not flicker the take-over request.
 HOLD_S = 1.0
@@ -81,9 +85,10 @@ class LateralRequests:
     ) -> str:
         """Why the car cannot follow at ``t_s`` ("" if it can): the plan leaves
         its output limits (``slack``), the steer has stayed at its limit for
-        ``SATURATED_S``, or the car is ``TRACKING_ERROR_M`` off its reference,
-        now (``tracking_error_m``) or in the plan (``foreseen_m``, the largest
-        error it foresees: non-finite is no plan to judge by)."""
+        ``SATURATED_S``, or the car is ``TRACKING_ERROR_M`` off its reference
+        now (``tracking_error_m``), or ``FORESEEN_ERROR_M`` in the plan
+        (``foreseen_m``, the largest error it foresees: non-finite is no plan
+        to judge by)."""
         if abs(steer_rad) >= SATURATION_SHARE * self.limits.angle_rad:
             if self._saturated_since_s is None:
                 self._saturated_since_s = t_s
@@ -95,7 +100,7 @@ class LateralRequests:
             return f"the steer has been at its limit for {SATURATED_S:g} s"
         if abs(tracking_error_m) >= TRACKING_ERROR_M:
             return f"the car is {abs(tracking_error_m):.2f} m off its reference"
-        if math.isfinite(foreseen_m) and foreseen_m >= TRACKING_ERROR_M:
+        if math.isfinite(foreseen_m) and foreseen_m >= FORESEEN_ERROR_M:
             return f"the plan foresees the car {foreseen_m:.2f} m off its reference"
         return ""
 
