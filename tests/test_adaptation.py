@@ -273,9 +273,10 @@ def test_the_offset_is_learnt_on_a_straight_within_two_seconds_whatever_the_imu_
         lambda k: straight(k, heading=lambda k: 0.02 * math.sin(0.05 * k)),  # weaving: the car turns
         lambda k: (straight(k)[0]._replace(steering=False), -0.004),  # the driver steers
         lambda k: (straight(k)[0]._replace(heading_rad=math.nan), -0.004),  # a forged frame: not finite
-        lambda k: (straight(k)[0]._replace(eps_angle_rad=0.004 * (-1) ** (k // 20)), -0.004),  # a steer that moves
+        lambda k: (straight(k)[0]._replace(eps_angle_rad=0.004 * (-1) ** (k // 20)), -0.004),  # the EPS does not follow
+        lambda k: (straight(k)[0]._replace(eps_angle_rad=0.004 * (-1) ** (k // 20)), 0.004 * (-1) ** (k // 20)),
     ],
-    ids=["bend", "weaving", "not steering", "nan", "steer moving"],
+    ids=["bend", "weaving", "not steering", "nan", "eps moving", "steer moving"],
 )
 def test_no_straight_offset_from_a_bend_a_turning_car_a_moving_steer_or_without_steering(make):
     a = fresh()
@@ -283,15 +284,35 @@ def test_no_straight_offset_from_a_bend_a_turning_car_a_moving_steer_or_without_
     assert a.steer_offset_rad == 0.0 and a.offset_source == "configured"
 
 
-def test_the_straight_offset_never_leaves_its_bound_and_the_yaw_fit_takes_over_once_confident():
+def test_the_straight_offset_never_leaves_its_bound_and_outranks_the_yaw_fits_once_learnt():
     a = fresh()
     feed(a, 400, lambda k: straight(k, offset=0.05))  # an EPS at 0.05 rad on a straight: beyond any offset
     assert a.steer_offset_rad == OFFSET_BOUND_RAD and a.rejected > 0
     b = fresh()
-    feed(b, 400, lambda k: straight(k, offset=0.004))
-    assert b.offset_source == "straight"
-    feed(b, 6000, lambda k: steady_drive(k))  # the car turns: the yaw fit is confident, its offset is 0
+    feed(b, 6000, lambda k: steady_drive(k))  # no straight yet: the yaw fit's intercept (0 here)
     assert b.yaw_confident and b.offset_source == "yaw" and abs(b.steer_offset_rad) < 5e-4
+    feed(b, 400, lambda k: straight(k, offset=0.004))
+    assert b.offset_source == "straight" and b.steer_offset_rad == pytest.approx(0.004, abs=2e-5)
+    feed(b, 3000, lambda k: steady_drive(k))  # turning again: the straight's offset stands (no alternating)
+    assert b.yaw_confident and b.offset_source == "straight" and b.steer_offset_rad == pytest.approx(0.004, abs=2e-5)
+
+
+@pytest.mark.parametrize(
+    "sample",
+    [
+        lambda k: straight(k)[0]._replace(eps_angle_rad=0.002),  # the EPS reports 0.006 from the command
+        lambda k: straight(k)[0]._replace(eps_angle_rad=0.012),  # frozen at an angle not commanded
+        lambda k: straight(k)[0]._replace(yaw_rps=0.04),  # the IMU turns where the camera sees a straight lane
+    ],
+    ids=["eps biased", "eps frozen", "imu turning"],
+)
+def test_a_straight_the_eps_or_the_imu_contradicts_teaches_no_offset(sample):
+    """Found by a review: an EPS whose angle is not the command's, or a camera
+    that calls an R = 500 m bend straight, was learnt as an offset (-0.002,
+    -0.012, -0.0028 rad) within 1.5 s."""
+    a = fresh()
+    feed(a, 3000, lambda k: (sample(k), -0.004))
+    assert a.steer_offset_rad == 0.0 and a.offset_source == "configured"
 
 
 def forged_eps(delay_steps: int):
@@ -423,6 +444,11 @@ def test_hil_adaptation_show_and_reset(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "camera latency     10 periods = 100 ms  (confident)" in out and "begins from these" in out
     assert "steering offset    +0.00400 rad  (learnt on a straight)" in out
+    for bad in (["straight"], {"a": 1}, 3):  # a malformed file: shown, no origin, no traceback
+        path.write_text(json.dumps(a.state() | {"steer_offset_from": bad}))
+        assert main(["adaptation", "show", str(path)]) == 0
+        assert "steering offset    +0.00400 rad\n" in capsys.readouterr().out
+    Saver(path, a.state, interval_s=60).stop()
     assert "understeer         +0.00176 rad s^2/m in the model (configured vehicle: +0.00176)" in out
     other = tmp_path / "other.toml"
     other.write_text("[estimator]\ncamera_latency_steps = 3\n")
@@ -441,6 +467,12 @@ def test_the_controller_restores_and_compensates_what_was_kept():
     a.camera_steps, a.actuator_steps = 12, 4
     assert controller.restore_adaptation(a.state()) == ""
     assert controller.estimator.latencies == (12, 4) and controller.adaptation.offset_source == "kept"
+    feed(a, 300, lambda k: straight(k, offset=0.004))
+    assert controller.restore_adaptation(a.state()) == ""
+    assert controller.adaptation.offset_source == "straight"  # where it came from, kept with it
+    for bad in (["straight"], {"a": 1}, 3, None):
+        assert controller.restore_adaptation(a.state() | {"steer_offset_from": bad}) == ""
+        assert controller.adaptation.offset_source == "kept"
 
 
 def test_periods_without_measurements_keep_the_history_in_step_and_bounded():

@@ -57,7 +57,7 @@ def test_limited_stays_on_for_the_hold_after_its_reason_has_gone_and_a_new_reaso
     assert not r.report(1.5 + HOLD_S, "")
 
 
-def test_reported_once_per_episode(caplog):
+def test_reported_once_per_episode_of_a_reason(caplog):
     r = requests()
     with caplog.at_level(logging.WARNING, logger="hil.supervisor.requests"):
         for k in range(10):
@@ -77,7 +77,10 @@ def test_a_bend_the_limits_cannot_hold_sets_limited_and_the_papers_lane_change_d
         summary, emulator, _ = run_pair(bend, "takeover-bend")
     log = emulator.record.status_log
     first = min(k for k, (_, _, limited) in log.items() if limited)
-    assert 200 <= first <= 350, first  # the bend starts at step 200 (40 m at 20 m/s): flagged within 1.5 s
-    assert sum("cannot follow" in m for m in caplog.messages) >= 1
+    # The bend starts at step 200 (40 m at 20 m/s). The plan, at the limits,
+    # foresees the car off at once (the error now took 0.26 s to reach 0.4 m).
+    assert 200 <= first <= 203, first
+    said = [m for m in caplog.messages if m.startswith("cannot follow")]
+    assert said[0].startswith("cannot follow: the plan foresees the car"), said
     summary, _, _ = run_pair(BUILTIN["lane_change"], "takeover-paper")
     assert summary["controller"]["limited_cycles"] == 0

@@ -51,7 +51,8 @@ def run_show(args: argparse.Namespace) -> int:
     print(f"{'yaw gain':<18} {state.get('yaw_gain')!r}  ({yaw_confident})")
     offset = state.get("steer_offset_rad")
     learnt = {"straight": "  (learnt on a straight)", "yaw": "  (learnt from the yaw response)"}
-    source = learnt.get(state.get("steer_offset_from"), "")
+    source = state.get("steer_offset_from")
+    source = learnt.get(source, "") if isinstance(source, str) else ""  # a malformed file shows no origin
     print(f"{'steering offset':<18} {offset!r} rad" if not isinstance(offset, float) else
           f"{'steering offset':<18} {offset:+.5f} rad{source}")  # fmt: skip
     configured = config.vehicle.understeer_gradient_rad_per_mps2

@@ -92,7 +92,13 @@ STRAIGHT_FILTER_S = 0.1
 #: may ask for this much steer of the configured car (``(l / V + K_us V) r``):
 #: the error a sample may carry (2 mrad/s at 15 m/s, 7 at 35).
 STRAIGHT_TURN_STEER_RAD = 1e-3
-STRAIGHT_STEER_RAD = 5e-4  #: the steer's change over the window
+STRAIGHT_STEER_RAD = 5e-4  #: the command's change over the window
+#: EPS_STATUS's angle this close to the command: the EPS follows it (a frozen
+#: or biased report is not the wheels' angle to learn from).
+STRAIGHT_EPS_RAD = 1e-3
+#: The IMU's yaw rate this close to the lane's (V kappa): twice the set's
+#: largest bias. A camera that calls a bend straight is not believed.
+STRAIGHT_YAW_RPS = 0.01
 STRAIGHT_MIN_S = 1.0
 STRAIGHT_MAX_STD_RAD = 1e-3
 #: The steady fit (its moments: delay_fit.SteadyMoments) is confident with
@@ -167,15 +173,18 @@ class Estimates(NamedTuple):
 
 class StraightOffset:
     """The steering offset from driving straight: on a straight lane, with
-    the car's heading to it and the steer both steady, the car does not
+    the car's heading to it and the command both steady, the car does not
     turn, so its wheels stand straight ahead whatever its tyres or load, and
-    EPS_STATUS's angle is minus the offset (less the little the configured
-    car needs for what curvature is left). The camera alone says so: an IMU's
-    bias does not enter. The yaw fit needs the car to turn (its regressor's
-    spread) and learns nothing on the straight a drive begins with; this
-    learns there, in about a second once the car holds its line. (openpilot's
-    paramsd learns its angle offset on the straight too.) Pure, one period
-    at a time."""
+    the command is minus the offset (less the little the configured car
+    needs for what curvature is left). Believed only while EPS_STATUS's
+    angle is the command's and the IMU does not contradict the camera's
+    straight lane beyond a bias. The yaw fit needs the car to turn (its
+    regressor's spread) and learns nothing on the straight a drive begins
+    with; this learns there, in about a second once the car holds its line,
+    and is not confounded with the IMU's bias as the yaw fit's intercept is.
+    (openpilot's paramsd learns its angle offset on the straight too.) What
+    it cannot tell from an offset: a steer held against a crosswind or a
+    banked road. Pure, one period at a time."""
 
     def __init__(self, vehicle: VehicleParams, dt_s: float, lam: float) -> None:
         self.vehicle = vehicle
@@ -192,25 +201,38 @@ class StraightOffset:
         self._f: list[float] | None = None  #: (heading, steer) filtered
         self._heading: list[float] = []  #: filtered, over the last window, oldest first
         self._steer: list[float] = []
+        self._follows: list[float] = []  #: |EPS_STATUS's angle - the command|, over the window
 
-    def push(self, heading_rad: float, curvature_1pm: float, angle_rad: float, speed_mps: float) -> None:
-        """One period of valid measurements, the controller steering."""
+    def push(
+        self,
+        heading_rad: float,
+        curvature_1pm: float,
+        command_rad: float,
+        eps_rad: float,
+        yaw_rps: float,
+        speed_mps: float,
+    ) -> None:
+        """One period of valid measurements, the controller steering;
+        ``command_rad`` the last command sent."""
         if not speed_mps <= STEADY_MAX_SPEED_MPS:  # a finite but absurd speed must not poison the sums
             self.reset()
             return
         f = self._f
         if f is None:
-            f = self._f = [heading_rad, angle_rad]
+            f = self._f = [heading_rad, command_rad]
         else:
             f[0] += self.alpha * (heading_rad - f[0])
-            f[1] += self.alpha * (angle_rad - f[1])
-        heading, steer = self._heading, self._steer
+            f[1] += self.alpha * (command_rad - f[1])
+        heading, steer, follows = self._heading, self._steer, self._follows
         heading.append(f[0])
         steer.append(f[1])
+        follows.append(abs(eps_rad - command_rad))
         if len(heading) <= self.window:
             return
-        del heading[0], steer[0]
-        if abs(curvature_1pm) > STRAIGHT_CURVATURE_1PM:
+        del heading[0], steer[0], follows[0]
+        if abs(curvature_1pm) > STRAIGHT_CURVATURE_1PM or abs(yaw_rps - speed_mps * curvature_1pm) > STRAIGHT_YAW_RPS:
+            return
+        if max(follows) > STRAIGHT_EPS_RAD:
             return
         # Steady over the whole window, not only at its ends (a weave's peaks are as far apart).
         turn = (max(heading) - min(heading)) / self.window_s * self.vehicle.steer_per_accel(speed_mps) * speed_mps
@@ -328,10 +350,11 @@ class Adaptation:
         pending["yaw"].append((len(hist["yaw"]), s.yaw_rps if finite else 0.0, ready and s.yaw_trusted))
         self._observe_steady(s, usable and s.yaw_trusted)
         self._observe_camera(s, usable and s.camera_new)
+        straight = self._straight
         if usable:
-            self._straight.push(s.heading_rad, s.curvature_1pm, s.eps_angle_rad, s.speed_mps)
+            straight.push(s.heading_rad, s.curvature_1pm, self._lagged[0], s.eps_angle_rad, s.yaw_rps, s.speed_mps)
         else:
-            self._straight.reset()
+            straight.reset()
 
     def _observe_steady(self, s: Sample, valid: bool) -> None:
         """A steady period for the understeer fit, if it is one: only while
@@ -427,20 +450,21 @@ class Adaptation:
         self.actuator_steps = self._move("actuator", self.actuator_steps, target, self.actuator_range)
 
     def _judge_yaw(self) -> None:
+        """The yaw gain from the yaw fit; the offset from the straights once
+        one has been driven (the more direct: no yaw model and no IMU bias in
+        it), else from the yaw fit's intercept."""
         yaw = self._yaw.estimate()
         self.yaw_confident = _confident(yaw, MIN_YAW_STD_RPS, self.min_weight) and yaw.gain > 0
+        offset, source = self._straight.estimate(), "straight"
         if self.yaw_confident:
             self.yaw_gain = _clamp_float(yaw.gain, YAW_GAIN_BOUNDS)
-            offset = yaw.intercept / (yaw.gain * self._model.steady_gain(self._speed))
+            self.rejected += self.yaw_gain != yaw.gain
+            if offset is None:
+                offset, source = yaw.intercept / (yaw.gain * self._model.steady_gain(self._speed)), "yaw"
+        if offset is not None:
             self.steer_offset_rad = _clamp_float(offset, (-OFFSET_BOUND_RAD, OFFSET_BOUND_RAD))
-            self.rejected += (self.yaw_gain != yaw.gain) + (self.steer_offset_rad != offset)
-            self.offset_source = "yaw"
-            return
-        straight = self._straight.estimate()
-        if straight is not None:  # until the yaw fit is confident: the car has not turned enough yet
-            self.steer_offset_rad = _clamp_float(straight, (-OFFSET_BOUND_RAD, OFFSET_BOUND_RAD))
-            self.rejected += self.steer_offset_rad != straight
-            self.offset_source = "straight"
+            self.rejected += self.steer_offset_rad != offset
+            self.offset_source = source
 
     def _take_steady(self) -> None:
         """The steady periods since the last time into the steady fit."""
@@ -560,7 +584,8 @@ class Adaptation:
         self.actuator_steps = _clamp(act, self.actuator_range)
         self.yaw_gain = _clamp_float(gain, YAW_GAIN_BOUNDS)
         self.steer_offset_rad = _clamp_float(offset, (-OFFSET_BOUND_RAD, OFFSET_BOUND_RAD))
-        self.offset_source = "kept"
+        source = state.get("steer_offset_from")
+        self.offset_source = source if source in ("straight", "yaw") else "kept"  # where it came from, kept
         self.understeer = _clamp_float(understeer, self.understeer_range)
         return ""
 

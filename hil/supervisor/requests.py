@@ -111,7 +111,9 @@ class LateralRequests:
     def report(self, t_s: float, cannot_follow: str) -> bool:
         """``CTRL_STATUS.Limited`` at ``t_s``: a request refused or shaped (while
         its manoeuvre lasts), or the car cannot follow (``cannot_follow``, its
-        reason) or could not within the last ``HOLD_S``. Logged once per episode."""
+        reason) or could not within the last ``HOLD_S``, whatever the
+        controller's state since. Each episode of a reason is logged once
+        (one within a held Limited too)."""
         if cannot_follow:
             self._held_until_s = t_s + HOLD_S
         limited = self._refused or t_s < self._shaped_until_s or t_s < self._held_until_s
