@@ -391,12 +391,12 @@ class Mpc:
         self._lohi = np.vstack([qp.lo, qp.hi])
         self._h = np.empty((2, self._ng))
         self._h_l, self._h_u = self._h[0], self._h[1]
-        # The e_yL rows of the prediction, as one map of (x, u(k-1), psi_dot_d)
-        # and one of dU: what the plan foresees (:meth:`foreseen_error`).
+        # The e_yL rows of the prediction, one map of (x, u(k-1), psi_dot_d, dU):
+        # what the plan foresees (:meth:`foreseen_error`), in one product.
         lifted, e = qp.lifted, slice(0, None, N_OUTPUTS)
-        self._e_free = np.hstack([lifted.Psi[e], lifted.Gamma[e, None], lifted.Xi[e, None]])
-        self._e_du = lifted.Theta[e]
-        self._xup = np.empty(N_STATES + 2)
+        self._e_map = np.hstack([lifted.Psi[e], lifted.Gamma[e, None], lifted.Xi[e, None], lifted.Theta[e]])
+        self._e_in = np.empty(self._e_map.shape[1])
+        self._e = np.empty(self._e_map.shape[0])
 
     @property
     def horizon(self) -> Horizon:
@@ -453,12 +453,14 @@ class Mpc:
         """The largest lateral error at the look-ahead, ``|e_yL - reference|``
         in m, that the plan ``du`` foresees at the predicted points: what the
         limits let the car do, as the model sees it. A non-finite input gives inf."""
-        xup = self._xup
-        xup[:N_STATES] = x
-        xup[N_STATES] = u_prev
-        xup[N_STATES + 1] = psi_dot_d
-        e = self._e_free @ xup + self._e_du @ du - np.ravel(reference)[::N_OUTPUTS]
-        worst = float(np.max(np.abs(e)))
+        v = self._e_in
+        v[:N_STATES] = x
+        v[N_STATES] = u_prev
+        v[N_STATES + 1] = psi_dot_d
+        v[N_STATES + 2 :] = du
+        e = np.matmul(self._e_map, v, out=self._e)
+        e -= np.ravel(reference)[::N_OUTPUTS]
+        worst = float(np.abs(e, out=e).max())
         return worst if math.isfinite(worst) else math.inf
 
     def _solve_soft(self, c: np.ndarray, g: np.ndarray) -> QpResult:
