@@ -203,10 +203,12 @@ def test_the_offset_compensated_moves_at_its_rate_and_never_beyond_the_window():
             controller._follow_offset()
             assert abs(controller.offset_rad - before) <= step + 1e-15
             assert abs(controller.offset_rad) <= MAX_CENTRE_RAD
-            assert controller.output.centre == -controller.offset_rad
+            # The limit's window is about the estimate at once, within its bound.
+            window = -math.copysign(MAX_CENTRE_RAD, target) if math.isfinite(target) else MAX_CENTRE_RAD
+            assert controller.output.centre == window
         # NaN holds it where the last estimate left it.
         expected = math.copysign(MAX_CENTRE_RAD, target) if math.isfinite(target) else -MAX_CENTRE_RAD
-        assert controller.offset_rad == expected
+        assert controller.offset_rad == expected and controller.output.centre == -expected
     off = Controller(replace(ControllerConfig(), adaptation=AdaptationConfig(enabled=False)))
     off.adaptation.steer_offset_rad = 0.005
     for k in range(100):
@@ -626,7 +628,9 @@ def test_a_drifting_yaw_rate_teaches_no_yaw_gain_offset_or_understeer_but_the_ac
     drive_car(a, SEDAN.scaled(1.3, 0.7), 20.0, 6000, yaw_trusted=False)
     assert not (a.understeer_confident or a.yaw_confident)
     assert a.understeer == SEDAN.understeer_gradient_rad_per_mps2
-    assert (a.yaw_gain, a.steer_offset_rad) == (1.0, 0.0)
+    assert a.yaw_gain == 1.0
+    # What offset there is comes from the straight moments (no IMU in it): the car's own, 0.
+    assert a.offset_source in ("configured", "straight") and abs(a.steer_offset_rad) < 1e-6
     assert a.actuator_confident
 
 

@@ -99,7 +99,7 @@ STRAIGHT_EPS_RAD = 1e-3
 #: The IMU's yaw rate this close to the lane's (V kappa): twice the set's
 #: largest bias. A camera that calls a bend straight is not believed.
 STRAIGHT_YAW_RPS = 0.01
-STRAIGHT_MIN_S = 1.0
+STRAIGHT_MIN_S = 0.5
 STRAIGHT_MAX_STD_RAD = 1e-3
 #: The steady fit (its moments: delay_fit.SteadyMoments) is confident with
 #: MIN_STEADY_SAMPLES behind it (weighed), this spread of lateral

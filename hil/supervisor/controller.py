@@ -398,15 +398,19 @@ class Controller:
         return min(max(0.0, centre - u_max), centre + u_max)
 
     def _follow_offset(self) -> None:
-        """The offset compensated, a step toward the estimate, as far as the
-        output's window lets the straight-ahead command go
-        (:data:`hil.supervisor.output.MAX_CENTRE_RAD`); a non-finite estimate
-        holds it where it is."""
+        """The angle limit's window about the wheels' straight ahead as the
+        estimate has it, at once: the limit is on the wheels, and the window
+        moving only moves the command at the rate limit (output.py). The
+        offset the MPC's frame compensates follows it a step a period, a
+        ramp the loop rides out. Both as far as the output's window lets the
+        straight-ahead command go (:data:`hil.supervisor.output.MAX_CENTRE_RAD`);
+        a non-finite estimate holds them where they are."""
         estimate = self.adaptation.steer_offset_rad
         if math.isfinite(estimate):
             step = self._offset_step
-            self.output.centre = -min(max(estimate, self.offset_rad - step), self.offset_rad + step)
-            self.offset_rad = -self.output.centre
+            self.output.centre = -estimate  # clamped to the window
+            target = -self.output.centre
+            self.offset_rad = min(max(target, self.offset_rad - step), self.offset_rad + step)
 
     def _follow_understeer(self, speed_mps: float) -> None:
         """The schedule's model follows the understeer gradient the online
