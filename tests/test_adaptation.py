@@ -203,12 +203,10 @@ def test_the_offset_compensated_moves_at_its_rate_and_never_beyond_the_window():
             controller._follow_offset()
             assert abs(controller.offset_rad - before) <= step + 1e-15
             assert abs(controller.offset_rad) <= MAX_CENTRE_RAD
-            # The limit's window is about the estimate at once, within its bound.
-            window = -math.copysign(MAX_CENTRE_RAD, target) if math.isfinite(target) else MAX_CENTRE_RAD
-            assert controller.output.centre == window
+            assert controller.output.centre == -controller.offset_rad  # the window moves with it, never ahead
         # NaN holds it where the last estimate left it.
         expected = math.copysign(MAX_CENTRE_RAD, target) if math.isfinite(target) else -MAX_CENTRE_RAD
-        assert controller.offset_rad == expected and controller.output.centre == -expected
+        assert controller.offset_rad == expected
     off = Controller(replace(ControllerConfig(), adaptation=AdaptationConfig(enabled=False)))
     off.adaptation.steer_offset_rad = 0.005
     for k in range(100):
@@ -261,9 +259,9 @@ def straight(k, *, offset=0.004, curvature=0.0, heading=None, yaw=0.005, speed=1
 @pytest.mark.parametrize("speed", [5.0, 15.0, 40.0])
 def test_the_offset_is_learnt_on_a_straight_within_two_seconds_whatever_the_imu_says(speed):
     a = fresh()
-    feed(a, 120, lambda k: straight(k, speed=speed))
-    assert a.steer_offset_rad == 0.0  # not yet: a window (0.5 s), then a second of samples
-    feed(a, 100, lambda k: straight(k, speed=speed))  # 1.5 s, and a judgement (every 0.3 s)
+    feed(a, 90, lambda k: straight(k, speed=speed))
+    assert a.steer_offset_rad == 0.0  # not yet: a window (0.5 s), then half a second of samples
+    feed(a, 100, lambda k: straight(k, speed=speed))  # 1.9 s, and a judgement (every 0.3 s)
     assert a.offset_source == "straight" and a.steer_offset_rad == pytest.approx(0.004, abs=2e-5)
     assert not a.yaw_confident and a.yaw_gain == 1.0
 
@@ -297,6 +295,24 @@ def test_the_straight_offset_never_leaves_its_bound_and_outranks_the_yaw_fits_on
     assert b.offset_source == "straight" and b.steer_offset_rad == pytest.approx(0.004, abs=2e-5)
     feed(b, 3000, lambda k: steady_drive(k))  # turning again: the straight's offset stands (no alternating)
     assert b.yaw_confident and b.offset_source == "straight" and b.steer_offset_rad == pytest.approx(0.004, abs=2e-5)
+
+
+def test_a_straight_ahead_that_changes_is_learnt_anew_and_the_old_offset_held_meanwhile():
+    """Found by a review: with the samples of two offsets in its sums the
+    straight was not confident for about 22 s, and the yaw fit's offset
+    (with the IMU's bias in it) stepped in; now the last confident one is
+    held, and the sums start again once the samples disagree for 0.5 s."""
+    a = fresh()
+    feed(a, 200, lambda k: straight(k, offset=0.004))
+    assert a.offset_source == "straight" and a.steer_offset_rad == pytest.approx(0.004, abs=2e-5)
+    seen = []
+    for k in range(300):
+        sample, command = straight(k, offset=0.0)
+        a.observe(sample)
+        a.commanded(command, sample.speed_mps)
+        seen.append(a.steer_offset_rad)
+    assert all(v == pytest.approx(0.004, abs=2e-5) or abs(v) < 2e-5 for v in seen)  # the old one, then the new
+    assert a.offset_source == "straight" and abs(a.steer_offset_rad) < 2e-5
 
 
 @pytest.mark.parametrize(
@@ -815,3 +831,44 @@ def test_an_absurd_speed_does_not_poison_the_steady_fit():
         a.commanded(0.0, 20.0)
     drive_car(a, SEDAN.scaled(1.3, 0.7), 20.0, 6000)
     assert a.understeer_confident
+
+
+def test_a_new_estimate_moves_the_command_no_faster_than_the_offset_rate():
+    """Found by a review of d95debd: a window that jumped to a new estimate
+    moved the command at the output's full rate (10.7 mrad in 60 ms) and left
+    the MPC's own box behind it (soft QPs, the plan overridden unreported).
+    The BMW at 36 m/s on a straight, the estimate forged from one bound to
+    the other."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from road_rig import RoadRig
+
+    from hil.control.vehicle import PRESETS
+    from hil.supervisor.controller import OFFSET_RATE_RPS
+    from hil.supervisor.output import MAX_CENTRE_RAD
+    from hil.wire import frames as F
+
+    rig = RoadRig(replace(ControllerConfig(), vehicle=PRESETS["bmw_320i"]))
+    rig.speed, rig.lane = 36.0, F.CameraLane(0.0, 0.0, 0.0, F.LaneQuality.HIGH)
+    estimate = [MAX_CENTRE_RAD]
+
+    def step():
+        rig.ctl.adaptation.steer_offset_rad = estimate[0]
+        r = rig.step()
+        rig.eps = F.EpsStatus(F.EpsState.ACTIVE if r.command.active else F.EpsState.READY, r.command.angle_rad, 0.0)
+        return r
+
+    for _ in range(800):
+        step()
+    assert rig.ctl.output.last.active
+    before = rig.ctl.output.last.angle_rad
+    estimate[0] = -MAX_CENTRE_RAD
+    for k in range(1, 31):
+        r = step()
+        assert abs(r.command.angle_rad - before) <= OFFSET_RATE_RPS * DT * k + 2e-4, (
+            k
+        )  # the ramp, and what the MPC adds
+        assert rig.ctl.output.centre == -rig.ctl.offset_rad
+        assert not rig.ctl.stats.fallbacks

@@ -101,6 +101,10 @@ STRAIGHT_EPS_RAD = 1e-3
 STRAIGHT_YAW_RPS = 0.01
 STRAIGHT_MIN_S = 0.5
 STRAIGHT_MAX_STD_RAD = 1e-3
+#: Samples this far from the offset held, for STRAIGHT_MIN_S in a row: the
+#: straight-ahead has changed (a new wheel alignment, another road's camber);
+#: the sums start again, the offset held until the new one is confident.
+STRAIGHT_CHANGE_RAD = 2e-3
 #: The steady fit (its moments: delay_fit.SteadyMoments) is confident with
 #: MIN_STEADY_SAMPLES behind it (weighed), this spread of lateral
 #: acceleration, and its 95 % interval this narrow.
@@ -194,6 +198,9 @@ class StraightOffset:
         self.window_s = self.window * dt_s
         self.min_weight = STRAIGHT_MIN_S / dt_s
         self.w = self.sx = self.sxx = 0.0
+        self.held: float | None = None  #: the last confident estimate
+        self._disagree = 0  #: samples in a row far from it
+        self._relearning = False  #: the sums started again: no comparing with the held one until confident
         self.reset()
 
     def reset(self) -> None:
@@ -246,18 +253,28 @@ class StraightOffset:
         if self._run <= self.window:
             return
         x = math.copysign(self.vehicle.road_angle(speed_mps, curvature_1pm), curvature_1pm) - f[1]
+        if self.held is not None and not self._relearning and abs(x - self.held) > STRAIGHT_CHANGE_RAD:
+            self._disagree += 1
+            if self._disagree >= self.min_weight:
+                self.w = self.sx = self.sxx = 0.0
+                self._disagree, self._relearning = 0, True
+        else:
+            self._disagree = 0
         lam = self.lam
         self.w = lam * self.w + 1.0
         self.sx = lam * self.sx + x
         self.sxx = lam * self.sxx + x * x
 
     def estimate(self) -> float | None:
-        """The offset (rad), None until confident."""
-        if self.w < self.min_weight:
-            return None
-        mean = self.sx / self.w
-        var = max(self.sxx / self.w - mean * mean, 0.0)
-        return mean if math.sqrt(var) <= STRAIGHT_MAX_STD_RAD and math.isfinite(mean) else None
+        """The offset (rad): the last confident one, None until there is one.
+        Held while the samples disagree, so that it never falls back on the
+        yaw fit's (which has the IMU's bias in it)."""
+        if self.w >= self.min_weight:
+            mean = self.sx / self.w
+            var = max(self.sxx / self.w - mean * mean, 0.0)
+            if math.sqrt(var) <= STRAIGHT_MAX_STD_RAD and math.isfinite(mean):
+                self.held, self._relearning = mean, False
+        return self.held
 
 
 class Adaptation:

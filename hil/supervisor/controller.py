@@ -398,19 +398,18 @@ class Controller:
         return min(max(0.0, centre - u_max), centre + u_max)
 
     def _follow_offset(self) -> None:
-        """The angle limit's window about the wheels' straight ahead as the
-        estimate has it, at once: the limit is on the wheels, and the window
-        moving only moves the command at the rate limit (output.py). The
-        offset the MPC's frame compensates follows it a step a period, a
-        ramp the loop rides out. Both as far as the output's window lets the
-        straight-ahead command go (:data:`hil.supervisor.output.MAX_CENTRE_RAD`);
-        a non-finite estimate holds them where they are."""
+        """The offset compensated, a step toward the estimate, as far as the
+        output's window lets the straight-ahead command go
+        (:data:`hil.supervisor.output.MAX_CENTRE_RAD`); a non-finite estimate
+        holds it where it is. The window moves with it, never ahead: a window
+        that jumped to a new estimate would move the command at the output's
+        full rate (2 mrad a period) and leave the MPC's own box behind it
+        (an adversarial review of d95debd)."""
         estimate = self.adaptation.steer_offset_rad
         if math.isfinite(estimate):
             step = self._offset_step
-            self.output.centre = -estimate  # clamped to the window
-            target = -self.output.centre
-            self.offset_rad = min(max(target, self.offset_rad - step), self.offset_rad + step)
+            self.output.centre = -min(max(estimate, self.offset_rad - step), self.offset_rad + step)
+            self.offset_rad = -self.output.centre
 
     def _follow_understeer(self, speed_mps: float) -> None:
         """The schedule's model follows the understeer gradient the online
