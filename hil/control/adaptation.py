@@ -39,6 +39,7 @@ Pure: samples in, latencies out; the shell persists :meth:`Adaptation.state`.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
@@ -206,8 +207,10 @@ class StraightOffset:
     def reset(self) -> None:
         """A gap: the filters start again (what was learnt is kept)."""
         self._f: list[float] | None = None  #: (heading, command) filtered
-        self._ref: tuple[float, float] | None = None  #: the filtered values where this steady run began
-        self._run = 0  #: periods of it
+        w = self.window
+        self._heading: deque[float] = deque(maxlen=w)  #: filtered, over the last window
+        self._steer: deque[float] = deque(maxlen=w)
+        self._follows: deque[float] = deque(maxlen=w)  #: |EPS_STATUS's angle - the command|
 
     def push(
         self,
@@ -219,11 +222,13 @@ class StraightOffset:
         speed_mps: float,
     ) -> None:
         """One period of valid measurements, the controller steering;
-        ``command_rad`` the last command sent. A sample once the lane has been
-        straight, the EPS at the command and the filtered heading and command
-        within half their tolerance of where the run began for a window (so
-        their spread over it within the tolerance, a weave's too): a few
-        comparisons a period."""
+        ``command_rad`` the last command sent. A sample while the lane is
+        straight and, over the last window, the EPS at the command and the
+        filtered heading and command within their tolerance (over the whole
+        window: a weave's peaks are as far apart as its ends). A sliding
+        window, not a run from a start: a run judged against where it began
+        (203e4e3) took none of a car still settling at 15 m/s, and left the
+        offset unlearnt on the first straight."""
         if not speed_mps <= STEADY_MAX_SPEED_MPS:  # a finite but absurd speed must not poison the sums
             self.reset()
             return
@@ -233,24 +238,19 @@ class StraightOffset:
         else:
             f[0] += self.alpha * (heading_rad - f[0])
             f[1] += self.alpha * (command_rad - f[1])
-        straight = (
-            abs(curvature_1pm) <= STRAIGHT_CURVATURE_1PM
-            and abs(yaw_rps - speed_mps * curvature_1pm) <= STRAIGHT_YAW_RPS
-            and abs(eps_rad - command_rad) <= STRAIGHT_EPS_RAD
-        )
-        # The heading's change over the window that asks STRAIGHT_TURN_STEER_RAD of steer: (l / V + K_us V) r.
-        heading_tol = STRAIGHT_TURN_STEER_RAD * self.window_s / (self.vehicle.steer_per_accel(speed_mps) * speed_mps)
-        ref = self._ref
-        if (
-            not straight
-            or ref is None
-            or abs(f[0] - ref[0]) > 0.5 * heading_tol
-            or abs(f[1] - ref[1]) > 0.5 * STRAIGHT_STEER_RAD
-        ):
-            self._ref, self._run = ((f[0], f[1]), 1) if straight else (None, 0)
+        heading, steer, follows = self._heading, self._steer, self._follows
+        heading.append(f[0])
+        steer.append(f[1])
+        follows.append(abs(eps_rad - command_rad))
+        if len(heading) < self.window:
             return
-        self._run += 1
-        if self._run <= self.window:
+        if abs(curvature_1pm) > STRAIGHT_CURVATURE_1PM or abs(yaw_rps - speed_mps * curvature_1pm) > STRAIGHT_YAW_RPS:
+            return
+        if max(follows) > STRAIGHT_EPS_RAD or max(steer) - min(steer) > STRAIGHT_STEER_RAD:
+            return
+        # The heading's change over the window asks (l / V + K_us V) r of steer.
+        turn = (max(heading) - min(heading)) / self.window_s * self.vehicle.steer_per_accel(speed_mps) * speed_mps
+        if turn > STRAIGHT_TURN_STEER_RAD:
             return
         x = math.copysign(self.vehicle.road_angle(speed_mps, curvature_1pm), curvature_1pm) - f[1]
         if self.held is not None and not self._relearning and abs(x - self.held) > STRAIGHT_CHANGE_RAD:
