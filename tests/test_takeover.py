@@ -69,6 +69,8 @@ def test_reported_once_per_episode_of_a_reason(caplog):
 
 
 def test_a_bend_the_limits_cannot_hold_sets_limited_and_the_papers_lane_change_does_not(caplog):
+    """Told the plant's truth (run_pair's default): the easy case, on purpose
+    here, so that the flag is the only thing under test."""
     # R = 100 m at 20 m/s needs about 0.03 rad of steer; the paper's limit is 0.007.
     bend = Scenario(
         "tight_bend", duration_s=6.0, road=(Segment(40.0, 0.0), Segment(2000.0, 0.01)), speed=((0.0, 20.0),)
