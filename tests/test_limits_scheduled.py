@@ -16,6 +16,7 @@ from rig import Rig
 from road_rig import RoadRig
 
 from hil.config.settings import ControllerConfig, config_from_dict
+from hil.control.envelope import tightest_curvature
 from hil.control.presets import PAPER_CASES, ROAD
 from hil.control.reference import TargetFollower
 from hil.supervisor.controller import Controller
@@ -175,3 +176,86 @@ def test_the_plant_judges_the_angle_limit_on_the_wheels_about_straight_ahead():
     plain.watch_limits(lambda speed: 0.01, 1.0, 1e-6)
     plain.command(0, SteerCommand(-0.014, True), 0, 20.0)
     assert plain.limit_violations == 1
+
+
+# -- the limit at the speed driven, rate-feasible (issue 22) --------------------
+
+SPEEDS_FINE = np.arange(0.0, 45.0, 0.01)
+
+
+def test_the_feasible_limit_is_never_above_the_stated_one_and_never_falls_faster_than_the_rate():
+    mpc, vehicle = ROAD, ControllerConfig().vehicle
+    stated = np.array([mpc.angle_limit_at(vehicle, v) for v in SPEEDS_FINE])
+    feasible = np.array([mpc.feasible_limit_at(vehicle, v) for v in SPEEDS_FINE])
+    assert (feasible <= stated + 1e-15).all()
+    # per m/s, no more than the rate limit follows at the largest acceleration
+    c = mpc.rate_max_rps / mpc.accel_max_mps2
+    assert (np.diff(feasible) >= -c * np.diff(SPEEDS_FINE) - 1e-12).all()
+    # the tightest such: the brute-force min over the speeds ahead
+    ahead = np.minimum.accumulate((stated + c * SPEEDS_FINE)[::-1])[::-1] - c * SPEEDS_FINE
+    assert np.allclose(feasible, np.minimum(stated, ahead), atol=2e-5)
+    # It leaves the envelope's tightest bend its steady angle, with margin, at every speed.
+    bends = SPEEDS_FINE[SPEEDS_FINE >= 5.0]
+    steady = np.array([vehicle.road_angle(v, tightest_curvature(v)) for v in bends])
+    framed = np.array([mpc.feasible_limit_at(vehicle, v, 0.02) for v in bends])
+    assert (steady <= 0.95 * framed).all()
+
+
+@pytest.mark.parametrize("speed", [6.3, 8.0, 9.6, 10.0, 10.37, 12.5, 15.5, 27.3, 40.0])
+def test_the_angle_limit_is_the_stated_one_at_the_speed_driven_not_its_cells(speed):
+    # 3.5 m/s^2 at that very speed: each cell's MPC was built with its fastest
+    # speed's (3.17 at 10 m/s). Below 10 m/s a little less, where the stated
+    # one falls by more than a rate step between two speed frames.
+    rig = RoadRig()
+    rig.speed = speed
+    rig.lane = F.CameraLane(0.0, 0.0, 0.0, F.LaneQuality.HIGH)
+    for _ in range(30):
+        rig.step()
+    mpc, vehicle = rig.config.mpc, rig.config.vehicle
+    stated = mpc.a_lat_max_mps2 * vehicle.steer_per_accel(speed)
+    frame_s = rig.ctl.matrix["VEH_SPEED"].cycle_ns * 1e-9
+    used = mpc.feasible_limit_at(vehicle, speed, frame_s)
+    assert used <= stated
+    if speed >= 10.0:
+        assert used == pytest.approx(stated, rel=1e-12)
+    else:
+        assert used >= 0.9 * stated
+    assert rig.ctl.output.u_max == pytest.approx(used, rel=1e-12)
+    assert rig.ctl.schedule.at(speed).mpc.u_max_rad == pytest.approx(used, rel=1e-12)
+
+
+def test_the_mpc_box_follows_the_limit_set_and_its_plan_keeps_to_it():
+    rig = RoadRig()
+    mpc = rig.ctl.schedule.at(10.0).mpc
+    x0 = np.array([3.0, 0.0, 0.0, 0.0])  # far off: the plan saturates
+    reference = np.zeros((mpc.horizon.n_points, 3))
+    for limit in (0.05, 0.1, 0.12):
+        mpc.set_angle_limit(limit)
+        u_prev = limit - 0.001
+        sol = mpc.solve(x0, u_prev, reference)
+        assert sol.ok
+        plan = u_prev + np.cumsum(sol.du)
+        assert plan.max() <= limit + 1e-6 and plan.max() >= limit - 2e-3
+
+
+def test_a_car_gaining_speed_in_a_bend_is_never_sent_an_angle_beyond_the_stated_limit():
+    # R = 20 m held at 5 m/s, then 5 to 12 m/s at the largest acceleration: the
+    # bend asks more than any limit from 6 m/s, so the wheel stays at the limit
+    # while it falls. Where the stated limit falls faster than the rate
+    # follows (6-7.5 m/s), the feasible one is lower ahead of time; with the
+    # stated one per tick the command is beyond it by up to 2 mrad there.
+    a = ROAD.accel_max_mps2
+    sc = Scenario(
+        "gaining",
+        duration_s=3.0 + 7.0 / a,
+        speed=((0.0, 5.0), (3.0, 5.0), (3.0 + 7.0 / a, 12.0)),
+        road=(Segment(10.0, 0.0), Segment(500.0, 0.05)),
+        camera=CAMERA,
+        imu=IMU,
+        eps=EPS,
+    )
+    _, emulator, _ = run_pair(sc, "gaining", keep_series=False, config=controller_config_for(sc))
+    record = emulator.record
+    assert record.dropouts == 0
+    assert record.max_abs_steer_rad > 0.2, "the bend did not take the wheel to the limit"
+    assert record.limit_violations == 0, record.violation_log[:3]

@@ -52,6 +52,7 @@ MPC_BOUNDS = {
     "u_max_rad": Bound(1e-4, 0.5, "rad; also within EPS_CMD's range"),
     "rate_max_rps": Bound(1e-4, 10.0, "rad/s of road-wheel angle"),
     "a_lat_max_mps2": Bound(0.1, math.inf, "m/s^2; inf: no limit"),
+    "accel_max_mps2": Bound(0.5, 30.0, "m/s^2 of speed gained; a car brakes at about 10"),
     "dt_s": Bound(1e-3, 0.1, "s"),
 }
 
@@ -70,6 +71,14 @@ class MpcConfig:
     #: Lateral-acceleration limit, m/s^2: it tightens the angle limit as speed
     #: grows, through the steady-state yaw gain (:meth:`at_speed`); inf: none.
     a_lat_max_mps2: float = math.inf
+    #: The fastest the car gains speed, m/s^2. The angle limit falls as speed
+    #: grows; where it would fall faster than the rate limit can follow while
+    #: the car gains speed this fast, it is lowered ahead of time
+    #: (:meth:`feasible_limit_at`), so that no command is ever beyond it. A
+    #: passenger car gains up to about 5 m/s^2 from low speed (0-100 km/h in
+    #: 5.5 s); a faster one needs this raised (its angle limit then lower
+    #: between about 6 and 8 m/s). Beyond it, the rate limit wins.
+    accel_max_mps2: float = 5.0
     terminal: bool = False  #: y at the last predicted point equals the reference (sec. 3.4)
     dt_s: float = 0.01  #: ``Tc``
     solver: SolverSettings = SolverSettings()
@@ -113,6 +122,40 @@ class MpcConfig:
         if math.isinf(self.a_lat_max_mps2) or speed_mps <= 0.0:  # at a standstill no angle turns the car
             return self.u_max_rad
         return min(self.u_max_rad, self.a_lat_max_mps2 * vehicle.steer_per_accel(speed_mps))
+
+    def feasible_limit_at(self, vehicle: VehicleParams, speed_mps: float, frame_s: float = 0.0) -> float:
+        """The angle limit at ``speed_mps`` that the rate limit can always keep
+        to: :meth:`angle_limit_at`, or lower where that falls, as the car gains
+        speed at ``accel_max_mps2``, faster than ``rate_max_rps`` follows.
+        With the speed measured every ``frame_s``, the next measurement may
+        be ``accel_max_mps2 * frame_s`` faster, and the command must reach
+        that speed's limit in one rate step: the limit is no higher than that
+        one plus a step."""
+        here = self._falling_limit(vehicle, speed_mps)
+        if frame_s > 0.0 and math.isfinite(speed_mps):
+            ahead = self._falling_limit(vehicle, speed_mps + self.accel_max_mps2 * frame_s)
+            here = min(here, ahead + self.du_max_rad)
+        return here
+
+    def _falling_limit(self, vehicle: VehicleParams, speed_mps: float) -> float:
+        """:meth:`feasible_limit_at` for a speed measured continuously:
+        ``min over w >= V of limit(w) + c (w - V)``, ``c`` the rate over the
+        acceleration (rad per m/s): it never falls by more than ``c`` per m/s,
+        so a command at it is still within it a period later, at one rate step.
+        In closed form: the stated limit ``a (l / w^2 + K_us)``, capped at
+        ``u_max_rad``, is convex beyond the cap, so the minimum is at ``V``, at
+        the cap's speed, or where its slope is ``-c``."""
+        stated = self.angle_limit_at(vehicle, speed_mps)
+        a = self.a_lat_max_mps2
+        if math.isinf(a) or not math.isfinite(speed_mps):
+            return stated
+        base, k = vehicle.wheelbase_m, vehicle.understeer_gradient_rad_per_mps2
+        headroom = self.u_max_rad / a - k  # l / w^2 at the cap
+        if headroom <= 0.0:  # the cap holds at every speed: the limit never falls
+            return stated
+        c = self.rate_max_rps / self.accel_max_mps2
+        w = max(speed_mps, math.sqrt(base / headroom), (2.0 * a * base / c) ** (1.0 / 3.0))
+        return min(stated, a * (base / (w * w) + k) + c * (w - max(speed_mps, 0.0)))
 
     def at_speed(self, vehicle: VehicleParams, speed_mps: float) -> MpcConfig:
         """This configuration with its angle limit scheduled for ``speed_mps``:
@@ -385,6 +428,15 @@ class Mpc:
         loose = replace(loose, eps_rel=max(loose.eps_rel, SOFT_EPS_ABS / 10))
         self._soft = DenseQp(soft.P, soft.G, soft.v_lo, soft.v_hi, None, loose)
         self._c_soft = np.concatenate([np.zeros(n), soft.c_slack])
+        # The angle limit is set per tick (:meth:`set_angle_limit`): its rows
+        # (G's last NP, each scaled to the limit it was built with) get new
+        # bounds, here and in this solver's copy of the soft QP's.
+        self._soft_lo, self._soft_hi = soft.lo.copy(), soft.hi.copy()
+        first_input = self._ng - n
+        self._input_scale = float(qp.row_scale[first_input])
+        self._soft_upper_inputs = np.flatnonzero(np.isfinite(soft.hi) & (soft.rows >= first_input))
+        self._soft_lower_inputs = np.flatnonzero(np.isfinite(soft.lo) & (soft.rows >= first_input))
+        self.u_max_rad = qp.config.u_max_rad  #: the angle limit of the box now
         self._p = np.zeros(qp.n_params)
         self._w = np.empty(qp.W.shape[0])
         # h_l and h_u are rows of one buffer, filled by a single broadcast add.
@@ -401,6 +453,20 @@ class Mpc:
     @property
     def horizon(self) -> Horizon:
         return self.qp.lifted.horizon
+
+    def set_angle_limit(self, u_max_rad: float) -> None:
+        """The input box ``|u| <= u_max_rad`` from the next solve on: the
+        limit of the speed driven now, which the output holds the command to
+        (the point was built with its cell's). A few slice writes, no rebuild."""
+        if u_max_rad == self.u_max_rad or not u_max_rad > 0.0:
+            return
+        bound = self._input_scale * u_max_rad
+        inputs = slice(self._ng - self._n, self._ng)
+        self._lohi[0, inputs] = -bound
+        self._lohi[1, inputs] = bound
+        self._soft_hi[self._soft_upper_inputs] = bound
+        self._soft_lo[self._soft_lower_inputs] = -bound
+        self.u_max_rad = u_max_rad
 
     def last_qp(self) -> QpSnapshot:
         """The QP of the last solve, copied, to solve again (``hil bench``)."""
@@ -468,7 +534,7 @@ class Mpc:
         soft = self.qp.soft
         self._c_soft[: self._n] = c
         g_soft = g[soft.rows]
-        return self._soft.solve(self._c_soft, soft.lo + g_soft, soft.hi + g_soft, inputs_checked=True)
+        return self._soft.solve(self._c_soft, self._soft_lo + g_soft, self._soft_hi + g_soft, inputs_checked=True)
 
 
 class Plan(NamedTuple):

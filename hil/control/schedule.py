@@ -1,6 +1,7 @@
 """Gain scheduling on speed: the model, its Kalman gain and a ready MPC solver
 for every point of a speed grid, all built at start-up. Switching speed in the
-loop is a lookup, so it never costs a rebuild inside the 10 ms cycle.
+loop is a lookup, so it never costs a rebuild inside the 10 ms cycle. The
+angle limit is not the grid's: each tick sets the one of the speed driven.
 
 A point can be rebuilt for another model of the car (:meth:`SpeedSchedule.rebuild`,
 one point about 2 ms): the controller does so, one point a period, when its
@@ -32,8 +33,8 @@ class OperatingPoint:
 
     @property
     def u_max_rad(self) -> float:
-        """The angle limit at this speed (the configured one, or tighter by the lateral-acceleration limit)."""
-        return self.mpc.qp.config.u_max_rad
+        """The angle limit of the MPC's box now (the controller sets the one of the speed driven)."""
+        return self.mpc.u_max_rad
 
 
 class SpeedSchedule:
@@ -50,7 +51,8 @@ class SpeedSchedule:
         n = int(round((speed_max_mps - speed_min_mps) / speed_step_mps)) + 1
         self.speeds = speed_min_mps + speed_step_mps * np.arange(n)
         self._min, self._step = speed_min_mps, speed_step_mps
-        _check_limits(vehicle, mpc, self.speeds + 0.5 * speed_step_mps)
+        half = 0.5 * speed_step_mps
+        _check_limits(vehicle, mpc, np.concatenate([self.speeds - half, self.speeds + half]))
         self.vehicle = vehicle  #: the configured one: the angle limits' (and the model's until rebuilt)
         self._args = (lookahead_m, mpc, estimator, speed_step_mps)
         self.points = [build_point(vehicle, vehicle, float(v), *self._args) for v in self.speeds]
@@ -86,8 +88,8 @@ def build_point(
     """One grid point: the model, filter and MPC of ``model_vehicle`` at
     ``speed``, with the angle limit ``limit_vehicle`` gives."""
     model = discretise(lateral_error_model(model_vehicle, speed, lookahead_m), mpc_config.dt_s)
-    # The angle limit of the fastest speed this point serves: within the
-    # lateral-acceleration limit wherever in its cell the car is.
+    # The box it is built with; the controller sets the limit of the speed
+    # driven on every tick (Mpc.set_angle_limit), the stated one at that speed.
     limited = mpc_config.at_speed(limit_vehicle, speed + 0.5 * step)
     mpc = Mpc(condense(lift(model, mpc_config.horizon), limited))
     gain, yaw_gain = filter_gains(model, est_config)
@@ -97,7 +99,7 @@ def build_point(
 def _check_limits(vehicle: VehicleParams, mpc: MpcConfig, speeds: np.ndarray) -> None:
     """The angle limit at every speed the schedule serves must be positive and
     at least one period's rate step: else a clear error before the car steers."""
-    limits = [mpc.angle_limit_at(vehicle, float(v)) for v in speeds]
+    limits = [mpc.feasible_limit_at(vehicle, float(v)) for v in speeds]
     for v, u_max in zip(speeds, limits):
         if not u_max > 0.0:
             critical = math.sqrt(vehicle.wheelbase_m / -vehicle.understeer_gradient_rad_per_mps2)

@@ -167,8 +167,9 @@ class Controller:
             float(self.schedule.speeds[-1]) + half,
         )
         mpc = config.mpc
+        self._speed_frame_s = self.matrix["VEH_SPEED"].cycle_ns * 1e-9  #: how often the speed is measured
         # Until a speed is known, the tightest angle limit of the schedule.
-        u_max = min(point.u_max_rad for point in self.schedule.points)
+        u_max = self._limit_at(self._speed_range[1])
         limits = SteerLimits(u_max, mpc.rate_max_rps, min(-mpc.y_min[0], mpc.y_max[0]))
         self.requests = LateralRequests(config.vehicle, limits, self._speed_range[0])
         self.steps = StepClock(self.codec, config.validity.max_delta_counter)
@@ -233,7 +234,7 @@ class Controller:
             # recovery (after a fault, before recover_frames good ones) is not.
             speed, lane = self.inputs.latest("VEH_SPEED"), self.inputs.latest("CAM_LANE")
             if speed is not None:  # shaped to the limit of the speed it starts at
-                self._angle_limit(self.schedule.at(speed.speed_mps).u_max_rad)
+                self._angle_limit(self._limit_at(speed.speed_mps))
             self.requests.take(
                 decoded.record,
                 t_ns * 1e-9,
@@ -313,7 +314,8 @@ class Controller:
             if self.config.adaptation.enabled:
                 self._adapt(reason, eps, cam, imu, speed, t_ns)
             op = self.schedule.at(speed.speed_mps)
-            self._angle_limit(op.u_max_rad)
+            self._angle_limit(self._limit_at(speed.speed_mps))
+            op.mpc.set_angle_limit(self.output.u_max)
             psi_dot_d = op.speed_mps * cam.curvature_1pm
             camera = (cam.lat_offset_m, cam.heading_err_rad) if self._camera_new else None
             x0 = self.estimator.update(op.model, op.gain, camera, imu.yaw_rate_rps, psi_dot_d, op.yaw_gain)
@@ -447,6 +449,21 @@ class Controller:
                 self._follow_understeer(math.nan)
         return why
 
+    def _limit_at(self, speed_mps: float) -> float:
+        """The angle limit at the speed driven, as stated (the
+        lateral-acceleration limit at that very speed, not its grid cell's),
+        lowered only where the rate limit could not follow its fall
+        (:meth:`hil.control.mpc.MpcConfig.feasible_limit_at`); the configured
+        vehicle's: an estimate never moves a limit. Below the schedule, its
+        lowest speed's; an unknown speed, its highest's. Never below a rate
+        step (beyond an oversteering car's critical speed no angle keeps to a
+        lateral acceleration; the schedule refuses one below it, and the
+        controller does not steer beyond the schedule)."""
+        lo, hi = self._speed_range
+        v = max(speed_mps, lo) if math.isfinite(speed_mps) else hi
+        mpc = self.config.mpc
+        return max(mpc.feasible_limit_at(self.config.vehicle, v, self._speed_frame_s), mpc.du_max_rad)
+
     def _angle_limit(self, u_max_rad: float) -> None:
         """The angle limit of the speed in use, for the output and the request
         shaping alike (the MPC of that speed was built with it)."""
@@ -533,7 +550,7 @@ class Controller:
         counter = self.codec.next_counter("EPS_CMD")
         speed = self.inputs.latest("VEH_SPEED")
         if speed is not None:  # the limit of the speed known now, not of the last tick's
-            self._angle_limit(self.schedule.at(speed.speed_mps).u_max_rad)
+            self._angle_limit(self._limit_at(speed.speed_mps))
         codec, u_max, du_max = self.codec, self.output.u_max, self.output.step_at(t_ns)
         offset, centre = self.offset_rad, self.output.centre
         steering = self.state is ControllerState.ACTIVE and last.active and plan is not None
