@@ -14,8 +14,10 @@ from hil.config.settings import ControllerConfig, config_from_dict
 from hil.control.mpc import MpcConfig
 from hil.control.presets import PAPER_CASES, PRESETS, ROAD
 from hil.control.vehicle import BMW_320I, SEDAN
+from hil.supervisor.controller import REASON_EPS_NOT_READY
 from hil.tables import ConfigError
-from hil.tools.pairing import controller_config_for, run_pair
+from hil.tools.pairing import controller_config_for, run_pair, simulation_config
+from hil.wire import frames as F
 from plant.eps import ActuatorParams
 from plant.report import TOLERANCE_RAD
 from plant.road import Segment
@@ -229,3 +231,28 @@ def test_a_speed_ramp_across_the_schedule_steps_the_steer_no_more_than_the_rate_
 
 def test_mpc_config_keeps_the_papers_limits_by_default():
     assert MpcConfig(horizon=ROAD.horizon).rate_max_rps == 0.07
+
+
+@pytest.mark.parametrize(
+    ("speed", "offset", "heading"),
+    [(15.0, 0.0, 0.10), (40.0, 0.0, 0.06), (30.0, 1.0, -0.10), (10.0, 0.0, 0.20), (5.0, 1.5, 0.30)],
+)
+def test_a_start_at_a_heading_is_engaged_at_once_and_no_sound_sensor_is_blamed(speed, offset, heading):
+    """Issue 22's starts, with the truth hidden (the default configuration):
+    the filter started with the car not moving off its lane, left its gate,
+    blamed the fault-free camera and IMU (reasons 9 and 25) and stayed INIT,
+    7-30 m off at the end. (campaigns/starts.toml measures the whole class.)"""
+    scenario = replace(
+        _road(f"start{speed:g}", duration_s=8.0, speed=((0.0, speed),), road=(Segment(2000.0, 0.0),)),
+        initial_offset_m=offset,
+        initial_heading_rad=heading,
+    )
+    config = simulation_config(ControllerConfig())
+    _, emulator, _ = run_pair(scenario, f"start-{speed:g}-{heading:g}", keep_series=True, config=config)
+    record = emulator.record
+    states = sorted(record.status_log.items())
+    first_active = next(step for step, (state, _, _) in states if state == F.ControllerState.ACTIVE)
+    assert first_active * 0.01 <= 0.3
+    assert {reason for _, (_, reason, _) in states} <= {0, REASON_EPS_NOT_READY}
+    assert record.dropouts == 0 and record.limit_violations == 0
+    assert record.final_error_m <= 0.1

@@ -75,6 +75,25 @@ def test_first_measurement_initialises_the_state(fine_model):
     assert x[0] == pytest.approx(0.5) and x[2] == pytest.approx(0.02) and x[3] == pytest.approx(0.01)
 
 
+@pytest.mark.parametrize("speed", [5.0, 10.0, 30.0])
+def test_a_car_that_starts_at_a_heading_to_its_lane_is_met_moving_off_it(speed):
+    # Wheels straight, no yaw: the car moves off its lane at V e_psi, and the
+    # filter starts there (it started at 0 and then blamed its sensors, issue 22).
+    model = discretise(lateral_error_model(SEDAN, speed, 10.0), 0.01)
+    est = LateralEstimator(NONE)
+    K = steady_state_gain(model, NONE)
+    x = est.update(model, K, (-2.0, -0.2), 0.0, 0.0)
+    assert x[1] == pytest.approx(speed * -0.2, rel=0.02)
+    # ... and follows the car that does so, never leaving its gate.
+    truth = np.array([-2.0, speed * -0.2, -0.2, 0.0])
+    for _ in range(100):
+        truth = model.step(truth, 0.0)
+        est.commanded(0.0)
+        est.update(model, K, (truth[0], truth[2]), truth[3], 0.0)
+        assert est.rejected_in_a_row == 0
+    np.testing.assert_allclose(est.x, truth, atol=1e-3)
+
+
 def test_latencies_changed_on_the_way_are_compensated_from_then_on(fine_model):
     """An online estimate's new latencies: after the change the estimate of
     now is as good as a filter configured with them from the start."""

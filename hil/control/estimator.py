@@ -121,6 +121,19 @@ def yaw_rate_gain(model: DiscreteModel, config: EstimatorConfig) -> np.ndarray:
     return filter_gains(model, config)[1]
 
 
+def _settled_lateral_velocity(model: DiscreteModel, y: np.ndarray, u: float, psi_dot_d: float) -> float:
+    """``de_y/dt`` at which the model's lateral-velocity row stands still with
+    the measured ``(e_yL, e_psi, psi_dot)`` and the steer ``u``: ``V e_psi``
+    for a car on a straight with its wheels straight and no yaw rate, plus the
+    slip a steady turn has. A filter that started from 0 saw a car that starts
+    at a heading to its lane move off faster than it predicts (2 m/s at 10 m/s
+    and 0.2 rad), left its innovation gate within five periods, and blamed its
+    fault-free camera and IMU for it: the car was never engaged (issue 22)."""
+    phi = model.Phi[1]
+    rest = phi[0] * y[0] + phi[2] * y[1] + phi[3] * y[2] + model.Gamma2[1] * u + model.Gammaq[1] * psi_dot_d
+    return float(rest / (1.0 - phi[1]))  # |Phi[1, 1]| < 1: the lateral velocity's own dynamics are damped
+
+
 class LateralEstimator:
     """Per-tick filter. Call :meth:`update` once per period, with or without a
     camera measurement, then :meth:`commanded` with the steer actually sent.
@@ -228,8 +241,9 @@ class LateralEstimator:
                     self.suspect = 0 if camera_out else 1
                     if self.rejected_in_a_row >= self._reinit_after:
                         self.initialised = False
-            if not self.initialised:  # start from the measurement; de_y/dt converges within a few periods
-                x = np.array([y[0], 0.0, y[1], y[2]])
+            if not self.initialised:  # start from the measurement
+                u = self._applied(-1 - self._dc)
+                x = np.array([y[0], _settled_lateral_velocity(model, y, u, psi_dot_d), y[1], y[2]])
                 self.initialised = True
                 self._shift = 0
         self.x = x
