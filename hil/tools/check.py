@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from functools import lru_cache
 
 import numpy as np
 
@@ -31,6 +32,7 @@ from hil.control.reference import LateralProfile, Manoeuvre
 from hil.control.shaping import SteerLimits, shape
 from hil.control.stability import closed_loop, spectral_radius, tolerated_dead_steps, unconstrained_law
 from hil.tools.closed_loop import Experiment, build_mpc, simulate
+from hil.wire.matrix import CanMatrix
 
 BEND_STEER_SHARE = 0.9  #: the tightest bend takes at most this share of the angle limit
 
@@ -112,9 +114,10 @@ def startup_speeds(config: ControllerConfig, n: int = 4) -> np.ndarray:
 
 
 def check_speed(config: ControllerConfig, speed_mps: float) -> SpeedCheck:
-    # The MPC the controller builds for this speed: with the angle limit of
-    # the fastest speed its cell serves (hil/control/schedule.py).
-    mpc_config = config.mpc.at_speed(config.vehicle, _cell_top(config, speed_mps))
+    # The MPC the controller builds for this speed, with the tightest angle
+    # limit it steers with in this speed's cell (it sets the limit of the
+    # speed driven on every tick: the fastest of the cell has the tightest).
+    mpc_config = replace(config.mpc, u_max_rad=_cell_limit(config, speed_mps))
     base = Experiment(
         vehicle=config.vehicle,
         vx_mps=float(speed_mps),
@@ -146,15 +149,28 @@ def _cell_top(config: ControllerConfig, speed_mps: float) -> float:
     return float(speed_mps) + 0.5 * config.timing.speed_step_mps
 
 
+def _cell_limit(config: ControllerConfig, speed_mps: float) -> float:
+    """The angle limit the controller steers with at the top of this speed's cell
+    (``Controller._limit_at``: the rate-feasible one, with VEH_SPEED's frame)."""
+    mpc = config.mpc
+    frame_s = _speed_frame_s(config.dbc)
+    return max(mpc.feasible_limit_at(config.vehicle, _cell_top(config, speed_mps), frame_s), mpc.du_max_rad)
+
+
+@lru_cache(maxsize=8)
+def _speed_frame_s(dbc) -> float:
+    return CanMatrix(dbc)["VEH_SPEED"].cycle_ns * 1e-9
+
+
 def _tightest_bend(config: ControllerConfig, speed_mps: float) -> float:
-    u_max = config.mpc.angle_limit_at(config.vehicle, _cell_top(config, speed_mps))
+    u_max = _cell_limit(config, speed_mps)
     by_steer = BEND_STEER_SHARE * u_max / config.vehicle.road_angle(speed_mps, 1.0)
     return min(tightest_curvature(speed_mps), by_steer)
 
 
 def _limits(config: ControllerConfig, speed_mps: float) -> SteerLimits:
     mpc = config.mpc
-    u_max = mpc.angle_limit_at(config.vehicle, _cell_top(config, speed_mps))
+    u_max = _cell_limit(config, speed_mps)
     return SteerLimits(u_max, mpc.rate_max_rps, min(abs(mpc.y_min[0]), abs(mpc.y_max[0])))
 
 
