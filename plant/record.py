@@ -52,8 +52,11 @@ class RunRecord:
         self._was_active = False
         self._limited = False  #: the last CTRL_STATUS said Limited
         self._misses_wire: int | None = None
-        #: The largest |error| while the controller did not say Limited: off
-        #: the reference without telling the driver it cannot follow.
+        #: The largest |error| while the controller steered (its last
+        #: CTRL_STATUS said ACTIVE) and did not say Limited: off the reference
+        #: without telling the driver it cannot follow. Before it engages the
+        #: driver has the car (a start off the lane is the scenario's, not the
+        #: controller's); one that never engages has active_fraction to say so.
         self.max_unflagged_error_m = 0.0
         self.final_error_m = 0.0  #: |error| at the last step
         #: The largest |error| of the centre of gravity (not the look-ahead point): the car in its lane.
@@ -136,7 +139,7 @@ class RunRecord:
         self._err_max = max(self._err_max, abs(err))
         self.final_error_m = float(abs(err))
         self.max_cg_error_m = max(self.max_cg_error_m, float(abs(cg_ref_m - row[3])))
-        if not self._limited:
+        if self._was_active and not self._limited:
             self.max_unflagged_error_m = max(self.max_unflagged_error_m, float(abs(err)))
         if self._keep_series:
             self.rows.append(row)

@@ -7,6 +7,7 @@ from hil.control.shaping import SteerLimits
 from hil.control.vehicle import SEDAN
 from hil.supervisor.requests import FORESEEN_ERROR_M, HOLD_S, SATURATED_S, TRACKING_ERROR_M, LateralRequests
 from hil.tools.pairing import run_pair
+from hil.wire import frames as F
 from plant.road import Segment
 from plant.scenario import BUILTIN, Scenario
 
@@ -86,3 +87,30 @@ def test_a_bend_the_limits_cannot_hold_sets_limited_and_the_papers_lane_change_d
     assert said[0].startswith("cannot follow: the plan foresees the car"), said
     summary, _, _ = run_pair(BUILTIN["lane_change"], "takeover-paper")
     assert summary["controller"]["limited_cycles"] == 0
+
+
+def test_an_error_counts_as_unflagged_only_while_the_controller_steers_and_does_not_say_limited():
+    from plant.record import RunRecord
+
+    record = RunRecord(False, False)
+
+    def status(state, limited=False):
+        record.status(F.ControllerStatus(state, 0, 100, 50, 5, 0, limited))
+
+    def error(err):  # the row's e_yL and its reference: err apart
+        record.step((0.0, 0.0, err, 0.0, 0.0, 0.0, 0.0, 10.0, 0.0, 0, 0.0, 0))
+
+    error(3.0)  # before any status: the driver has the car
+    status(F.ControllerState.INIT)
+    error(2.5)  # a start off the lane, not yet engaged
+    assert record.max_unflagged_error_m == 0.0
+    status(F.ControllerState.ACTIVE, limited=True)
+    error(2.0)  # steering, and saying it cannot follow
+    assert record.max_unflagged_error_m == 0.0
+    status(F.ControllerState.ACTIVE)
+    error(0.7)  # steering, off, and silent
+    assert record.max_unflagged_error_m == 0.7
+    status(F.ControllerState.INIT)
+    error(5.0)  # let go: counted as a dropout, not here
+    assert record.max_unflagged_error_m == 0.7 and record.dropouts == 1
+    assert record.final_error_m == 5.0

@@ -23,7 +23,7 @@ FIGURES: dict[str, Figure] = {
     "rms_eyL_error_m": Figure("float", "m", "RMS lateral error at the look-ahead point against the reference"),
     "max_eyL_error_m": Figure("float", "m", "largest lateral error at the look-ahead point"),
     "max_unflagged_eyL_error_m": Figure(
-        "float", "m", "largest lateral error while CTRL_STATUS did not say Limited (off without telling)"
+        "float", "m", "largest lateral error while ACTIVE and CTRL_STATUS did not say Limited (off without telling)"
     ),
     "final_eyL_error_m": Figure("float", "m", "lateral error at the end of the run"),
     "max_cg_error_m": Figure("float", "m", "largest lateral error of the centre of gravity: the car in its lane"),
