@@ -1,6 +1,8 @@
 """Road geometry: a reference line (the lane centre) built from segments of
-constant curvature, sampled by arc length, with the lateral and heading error
-of a pose relative to it."""
+constant curvature or of curvature linear in arc length (transition curves,
+clothoids, as roads are built: a bend entered without one asks the driver
+for a step of yaw rate), sampled by arc length, with the lateral and heading
+error of a pose relative to it."""
 
 from __future__ import annotations
 
@@ -14,13 +16,25 @@ SAMPLE_M = 0.25  # arc-length step of the sampled line
 @dataclass(frozen=True)
 class Segment:
     length_m: float
-    curvature_1pm: float  #: positive to the left
+    curvature_1pm: float  #: positive to the left; at the segment's start
+    #: The curvature at the segment's end: a transition curve (clothoid), the
+    #: curvature linear in arc length from ``curvature_1pm``. None: constant.
+    end_curvature_1pm: float | None = None
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.length_m) and self.length_m > 0):
             raise ValueError(f"road segment length must be positive, got {self.length_m!r}")
-        if not (np.isfinite(self.curvature_1pm) and abs(self.curvature_1pm) <= 0.05):
-            raise ValueError(f"road curvature must be within +-0.05 1/m, got {self.curvature_1pm!r}")
+        for name in ("curvature_1pm", "end_curvature_1pm"):
+            value = getattr(self, name)
+            if value is None and name == "end_curvature_1pm":
+                continue
+            if not (isinstance(value, (int, float)) and np.isfinite(value) and abs(value) <= 0.05):
+                raise ValueError(f"road {name.replace('_1pm', '')} must be within +-0.05 1/m, got {value!r}")
+
+    @property
+    def end(self) -> float:
+        """The curvature at the segment's end."""
+        return self.curvature_1pm if self.end_curvature_1pm is None else self.end_curvature_1pm
 
 
 class Road:
@@ -35,7 +49,9 @@ class Road:
         self.s = np.arange(0.0, self.length_m + SAMPLE_M, SAMPLE_M)
         ends = np.cumsum(lengths)
         idx = np.minimum(np.searchsorted(ends, self.s, side="right"), len(segments) - 1)
-        self.kappa = np.array([segments[i].curvature_1pm for i in idx])
+        start, end = np.array([g.curvature_1pm for g in segments]), np.array([g.end for g in segments])
+        along = np.clip((self.s - (ends - lengths)[idx]) / lengths[idx], 0.0, 1.0)  # share of its segment
+        self.kappa = start[idx] + (end[idx] - start[idx]) * along
         # Heading and position by integrating the curvature (trapezoid, then midpoint heading).
         self.theta = np.concatenate([[0.0], np.cumsum(0.5 * (self.kappa[1:] + self.kappa[:-1]) * SAMPLE_M)])
         mid = 0.5 * (self.theta[1:] + self.theta[:-1])

@@ -9,6 +9,8 @@ A scenario file (every key optional except where noted; unknown keys are errors)
     lookahead_m = 10.0
     seed = 1
     road = [{length_m = 200, curvature_1pm = 0.0}, {length_m = 300, curvature_1pm = 0.002}]
+    # a transition curve (clothoid): the curvature linear from start to end
+    # road = [{length_m = 100, curvature_1pm = 0.0, end_curvature_1pm = 0.002}, ...]
     speed = [{t_s = 0, speed_mps = 30}, {t_s = 20, speed_mps = 20}]   # piecewise linear
     requests = [{t_s = 10, target_m = -3.5, duration_s = 5}]          # LAT_REQUEST changes
     [camera]   latency_steps, lat_offset_noise_m, heading_noise_rad
@@ -231,18 +233,19 @@ _EPS = {
 _SCALE = {"cf": float, "cr": float, "mass": float, "inertia": float}
 
 
-def _rows(value, keys: dict, where: str) -> list[dict]:
+def _rows(value, keys: dict, where: str, optional: dict | None = None) -> list[dict]:
     if not isinstance(value, list):
         raise ConfigError(f"{where} must be a list of tables")
     rows = []
     for i, row in enumerate(value):
         if not isinstance(row, dict):
             raise ConfigError(f"{where}[{i}] must be a table")
-        check_keys(row, keys, f"{where}[{i}]")
+        known = {**keys, **(optional or {})}
+        check_keys(row, known, f"{where}[{i}]")
         missing = set(keys) - set(row)
         if missing:
             raise ConfigError(f"{where}[{i}] needs {', '.join(sorted(missing))}")
-        rows.append({k: typed(v, keys[k], f"{where}[{i}].{k}") for k, v in row.items()})
+        rows.append({k: typed(v, known[k], f"{where}[{i}].{k}") for k, v in row.items()})
     return rows
 
 
@@ -293,7 +296,8 @@ def scenario_from_dict(doc: dict, default_name: str) -> Scenario:
     values.setdefault("name", default_name)
     try:
         if "road" in doc:
-            values["road"] = tuple(_segments(_rows(doc["road"], {"length_m": float, "curvature_1pm": float}, "road")))
+            rows = _rows(doc["road"], {"length_m": float, "curvature_1pm": float}, "road", {"end_curvature_1pm": float})
+            values["road"] = tuple(_segments(rows))
         if "speed" in doc:
             values["speed"] = tuple(
                 (r["t_s"], r["speed_mps"]) for r in _rows(doc["speed"], {"t_s": float, "speed_mps": float}, "speed")
@@ -330,7 +334,7 @@ def scenario_to_dict(scenario: Scenario) -> dict:
         "seed": scenario.seed,
         "initial_offset_m": scenario.initial_offset_m,
         "initial_heading_rad": scenario.initial_heading_rad,
-        "road": [dataclasses.asdict(s) for s in scenario.road],
+        "road": [{k: v for k, v in dataclasses.asdict(s).items() if v is not None} for s in scenario.road],
         "speed": [{"t_s": t, "speed_mps": v} for t, v in scenario.speed],
         "requests": [dataclasses.asdict(r) for r in scenario.requests],
         "camera": {k: getattr(scenario.camera, k) for k in _CAMERA},

@@ -1,4 +1,5 @@
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ from hil.wire.matrix import CanMatrix
 from plant.cli import main as plant_main
 from plant.eps import ActuatorParams, Eps
 from plant.road import Road, Segment
-from plant.scenario import BUILTIN, load_scenario
+from plant.scenario import BUILTIN, load_scenario, scenario_from_dict, scenario_to_dict
 
 MS = 1_000_000
 
@@ -71,6 +72,31 @@ def test_road_projection_on_a_circle():
     assert offset == pytest.approx(-2.0, abs=0.01)
     assert heading == pytest.approx(math.pi / 4, abs=1e-3)
     assert (x, y) == pytest.approx((road.x[int(s / 0.25)], road.y[int(s / 0.25)]), abs=0.2)
+
+
+def test_a_transition_curve_turns_the_heading_as_a_clothoid_does_and_round_trips_through_a_file(tmp_path):
+    # The curvature linear from 0 to 0.01 over 200 m: the heading at its end is
+    # half of a circle's of the end curvature, kappa L / 2 (1 rad); then a
+    # reverse clothoid back through 0 to -0.01.
+    road = Road((Segment(200.0, 0.0, 0.01), Segment(400.0, 0.01, -0.01)))
+    end = int(200.0 / 0.25)
+    assert road.curvature_at(100.0) == pytest.approx(0.005, abs=1e-4)
+    assert road.theta[end] == pytest.approx(0.01 * 200.0 / 2, rel=1e-3)
+    assert road.curvature_at(400.0) == pytest.approx(0.0, abs=1e-4)  # the reverse curve's inflexion
+    assert road.theta[-1] == pytest.approx(1.0, rel=1e-3)  # symmetric: back to the heading it had at 200 m
+    scenario = replace(BUILTIN["lane_change"], road=road.segments)
+    path = tmp_path / "clothoid.toml"
+    path.write_text(
+        "road = [{length_m = 200, curvature_1pm = 0.0, end_curvature_1pm = 0.01},"
+        " {length_m = 400, curvature_1pm = 0.01, end_curvature_1pm = -0.01}]\n"
+    )
+    assert load_scenario(str(path)).road == scenario.road
+    assert scenario_from_dict(scenario_to_dict(scenario), "x").road == scenario.road
+    assert "end_curvature_1pm" not in scenario_to_dict(BUILTIN["lane_change"])["road"][0]
+    with pytest.raises(ValueError, match=r"road end_curvature must be within"):
+        Segment(10.0, 0.0, 0.08)
+    with pytest.raises(ConfigError, match=r"road\[0\]\.end_curvature_1pm"):
+        scenario_from_dict({"road": [{"length_m": 10.0, "curvature_1pm": 0.0, "end_curvature_1pm": "x"}]}, "x")
 
 
 def eps_rig(matrix, **params):
