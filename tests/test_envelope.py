@@ -7,6 +7,7 @@ campaigns/robust.toml and tests/test_campaign_told.py hide it."""
 
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 
@@ -256,3 +257,37 @@ def test_a_start_at_a_heading_is_engaged_at_once_and_no_sound_sensor_is_blamed(s
     assert {reason for _, (_, reason, _) in states} <= {0, REASON_EPS_NOT_READY}
     assert record.dropouts == 0 and record.limit_violations == 0
     assert record.final_error_m <= 0.1
+
+
+def _bound_tool():
+    import importlib.util
+
+    path = Path(__file__).parents[1] / "tools" / "reverse_curve_bound.py"
+    spec = importlib.util.spec_from_file_location("reverse_curve_bound", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_a_reverse_curve_step_costs_what_the_latency_and_the_limits_bound_and_the_loop_comes_near_it():
+    """campaigns/roads.toml's reverse curve entered as a curvature step at
+    20 m/s and 2.5 m/s^2, the truth hidden, against the least any steer within
+    the stated limits and the loop's latency could do (tools/reverse_curve_bound.py):
+    above it (else the bound is wrong) and within 1.7 times it (measured 1.59)."""
+    import tomllib
+
+    from hil.campaign.spec import load_campaign
+
+    tool = _bound_tool()
+    no_preview = tool.bound(20.0, 2.5, BMW_320I, SEDAN, preview=False)
+    assert tool.bound(20.0, 2.5, BMW_320I, SEDAN, preview=True) < 0.1 * no_preview  # seeing the road ahead
+    assert tool.bound(20.0, 3.0, BMW_320I, SEDAN, preview=False) > no_preview  # a tighter bend costs more
+    want = {"told": "online", "v": 20, "clothoid": 0, "a_lat": 2.5, "lane_change": 0, "scenario.model": "linear"}
+    campaign = Path(__file__).parents[1] / "campaigns" / "roads.toml"
+    spec = next(r for r in load_campaign(str(campaign)).runs() if r.axes == want)
+    scenario = scenario_from_dict(spec.scenario, spec.scenario["name"])
+    config = config_from_dict(tomllib.loads(spec.controller))
+    _, emulator, _ = run_pair(scenario, "reverse-step", keep_series=False, config=config)
+    measured = emulator.record.max_cg_error_m
+    assert no_preview <= measured <= 1.7 * no_preview
+    assert emulator.record.max_unflagged_error_m <= 0.5  # flagged: the take-over warning came
