@@ -168,6 +168,7 @@ class Controller:
         )
         mpc = config.mpc
         self._speed_frame_s = self.matrix["VEH_SPEED"].cycle_ns * 1e-9  #: how often the speed is measured
+        self._limit_memo = (math.nan, 0.0)  #: (speed, its angle limit) last asked (NaN never equals)
         # Until a speed is known, the tightest angle limit of the schedule.
         u_max = self._limit_at(self._speed_range[1])
         limits = SteerLimits(u_max, mpc.rate_max_rps, min(-mpc.y_min[0], mpc.y_max[0]))
@@ -459,10 +460,15 @@ class Controller:
         step (beyond an oversteering car's critical speed no angle keeps to a
         lateral acceleration; the schedule refuses one below it, and the
         controller does not steer beyond the schedule)."""
+        # VEH_SPEED comes every other period: the same speed half the ticks, all at a steady one.
+        if speed_mps == self._limit_memo[0]:
+            return self._limit_memo[1]
         lo, hi = self._speed_range
         v = max(speed_mps, lo) if math.isfinite(speed_mps) else hi
         mpc = self.config.mpc
-        return max(mpc.feasible_limit_at(self.config.vehicle, v, self._speed_frame_s), mpc.du_max_rad)
+        limit = max(mpc.feasible_limit_at(self.config.vehicle, v, self._speed_frame_s), mpc.du_max_rad)
+        self._limit_memo = (speed_mps, limit)
+        return limit
 
     def _angle_limit(self, u_max_rad: float) -> None:
         """The angle limit of the speed in use, for the output and the request
