@@ -6,6 +6,7 @@ the plant node) tell it what happened; nothing here changes the run."""
 from __future__ import annotations
 
 import csv
+import math
 from collections.abc import Callable
 from pathlib import Path
 
@@ -17,6 +18,9 @@ SERIES_COLUMNS = (
     "t_s", "e_yL_m", "e_yL_ref_m", "e_y_m", "e_psi_rad", "e_psi_ref_rad", "yaw_rate_rps",
     "speed_mps", "steer_request_rad", "request_active", "steer_rad", "eps_state",
 )  # fmt: skip
+
+#: The error at which the driver must have been told to take over (issue 22): the take-over lead's.
+TAKEOVER_ERROR_M = 0.5
 
 #: CTRL_STATUS.DeadlineMisses is sent modulo this.
 DEADLINE_MISSES_MODULO = 128
@@ -61,6 +65,13 @@ class RunRecord:
         self.final_error_m = 0.0  #: |error| at the last step
         #: The largest |error| of the centre of gravity (not the look-ahead point): the car in its lane.
         self.max_cg_error_m = 0.0
+        #: The take-over warning's lead: from Limited raised to the car first
+        #: TAKEOVER_ERROR_M off while steering, s (negative: it came that
+        #: late; -inf: never; None: the car was never that far off).
+        self.takeover_lead_s: float | None = None
+        self._limited_since_s: float | None = None  #: when the Limited now on was raised
+        self._off_at_s: float | None = None  #: first TAKEOVER_ERROR_M off while steering, unflagged
+        self._t_s = 0.0
         self._command_step = 0
         self._err_sq = 0.0  # running figures, so a run without a kept series still has its summary
         self._err_max = 0.0
@@ -112,6 +123,12 @@ class RunRecord:
         if self._keep_log:
             self.status_log[self._command_step] = (int(status.state), status.reason, status.limited)
         self.limited_cycles += status.limited
+        if status.limited and not self._limited:
+            self._limited_since_s = self._t_s
+            if self._off_at_s is not None and self.takeover_lead_s == -math.inf:
+                self.takeover_lead_s = self._off_at_s - self._t_s  # it came, late
+        elif not status.limited:
+            self._limited_since_s = None
         self._limited = bool(status.limited)
         active = status.state == ControllerState.ACTIVE
         self.active_status_frames += active
@@ -141,6 +158,12 @@ class RunRecord:
         self.max_cg_error_m = max(self.max_cg_error_m, float(abs(cg_ref_m - row[3])))
         if self._was_active and not self._limited:
             self.max_unflagged_error_m = max(self.max_unflagged_error_m, float(abs(err)))
+        self._t_s = float(row[0])
+        if self._was_active and self.takeover_lead_s is None and abs(err) > TAKEOVER_ERROR_M:
+            if self._limited_since_s is not None:
+                self.takeover_lead_s = self._t_s - self._limited_since_s
+            else:
+                self._off_at_s, self.takeover_lead_s = self._t_s, -math.inf
         if self._keep_series:
             self.rows.append(row)
 

@@ -2,6 +2,9 @@
 a car far off its reference. The HMI's take-over request."""
 
 import logging
+import math
+
+import pytest
 
 from hil.control.shaping import SteerLimits
 from hil.control.vehicle import SEDAN
@@ -114,3 +117,28 @@ def test_an_error_counts_as_unflagged_only_while_the_controller_steers_and_does_
     error(5.0)  # let go: counted as a dropout, not here
     assert record.max_unflagged_error_m == 0.7 and record.dropouts == 1
     assert record.final_error_m == 5.0
+
+
+def test_the_takeover_lead_is_from_limited_raised_to_the_car_half_a_metre_off():
+    from plant.record import RunRecord
+
+    def run(events):
+        record = RunRecord(False, False)
+        for t, state, limited, err in events:  # the step at t, then the status of its cycle
+            record.step((t, 0.0, err, 0.0, 0.0, 0.0, 0.0, 10.0, 0.0, 0, 0.0, 0))
+            record.status(F.ControllerStatus(state, 0, 100, 50, 5, 0, limited))
+        return record.takeover_lead_s
+
+    A, INIT = F.ControllerState.ACTIVE, F.ControllerState.INIT
+    # warned at 1.0 s, 0.5 m off at 1.8 s: 0.8 s ahead
+    assert run([(0.5, A, False, 0.1), (1.0, A, True, 0.3), (1.8, A, True, 0.6), (2.0, A, False, 0.9)]) == 0.8
+    # off at 1.0 s, warned at 1.3 s: 0.3 s late
+    assert run([(0.5, A, False, 0.1), (1.0, A, False, 0.6), (1.3, A, True, 0.8)]) == pytest.approx(-0.3)
+    # off and never warned; never off; off only before engaging
+    assert run([(0.5, A, False, 0.1), (1.0, A, False, 0.6)]) == -math.inf
+    assert run([(0.5, A, True, 0.1), (1.0, A, False, 0.4)]) is None
+    assert run([(0.5, INIT, False, 2.0), (1.0, A, True, 0.4)]) is None
+    # a warning that ended before the car went off does not count
+    assert run([(0.5, A, True, 0.3), (1.0, A, False, 0.3), (1.5, A, False, 0.6), (1.6, A, True, 0.7)]) == pytest.approx(
+        -0.1
+    )

@@ -46,7 +46,7 @@ def bound(speed_mps: float, a_lat_mps2: float, car: VehicleParams, limits_of: Ve
     """The least largest |e_y| (m) of the car's centre over a reverse-curve step."""
     mpc = ControllerConfig().mpc
     v = float(speed_mps)
-    kappa = min(a_lat_mps2 / v**2, 0.05)
+    kappa = min(a_lat_mps2 / v**2, 0.05 * (a_lat_mps2 / 3.0))  # as campaigns/roads.toml: R = 20 m at 3 m/s^2
     u_max = mpc.feasible_limit_at(limits_of, v, SPEED_FRAME_S)
     continuous = lateral_error_model(car, v, 0.0)  # e_y of the centre
     model = discretise(continuous, DT_S)
@@ -122,8 +122,6 @@ def main(argv=None) -> int:
     for told, limits_of in (("truth", BMW_320I), ("online", SEDAN)):
         for v in (5.0, 10.0, 20.0, 30.0, 40.0):
             for a in (2.5, 3.0):
-                if v == 5.0 and a == 3.0:
-                    continue  # R = 20 m caps both at 5 m/s
                 b0 = bound(v, a, BMW_320I, limits_of, preview=False)
                 b1 = bound(v, a, BMW_320I, limits_of, preview=True)
                 got = runs.get((told, v, a))

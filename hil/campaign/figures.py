@@ -27,6 +27,9 @@ FIGURES: dict[str, Figure] = {
     ),
     "final_eyL_error_m": Figure("float", "m", "lateral error at the end of the run"),
     "max_cg_error_m": Figure("float", "m", "largest lateral error of the centre of gravity: the car in its lane"),
+    "takeover_lead_s": Figure(
+        "float", "s", "from Limited raised to 0.5 m off while steering (< 0: late; -inf: never; empty: never off)"
+    ),
     "max_abs_steer_rad": Figure("float", "rad", "largest steer angle commanded"),
     "max_steer_step_rad": Figure("float", "rad", "largest change of the command from one period to the next"),
     "limit_violations": Figure("int", "", "commands beyond the configured angle or rate limit"),
@@ -85,6 +88,7 @@ def figures_of(summary: dict, record, steps: int) -> dict:
         "max_unflagged_eyL_error_m": record.max_unflagged_error_m,
         "final_eyL_error_m": record.final_error_m,
         "max_cg_error_m": record.max_cg_error_m,
+        "takeover_lead_s": record.takeover_lead_s,  # None: never that far off
         "max_abs_steer_rad": summary["max_abs_steer_rad"],
         "max_steer_step_rad": record.max_steer_step_rad,
         "limit_violations": record.limit_violations,
