@@ -13,13 +13,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 from rig import Rig
-from road_rig import RoadRig
+from road_rig import MS, RoadRig
 
 from hil.config.settings import ControllerConfig, config_from_dict
 from hil.control.envelope import tightest_curvature
 from hil.control.presets import PAPER_CASES, ROAD
 from hil.control.reference import TargetFollower
-from hil.supervisor.controller import Controller
+from hil.supervisor.controller import Controller, speed_ahead_mps
 from hil.tools import check as C
 from hil.tools.pairing import controller_config_for, run_pair
 from hil.wire import frames as F
@@ -197,14 +197,14 @@ def test_the_feasible_limit_is_never_above_the_stated_one_and_never_falls_faster
     # It leaves the envelope's tightest bend its steady angle, with margin, at every speed.
     bends = SPEEDS_FINE[SPEEDS_FINE >= 5.0]
     steady = np.array([vehicle.road_angle(v, tightest_curvature(v)) for v in bends])
-    framed = np.array([mpc.feasible_limit_at(vehicle, v, 0.02) for v in bends])
+    framed = np.array([mpc.feasible_limit_at(vehicle, v, mpc.accel_max_mps2 * 0.02 + 0.01) for v in bends])
     assert (steady <= 0.95 * framed).all()
 
 
 @pytest.mark.parametrize("speed", [6.3, 8.0, 9.6, 10.0, 10.37, 12.5, 15.5, 27.3, 40.0])
 def test_the_angle_limit_is_the_stated_one_at_the_speed_driven_not_its_cells(speed):
     # 3.5 m/s^2 at that very speed: each cell's MPC was built with its fastest
-    # speed's (3.17 at 10 m/s). Below 10 m/s a little less, where the stated
+    # speed's (3.17 at 10 m/s). Below 10.2 m/s a little less, where the stated
     # one falls by more than a rate step between two speed frames.
     rig = RoadRig()
     rig.speed = speed
@@ -213,15 +213,20 @@ def test_the_angle_limit_is_the_stated_one_at_the_speed_driven_not_its_cells(spe
         rig.step()
     mpc, vehicle = rig.config.mpc, rig.config.vehicle
     stated = mpc.a_lat_max_mps2 * vehicle.steer_per_accel(speed)
-    frame_s = rig.ctl.matrix["VEH_SPEED"].cycle_ns * 1e-9
-    used = mpc.feasible_limit_at(vehicle, speed, frame_s)
+    ahead = speed_ahead_mps(mpc, rig.ctl.matrix["VEH_SPEED"])
+    assert ahead == pytest.approx(mpc.accel_max_mps2 * 0.02 + 0.01)  # a frame's gain and a step of resolution
+    used = mpc.feasible_limit_at(vehicle, speed, ahead)
     assert used <= stated
-    if speed >= 10.0:
+    if speed >= 10.2:
         assert used == pytest.approx(stated, rel=1e-12)
     else:
-        assert used >= 0.9 * stated
-    assert rig.ctl.output.u_max == pytest.approx(used, rel=1e-12)
-    assert rig.ctl.schedule.at(speed).mpc.u_max_rad == pytest.approx(used, rel=1e-12)
+        assert used >= 0.85 * stated
+    # the last tick's: its speed that much older (VEH_SPEED comes every other period)
+    age_s = ((rig.k - 1) * 10 * MS - rig.ctl._speed_monitor.last_ok_ns) * 1e-9
+    now = mpc.feasible_limit_at(vehicle, speed, ahead + mpc.accel_max_mps2 * age_s)
+    assert rig.ctl.output.u_max == pytest.approx(now, rel=1e-12)
+    assert rig.ctl.schedule.at(speed).mpc.u_max_rad == pytest.approx(now, rel=1e-12)
+    assert now >= used - mpc.du_max_rad  # a period older costs at most a rate step
 
 
 def test_the_mpc_box_follows_the_limit_set_and_its_plan_keeps_to_it():
@@ -258,4 +263,77 @@ def test_a_car_gaining_speed_in_a_bend_is_never_sent_an_angle_beyond_the_stated_
     record = emulator.record
     assert record.dropouts == 0
     assert record.max_abs_steer_rad > 0.2, "the bend did not take the wheel to the limit"
+    assert record.limit_violations == 0, record.violation_log[:3]
+
+
+@pytest.mark.parametrize(("accel", "resolution"), [(5.0, 0.01), (2.0, 0.1), (0.5, 0.1), (12.0, 0.1)])
+def test_the_limit_allows_for_the_speeds_resolution_at_any_acceleration_it_is_configured_for(
+    tmp_path, monkeypatch, accel, resolution
+):
+    """The controller itself, its plan asking for the most every tick (the
+    command is the output's), the car gaining speed at ``accel_max_mps2``
+    from 5 to 20 m/s, VEH_SPEED in steps of ``resolution`` (0.1 m/s is the
+    coarsest the matrix takes): no command beyond the stated limit at the
+    speed VEH_SPEED carried. Without the resolution in the look-ahead, 0.1
+    m/s steps broke it by up to 5.5 mrad at every acceleration but 5 m/s^2
+    (an adversarial review)."""
+    from hil.control.mpc import Receding
+
+    dbc = Path(ControllerConfig().dbc)
+    text = dbc.read_text().replace(
+        "SG_ VEH_SPEED_Speed : 16|16@1+ (0.01,0) [0|100]", f"SG_ VEH_SPEED_Speed : 16|16@1+ ({resolution:g},0) [0|100]"
+    )
+    assert resolution == 0.01 or text != dbc.read_text()
+    (tmp_path / "hil.dbc").write_text(text)
+    planned = Receding.input
+
+    def beyond_every_limit(self, sol, u_prev):  # the plan kept, its input the most a bend could ask
+        planned(self, sol, u_prev)
+        return 1.0
+
+    monkeypatch.setattr(Receding, "input", beyond_every_limit)
+    base = ControllerConfig()
+    config = replace(
+        base,
+        dbc=tmp_path / "hil.dbc",
+        mpc=replace(base.mpc, accel_max_mps2=accel),
+        adaptation=replace(base.adaptation, enabled=False),
+    )
+    rig = RoadRig(config)
+    rig.eps = F.EpsStatus(F.EpsState.ACTIVE, 0.0, 0.0)
+    rig.speed, start, beyond, active = 5.0, 60, [], 0
+    while rig.speed < 20.0:
+        r = rig.step()
+        if r.command.active:
+            active += 1
+            told = rig.ctl.inputs.latest("VEH_SPEED").speed_mps
+            beyond.append(abs(r.command.angle_rad) - rig.config.mpc.angle_limit_at(rig.config.vehicle, told))
+        rig.eps = F.EpsStatus(F.EpsState.ACTIVE, r.command.angle_rad, 0.0)
+        rig.speed = 5.0 + accel * (rig.k - start) * 0.01 if rig.k > start else 5.0
+    assert active > 100 and max(beyond) <= TOLERANCE_RAD
+    assert max(beyond) > -0.01  # the command was at the limit, not far inside it
+
+
+def test_speed_frames_lost_or_refused_while_gaining_speed_leave_no_command_beyond_the_limit():
+    # The gaining car with 30 % of VEH_SPEED lost between 3.0 and 4.4 s: a
+    # timeout (DEGRADED, the wheel held), frames refused for their sequence,
+    # told speeds 0.2 m/s apart. The limit is taken as far ahead as the last
+    # speed is old: 16 commands were beyond it, by up to 9 mrad (review).
+    from plant.faults import Fault
+
+    a = ROAD.accel_max_mps2
+    sc = Scenario(
+        "gaining-lossy",
+        duration_s=3.0 + 7.0 / a,
+        speed=((0.0, 5.0), (3.0, 5.0), (3.0 + 7.0 / a, 12.0)),
+        road=(Segment(10.0, 0.0), Segment(500.0, 0.05)),
+        camera=CAMERA,
+        imu=IMU,
+        eps=EPS,
+        faults=(Fault("loss", 3.0, 1.4, "VEH_SPEED", 0.3),),
+        seed=3,
+    )
+    _, emulator, _ = run_pair(sc, "gaining-lossy", keep_series=False, config=controller_config_for(sc))
+    record = emulator.record
+    assert record.max_abs_steer_rad > 0.2
     assert record.limit_violations == 0, record.violation_log[:3]

@@ -39,7 +39,9 @@ DT_S = 0.02  #: the programme's step
 AFTER_S = 12.0  #: time after the step to come back onto the lane
 BEFORE_S = 2.0  #: with preview: how long before the step the steer may move
 REACTION_S = 0.08  #: campaigns/roads.toml's camera latency and EPS dead time: 50 + 30 ms
-SPEED_FRAME_S = 0.02  #: VEH_SPEED's cycle (dbc/hil.dbc), as the controller's limit allows for it
+#: What the next VEH_SPEED may add (its 20 ms at accel_max_mps2 and its 0.01 m/s resolution,
+#: dbc/hil.dbc), as the controller's limit allows for it: hil.supervisor.controller.speed_ahead_mps.
+SPEED_AHEAD_MPS = 5.0 * 0.02 + 0.01
 
 
 def bound(speed_mps: float, a_lat_mps2: float, car: VehicleParams, limits_of: VehicleParams, preview: bool) -> float:
@@ -47,7 +49,7 @@ def bound(speed_mps: float, a_lat_mps2: float, car: VehicleParams, limits_of: Ve
     mpc = ControllerConfig().mpc
     v = float(speed_mps)
     kappa = min(a_lat_mps2 / v**2, 0.05 * (a_lat_mps2 / 3.0))  # as campaigns/roads.toml: R = 20 m at 3 m/s^2
-    u_max = mpc.feasible_limit_at(limits_of, v, SPEED_FRAME_S)
+    u_max = mpc.feasible_limit_at(limits_of, v, SPEED_AHEAD_MPS)
     continuous = lateral_error_model(car, v, 0.0)  # e_y of the centre
     model = discretise(continuous, DT_S)
     # Steady in the first bend: A x + B2 delta + Bq V kappa = 0 with e_y = 0, for (x2, e_psi, psi_dot, delta).

@@ -123,17 +123,20 @@ class MpcConfig:
             return self.u_max_rad
         return min(self.u_max_rad, self.a_lat_max_mps2 * vehicle.steer_per_accel(speed_mps))
 
-    def feasible_limit_at(self, vehicle: VehicleParams, speed_mps: float, frame_s: float = 0.0) -> float:
+    def feasible_limit_at(self, vehicle: VehicleParams, speed_mps: float, ahead_mps: float = 0.0) -> float:
         """The angle limit at ``speed_mps`` that the rate limit can always keep
         to: :meth:`angle_limit_at`, or lower where that falls, as the car gains
         speed at ``accel_max_mps2``, faster than ``rate_max_rps`` follows.
-        With the speed measured every ``frame_s``, the next measurement may
-        be ``accel_max_mps2 * frame_s`` faster, and the command must reach
-        that speed's limit in one rate step: the limit is no higher than that
-        one plus a step."""
+        ``ahead_mps``: how much faster the next speed measurement may say the
+        car is (what it gains until then at ``accel_max_mps2``, plus the
+        measurement's resolution): the command must reach that speed's limit
+        in one rate step, so the limit is no higher than that one plus a step.
+        It falls by at most a rate step per period as ``ahead_mps`` grows at
+        the acceleration, so a measurement that is late, lost or refused
+        still finds the command within the limit it brings."""
         here = self._falling_limit(vehicle, speed_mps)
-        if frame_s > 0.0 and math.isfinite(speed_mps):
-            ahead = self._falling_limit(vehicle, speed_mps + self.accel_max_mps2 * frame_s)
+        if ahead_mps > 0.0 and math.isfinite(speed_mps):
+            ahead = self._falling_limit(vehicle, speed_mps + ahead_mps)
             here = min(here, ahead + self.du_max_rad)
         return here
 

@@ -70,6 +70,19 @@ SLACK_REPORTED = 1e-3
 #: `campaigns/robust.toml`, online, at 35 m/s no error grew by it.)
 OFFSET_RATE_RPS = 0.01
 
+#: Angle limits kept per (speed, look-ahead): a steady speed asks two, a speed ramp a new one per frame.
+LIMIT_MEMO_SIZE = 8
+
+
+def speed_ahead_mps(mpc, speed_entry) -> float:
+    """How much faster than the last VEH_SPEED the next may say the car is:
+    what it gains in a frame's cycle at ``mpc.accel_max_mps2``, plus one step
+    of the signal's resolution (a speed rounded down, the next rounded up).
+    The angle limit is taken that far ahead (:meth:`MpcConfig.feasible_limit_at`)."""
+    index = [f.attr for f in speed_entry.spec.fields].index("speed_mps")
+    resolution = speed_entry.message.get_signal_by_name(speed_entry.signals[index]).scale
+    return mpc.accel_max_mps2 * speed_entry.cycle_ns * 1e-9 + abs(resolution)
+
 
 @dataclass
 class CycleStats:
@@ -167,10 +180,15 @@ class Controller:
             float(self.schedule.speeds[-1]) + half,
         )
         mpc = config.mpc
-        self._speed_frame_s = self.matrix["VEH_SPEED"].cycle_ns * 1e-9  #: how often the speed is measured
-        self._limit_memo = (math.nan, 0.0)  #: (speed, its angle limit) last asked (NaN never equals)
+        #: The most the next VEH_SPEED may add to the last one: a frame's worth
+        #: of acceleration and the signal's resolution (the angle limit's
+        #: look-ahead); each period the last one ages adds a period's worth.
+        speed_entry = self.matrix["VEH_SPEED"]
+        self._speed_ahead_mps = speed_ahead_mps(config.mpc, speed_entry)
+        self._speed_monitor = self.inputs.monitors["VEH_SPEED"]
+        self._limit_memo: dict[tuple[float, float], float] = {}  #: (speed, ahead) -> angle limit
         # Until a speed is known, the tightest angle limit of the schedule.
-        u_max = self._limit_at(self._speed_range[1])
+        u_max = self._limit_at(self._speed_range[1], None)
         limits = SteerLimits(u_max, mpc.rate_max_rps, min(-mpc.y_min[0], mpc.y_max[0]))
         self.requests = LateralRequests(config.vehicle, limits, self._speed_range[0])
         self.steps = StepClock(self.codec, config.validity.max_delta_counter)
@@ -235,7 +253,7 @@ class Controller:
             # recovery (after a fault, before recover_frames good ones) is not.
             speed, lane = self.inputs.latest("VEH_SPEED"), self.inputs.latest("CAM_LANE")
             if speed is not None:  # shaped to the limit of the speed it starts at
-                self._angle_limit(self._limit_at(speed.speed_mps))
+                self._angle_limit(self._limit_at(speed.speed_mps, t_ns))
             self.requests.take(
                 decoded.record,
                 t_ns * 1e-9,
@@ -315,7 +333,7 @@ class Controller:
             if self.config.adaptation.enabled:
                 self._adapt(reason, eps, cam, imu, speed, t_ns)
             op = self.schedule.at(speed.speed_mps)
-            self._angle_limit(self._limit_at(speed.speed_mps))
+            self._angle_limit(self._limit_at(speed.speed_mps, t_ns))
             op.mpc.set_angle_limit(self.output.u_max)
             psi_dot_d = op.speed_mps * cam.curvature_1pm
             camera = (cam.lat_offset_m, cam.heading_err_rad) if self._camera_new else None
@@ -450,7 +468,7 @@ class Controller:
                 self._follow_understeer(math.nan)
         return why
 
-    def _limit_at(self, speed_mps: float) -> float:
+    def _limit_at(self, speed_mps: float, t_ns: int | None) -> float:
         """The angle limit at the speed driven, as stated (the
         lateral-acceleration limit at that very speed, not its grid cell's),
         lowered only where the rate limit could not follow its fall
@@ -460,14 +478,21 @@ class Controller:
         step (beyond an oversteering car's critical speed no angle keeps to a
         lateral acceleration; the schedule refuses one below it, and the
         controller does not steer beyond the schedule)."""
-        # VEH_SPEED comes every other period: the same speed half the ticks, all at a steady one.
-        if speed_mps == self._limit_memo[0]:
-            return self._limit_memo[1]
-        lo, hi = self._speed_range
-        v = max(speed_mps, lo) if math.isfinite(speed_mps) else hi
         mpc = self.config.mpc
-        limit = max(mpc.feasible_limit_at(self.config.vehicle, v, self._speed_frame_s), mpc.du_max_rad)
-        self._limit_memo = (speed_mps, limit)
+        ahead = self._speed_ahead_mps
+        last_ns = self._speed_monitor.last_ok_ns
+        if t_ns is not None and last_ns is not None and t_ns > last_ns:
+            # the speed is this old: the car may have gained this much more (a late, lost or refused frame)
+            ahead += mpc.accel_max_mps2 * (t_ns - last_ns) * 1e-9
+        key = (speed_mps, ahead)
+        limit = self._limit_memo.get(key)
+        if limit is None:  # the same two keys tick after tick at a steady speed (VEH_SPEED every other period)
+            lo, hi = self._speed_range
+            v = max(speed_mps, lo) if math.isfinite(speed_mps) else hi
+            limit = max(mpc.feasible_limit_at(self.config.vehicle, v, ahead), mpc.du_max_rad)
+            if len(self._limit_memo) >= LIMIT_MEMO_SIZE:
+                self._limit_memo.clear()
+            self._limit_memo[key] = limit
         return limit
 
     def _angle_limit(self, u_max_rad: float) -> None:
@@ -556,7 +581,7 @@ class Controller:
         counter = self.codec.next_counter("EPS_CMD")
         speed = self.inputs.latest("VEH_SPEED")
         if speed is not None:  # the limit of the speed known now, not of the last tick's
-            self._angle_limit(self._limit_at(speed.speed_mps))
+            self._angle_limit(self._limit_at(speed.speed_mps, t_ns))
         codec, u_max, du_max = self.codec, self.output.u_max, self.output.step_at(t_ns)
         offset, centre = self.offset_rad, self.output.centre
         steering = self.state is ControllerState.ACTIVE and last.active and plan is not None

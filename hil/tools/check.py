@@ -31,6 +31,7 @@ from hil.control.mpc import MpcConfig
 from hil.control.reference import LateralProfile, Manoeuvre
 from hil.control.shaping import SteerLimits, shape
 from hil.control.stability import closed_loop, spectral_radius, tolerated_dead_steps, unconstrained_law
+from hil.supervisor.controller import speed_ahead_mps
 from hil.tools.closed_loop import Experiment, build_mpc, simulate
 from hil.wire.matrix import CanMatrix
 
@@ -150,16 +151,16 @@ def _cell_top(config: ControllerConfig, speed_mps: float) -> float:
 
 
 def _cell_limit(config: ControllerConfig, speed_mps: float) -> float:
-    """The angle limit the controller steers with at the top of this speed's cell
-    (``Controller._limit_at``: the rate-feasible one, with VEH_SPEED's frame)."""
+    """The angle limit the controller steers with at the top of this speed's cell,
+    its speed fresh (``Controller._limit_at``: the rate-feasible one, VEH_SPEED's next frame ahead)."""
     mpc = config.mpc
-    frame_s = _speed_frame_s(config.dbc)
-    return max(mpc.feasible_limit_at(config.vehicle, _cell_top(config, speed_mps), frame_s), mpc.du_max_rad)
+    ahead = speed_ahead_mps(mpc, _speed_entry(config.dbc))
+    return max(mpc.feasible_limit_at(config.vehicle, _cell_top(config, speed_mps), ahead), mpc.du_max_rad)
 
 
 @lru_cache(maxsize=8)
-def _speed_frame_s(dbc) -> float:
-    return CanMatrix(dbc)["VEH_SPEED"].cycle_ns * 1e-9
+def _speed_entry(dbc):
+    return CanMatrix(dbc)["VEH_SPEED"]
 
 
 def _tightest_bend(config: ControllerConfig, speed_mps: float) -> float:
