@@ -6,6 +6,7 @@ error of a pose relative to it."""
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,8 +29,12 @@ class Segment:
             value = getattr(self, name)
             if value is None and name == "end_curvature_1pm":
                 continue
-            if not (isinstance(value, (int, float)) and np.isfinite(value) and abs(value) <= 0.05):
+            # A number (numpy's too), not a bool: stored as a float, so that a scenario file round-trips.
+            if isinstance(value, bool) or not isinstance(value, numbers.Real):
+                raise ValueError(f"road {name.replace('_1pm', '')} must be a number, got {value!r}")
+            if not (np.isfinite(value) and abs(value) <= 0.05):
                 raise ValueError(f"road {name.replace('_1pm', '')} must be within +-0.05 1/m, got {value!r}")
+            object.__setattr__(self, name, float(value))
 
     @property
     def end(self) -> float:

@@ -95,6 +95,13 @@ def test_a_transition_curve_turns_the_heading_as_a_clothoid_does_and_round_trips
     assert "end_curvature_1pm" not in scenario_to_dict(BUILTIN["lane_change"])["road"][0]
     with pytest.raises(ValueError, match=r"road end_curvature must be within"):
         Segment(10.0, 0.0, 0.08)
+    for bad in (False, True, "0.01"):
+        with pytest.raises(ValueError, match=r"must be a number"):
+            Segment(10.0, 0.0, bad)
+        with pytest.raises(ValueError, match=r"must be a number"):
+            Segment(10.0, bad)
+    numpy_made = Segment(10.0, np.float32(0.01), np.int64(0))
+    assert type(numpy_made.curvature_1pm) is float and numpy_made.end_curvature_1pm == 0.0
     with pytest.raises(ConfigError, match=r"road\[0\]\.end_curvature_1pm"):
         scenario_from_dict({"road": [{"length_m": 10.0, "curvature_1pm": 0.0, "end_curvature_1pm": "x"}]}, "x")
 
