@@ -243,15 +243,11 @@ def test_the_mpc_box_follows_the_limit_set_and_its_plan_keeps_to_it():
         assert plan.max() <= limit + 1e-6 and plan.max() >= limit - 2e-3
 
 
-def test_a_car_gaining_speed_in_a_bend_is_never_sent_an_angle_beyond_the_stated_limit():
-    # R = 20 m held at 5 m/s, then 5 to 12 m/s at the largest acceleration: the
-    # bend asks more than any limit from 6 m/s, so the wheel stays at the limit
-    # while it falls. Where the stated limit falls faster than the rate
-    # follows (6-7.5 m/s), the feasible one is lower ahead of time; with the
-    # stated one per tick the command is beyond it by up to 2 mrad there.
+def _gaining(name: str) -> Scenario:
+    """R = 20 m held at 5 m/s for 3 s, then 5 to 12 m/s at the largest acceleration."""
     a = ROAD.accel_max_mps2
-    sc = Scenario(
-        "gaining",
+    return Scenario(
+        name,
         duration_s=3.0 + 7.0 / a,
         speed=((0.0, 5.0), (3.0, 5.0), (3.0 + 7.0 / a, 12.0)),
         road=(Segment(10.0, 0.0), Segment(500.0, 0.05)),
@@ -259,6 +255,15 @@ def test_a_car_gaining_speed_in_a_bend_is_never_sent_an_angle_beyond_the_stated_
         imu=IMU,
         eps=EPS,
     )
+
+
+def test_a_car_gaining_speed_in_a_bend_is_never_sent_an_angle_beyond_the_stated_limit():
+    # R = 20 m held at 5 m/s, then 5 to 12 m/s at the largest acceleration: the
+    # bend asks more than any limit from 6 m/s, so the wheel stays at the limit
+    # while it falls. Where the stated limit falls faster than the rate
+    # follows (6-7.5 m/s), the feasible one is lower ahead of time; with the
+    # stated one per tick the command is beyond it by up to 2 mrad there.
+    sc = _gaining("gaining")
     _, emulator, _ = run_pair(sc, "gaining", keep_series=False, config=controller_config_for(sc))
     record = emulator.record
     assert record.dropouts == 0
@@ -321,18 +326,7 @@ def test_speed_frames_lost_or_refused_while_gaining_speed_leave_no_command_beyon
     # speed is old: 16 commands were beyond it, by up to 9 mrad (review).
     from plant.faults import Fault
 
-    a = ROAD.accel_max_mps2
-    sc = Scenario(
-        "gaining-lossy",
-        duration_s=3.0 + 7.0 / a,
-        speed=((0.0, 5.0), (3.0, 5.0), (3.0 + 7.0 / a, 12.0)),
-        road=(Segment(10.0, 0.0), Segment(500.0, 0.05)),
-        camera=CAMERA,
-        imu=IMU,
-        eps=EPS,
-        faults=(Fault("loss", 3.0, 1.4, "VEH_SPEED", 0.3),),
-        seed=3,
-    )
+    sc = replace(_gaining("gaining-lossy"), faults=(Fault("loss", 3.0, 1.4, "VEH_SPEED", 0.3),), seed=3)
     _, emulator, _ = run_pair(sc, "gaining-lossy", keep_series=False, config=controller_config_for(sc))
     record = emulator.record
     assert record.max_abs_steer_rad > 0.2
