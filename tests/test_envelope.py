@@ -259,14 +259,31 @@ def test_a_start_at_a_heading_is_engaged_at_once_and_no_sound_sensor_is_blamed(s
     assert record.final_error_m <= 0.1
 
 
-def _bound_tool():
+def _tool(name: str):
     import importlib.util
 
-    path = Path(__file__).parents[1] / "tools" / "reverse_curve_bound.py"
-    spec = importlib.util.spec_from_file_location("reverse_curve_bound", path)
+    path = Path(__file__).parents[1] / "tools" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def test_the_roads_summary_counts_the_runs_off_and_their_warnings(tmp_path, capsys):
+    tool = _tool("roads_summary")
+    columns = ("axis.clothoid", "axis.lane_change", "axis.told", "passed", "max_unflagged_eyL_error_m",
+               "max_cg_error_m", "limit_violations", "dropouts", "diverged", "takeover_lead_s")  # fmt: skip
+    runs = (("0", "0", "online", "false", "0.4", "2.0", "3", "0", "false", "0.25"),
+            ("0", "0", "online", "false", "0.6", "1.0", "0", "1", "false", "-0.1"),
+            ("0", "0", "online", "true", "0.1", "0.2", "0", "0", "false", ""))  # fmt: skip
+    (tmp_path / "results.csv").write_text("\n".join(",".join(r) for r in (columns, *runs)) + "\n")
+    assert tool.main(["roads", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "| curvature steps | no | online | 3 | 1 | 0.60 | 2.00 | 1 | 1 | 0 |" in out
+    assert "| curvature steps | no | online | 2 of 3 | 1 | 1 | 0 | 0.25 / 0.25 |" in out
+    assert tool.main(["nothing", str(tmp_path)]) == 2
+    assert tool.main(["roads", str(tmp_path / "missing")]) == 2
+    assert "error:" in capsys.readouterr().err
 
 
 def test_a_reverse_curve_step_costs_what_the_latency_and_the_limits_bound_and_the_loop_comes_near_it():
@@ -278,7 +295,7 @@ def test_a_reverse_curve_step_costs_what_the_latency_and_the_limits_bound_and_th
 
     from hil.campaign.spec import load_campaign
 
-    tool = _bound_tool()
+    tool = _tool("reverse_curve_bound")
     no_preview = tool.bound(20.0, 2.5, BMW_320I, SEDAN, preview=False)
     assert tool.bound(20.0, 2.5, BMW_320I, SEDAN, preview=True) < 0.1 * no_preview  # seeing the road ahead
     assert tool.bound(20.0, 3.0, BMW_320I, SEDAN, preview=False) > no_preview  # a tighter bend costs more

@@ -116,7 +116,11 @@ def measured(results: Path) -> dict[tuple, float]:
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    runs = measured(Path(argv[0])) if argv else {}
+    try:
+        runs = measured(Path(argv[0])) if argv else {}
+    except (OSError, KeyError, ValueError) as err:
+        print(f"error: {argv[0]}: not the results of campaigns/roads.toml ({err})", file=sys.stderr)
+        return 2
     columns = ("speed, m/s", "a_lat, m/s^2", "told", "bound, no preview, m", "with preview, m", "measured, m")
     print("| " + " | ".join(columns) + " | over the bound |")
     print("|---|---|---|---|---|---|---|")
