@@ -244,7 +244,9 @@ def test_the_mpc_box_follows_the_limit_set_and_its_plan_keeps_to_it():
 
 
 def _gaining(name: str) -> Scenario:
-    """R = 20 m held at 5 m/s for 3 s, then 5 to 12 m/s at the largest acceleration."""
+    """R = 20 m held at 5 m/s for 3 s, then 5 to 12 m/s at the largest
+    acceleration. Its tests tell the controller the truth (controller_config_for):
+    the limits are what they judge, not a car it was not told about."""
     a = ROAD.accel_max_mps2
     return Scenario(
         name,

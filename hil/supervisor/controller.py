@@ -26,7 +26,7 @@ from hil.control.adaptation import Adaptation, Sample
 from hil.control.estimator import LateralEstimator
 from hil.control.limits import limit_steer_about
 from hil.control.model import MIN_SPEED_MPS
-from hil.control.mpc import Receding
+from hil.control.mpc import MpcConfig, Receding
 from hil.control.schedule import SpeedSchedule
 from hil.control.shaping import SteerLimits
 from hil.inputs.validity import InputMonitor, Reason, Verdict, input_code
@@ -40,7 +40,7 @@ from hil.wire import e2e
 from hil.wire.codec import Codec
 from hil.wire.frames import Adaptation as AdaptationFrame
 from hil.wire.frames import ControllerState, ControllerStatus, EpsState, SteerCommand
-from hil.wire.matrix import CanMatrix
+from hil.wire.matrix import CanMatrix, MessageEntry
 from hil.wire.secoc import for_node
 
 log = logging.getLogger(__name__)
@@ -74,7 +74,7 @@ OFFSET_RATE_RPS = 0.01
 LIMIT_MEMO_SIZE = 8
 
 
-def speed_ahead_mps(mpc, speed_entry) -> float:
+def speed_ahead_mps(mpc: MpcConfig, speed_entry: MessageEntry) -> float:
     """How much faster than the last VEH_SPEED the next may say the car is:
     what it gains in a frame's cycle at ``mpc.accel_max_mps2``, plus one step
     of the signal's resolution (a speed rounded down, the next rounded up).
